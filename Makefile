@@ -1,0 +1,20 @@
+# The two set-up commands of README.md: `make demo` and `make test`.
+VENV  := .venv
+STAMP := $(VENV)/.ctfix-installed
+DEMO_OUT := out/demo
+
+.PHONY: demo test bootstrap
+
+$(STAMP): pyproject.toml scripts/bootstrap.sh
+	@bash scripts/bootstrap.sh
+
+bootstrap: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/ctfix segment data/phantom_head.nii.gz -o $(DEMO_OUT)/segment
+	@echo "demo outputs: $(DEMO_OUT)/segment (bone.stl, bone.ply, mask.nii.gz, qa/*.png, manifest.json)"
+
+# pytest exits 5 when it collected no test: that is a failure here, not a pass.
+test: $(STAMP)
+	@$(VENV)/bin/python -m pytest; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc

@@ -1,0 +1,1 @@
+"""Command-line front end of ctfix (typer + rich): parses, calls ctfix, reports."""

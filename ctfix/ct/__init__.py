@@ -1,0 +1,1 @@
+"""The CT wing: ingest, phantom, segment, surface, repair, qa."""

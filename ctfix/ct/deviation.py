@@ -1,0 +1,94 @@
+"""Distances between two surfaces, for error bounds and accuracy checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from ctfix.mesh import Mesh
+
+
+def surface_samples(mesh: Mesh, n_samples: int, seed: int = 0) -> np.ndarray:
+    """All vertices plus ``n_samples`` area-uniform points on the faces, (N, 3) LPS mm."""
+    rng = np.random.default_rng(seed)
+    tri = mesh.vertices[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if n_samples <= 0 or area.sum() <= 0:
+        return mesh.vertices.copy()
+    face = rng.choice(len(tri), size=n_samples, p=area / area.sum())
+    r1, r2 = rng.random(n_samples), rng.random(n_samples)
+    flip = r1 + r2 > 1
+    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    t = tri[face]
+    pts = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    return np.vstack([mesh.vertices, pts])
+
+
+class DistanceField:
+    """Unsigned distance to a mesh (Open3D RaycastingScene; float32, ~1e-5 mm at 100 mm).
+
+    Parameters
+    ----------
+    meshes : Mesh or sequence of Mesh
+        Surfaces to measure against (their union).
+    """
+
+    def __init__(self, meshes):
+        if isinstance(meshes, Mesh):
+            meshes = [meshes]
+        self.scene = o3d.t.geometry.RaycastingScene()
+        # Open3D works in float32: measure relative to a centre to keep precision.
+        self.center = np.mean(np.vstack([m.vertices for m in meshes]), axis=0)
+        for m in meshes:
+            self.scene.add_triangles(o3d.core.Tensor((m.vertices - self.center).astype(np.float32)),
+                                     o3d.core.Tensor(m.faces.astype(np.uint32)))
+
+    def _query(self, points_lps_mm: np.ndarray) -> o3d.core.Tensor:
+        return o3d.core.Tensor((np.asarray(points_lps_mm) - self.center).astype(np.float32))
+
+    def distance(self, points_lps_mm: np.ndarray) -> np.ndarray:
+        return self.scene.compute_distance(self._query(points_lps_mm)).numpy().astype(np.float64)
+
+    def inside(self, points_lps_mm: np.ndarray) -> np.ndarray:
+        """Whether points lie inside the closed surface(s), by ray-crossing parity."""
+        return self.scene.compute_occupancy(self._query(points_lps_mm), nsamples=3).numpy() > 0.5
+
+
+def _summary(d: np.ndarray) -> dict:
+    return {"max_mm": float(d.max()), "mean_mm": float(d.mean()), "p95_mm": float(np.percentile(d, 95)),
+            "rms_mm": float(np.sqrt(np.mean(d ** 2)))}
+
+
+def surface_deviation(mesh: Mesh, reference, n_samples: int = 100_000, seed: int = 0,
+                      reference_field: DistanceField | None = None) -> dict:
+    """Symmetric deviation between ``mesh`` and ``reference`` surface(s).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The mesh under test.
+    reference : Mesh or sequence of Mesh
+        The reference surface (e.g. the raw marching-cubes mesh, or the true surfaces).
+    n_samples : int
+        Face samples added to each side's vertices.
+    reference_field : DistanceField, optional
+        A prebuilt field of ``reference``, to save rebuilding it across calls.
+
+    Returns
+    -------
+    dict
+        ``to_reference`` and ``from_reference`` summaries (max, mean, p95, rms in mm),
+        ``hausdorff_mm`` (larger max), ``mean_mm`` (mean of both directions).
+    """
+    refs = [reference] if isinstance(reference, Mesh) else list(reference)
+    field_ref = reference_field or DistanceField(refs)
+    field_mesh = DistanceField(mesh)
+    d_to = field_ref.distance(surface_samples(mesh, n_samples, seed))
+    d_from = field_mesh.distance(np.vstack([surface_samples(r, n_samples // len(refs), seed + 1) for r in refs]))
+    return {
+        "to_reference": _summary(d_to),
+        "from_reference": _summary(d_from),
+        "hausdorff_mm": float(max(d_to.max(), d_from.max())),
+        "mean_mm": float(0.5 * (d_to.mean() + d_from.mean())),
+    }

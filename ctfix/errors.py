@@ -1,0 +1,33 @@
+"""Exceptions that carry the offending file, so a front end can print one line."""
+
+from __future__ import annotations
+
+import os
+
+
+class CtfixError(Exception):
+    """An error the user can act on: a file and what is wrong with it.
+
+    Parameters
+    ----------
+    path : str or os.PathLike or None
+        The file or folder the problem is about.
+    message : str
+        What is wrong, in one sentence, without the path.
+    """
+
+    def __init__(self, path: str | os.PathLike | None, message: str):
+        self.path = None if path is None else os.fspath(path)
+        self.message = message
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        return self.message if self.path is None else f"{self.path}: {self.message}"
+
+
+class InputError(CtfixError):
+    """The input file or folder cannot be used as given."""
+
+
+class ProcessingError(CtfixError):
+    """A stage ran but its result does not meet its contract (e.g. no bone found)."""

@@ -1,0 +1,87 @@
+"""Triangle meshes in LPS millimetres and their file I/O.
+
+STL carries no coordinate frame, so the frame of every written mesh is recorded in the
+run manifest (``"frame": "LPS"``, ``"units": "mm"``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ctfix.atomic import atomic_file
+from ctfix.errors import InputError
+
+MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
+
+
+@dataclass
+class Mesh:
+    """An indexed triangle mesh.
+
+    Attributes
+    ----------
+    vertices : numpy.ndarray
+        float64 (N, 3), LPS mm.
+    faces : numpy.ndarray
+        int64 (M, 3), counter-clockwise seen from outside (outward normals).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    def __post_init__(self):
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int64)
+
+    @property
+    def n_faces(self) -> int:
+        return int(len(self.faces))
+
+    def to_trimesh(self) -> trimesh.Trimesh:
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+    def sha256(self) -> str:
+        """Hash of the vertex and face arrays (not of a file), stable across formats."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.vertices, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self.faces, dtype="<i8").tobytes())
+        return h.hexdigest()
+
+
+def load_mesh(path: str | os.PathLike) -> Mesh:
+    """Read an STL, PLY, OBJ or OFF file; duplicate STL vertices are merged.
+
+    Raises
+    ------
+    InputError
+        Missing file, unknown suffix, unreadable content or no triangles.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(path, f"not a mesh file (expected one of {', '.join(MESH_SUFFIXES)})")
+    try:
+        # process=True merges the per-face vertex copies STL stores, which topology needs.
+        tm = trimesh.load_mesh(str(path), process=path.suffix.lower() == ".stl")
+    except Exception as exc:  # trimesh raises many unrelated types for bad files
+        raise InputError(path, f"cannot read mesh ({type(exc).__name__}: {exc})") from None
+    if isinstance(tm, trimesh.Scene):
+        tm = tm.to_mesh() if len(tm.geometry) else None
+    if tm is None or not hasattr(tm, "faces") or len(tm.faces) == 0:
+        raise InputError(path, "mesh has no triangles")
+    return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+
+
+def save_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
+    """Write a mesh atomically; the suffix (.stl, .ply, .obj, .off) picks the format."""
+    path = Path(path)
+    with atomic_file(path) as tmp:
+        mesh.to_trimesh().export(str(tmp), file_type=path.suffix.lower().lstrip("."))
+    return path

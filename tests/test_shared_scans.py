@@ -1,0 +1,25 @@
+"""Real scans from ../shared/data: watertight manifold meshes of plausible size."""
+
+import json
+
+import pytest
+
+from conftest import run_cli
+from ctfix.ct.repair import is_closed_manifold
+from ctfix.mesh import load_mesh
+
+
+@pytest.mark.parametrize("name, min_cm3, max_cm3", [
+    ("head_ct.nii.gz", 150, 1500),      # adult skull and facial bones
+    ("pelvis_ct.nii.gz", 250, 4000),    # lumbar spine, pelvis, femoral heads (3 mm voxels)
+    ("phantom_head_dicom", 50, 2000),   # skull-like shell of the head phantom
+])
+def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3):
+    out = tmp_path / "out"
+    run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", check=True)
+    mesh = load_mesh(out / "bone.stl")
+    assert is_closed_manifold(mesh)
+    m = json.loads((out / "manifest.json").read_text())["metrics"]["mesh"]
+    assert m["watertight"] and m["manifold"]
+    assert min_cm3 <= m["volume_mm3"] / 1000 <= max_cm3, m["volume_mm3"]
+    assert m["hausdorff_mm"] <= 0.2 + 1e-9 or m["faces"] < m["faces_raw"]
