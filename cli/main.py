@@ -16,7 +16,10 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 @app.callback()
 def _setup() -> None:
+    from ctfix.process import retain_freed_memory
+
     quiet_libraries()
+    retain_freed_memory()
 
 
 @app.command()
@@ -134,6 +137,77 @@ def segment(
     for w in record["warnings"]:
         out_console.print(f"[yellow]warning:[/] {w}")
     out_console.print(f"outputs in {outdir} (LPS mm; see manifest.json)")
+
+
+@app.command()
+def build(
+    mesh: Path = typer.Argument(..., help="Mesh file (.stl, .ply, .obj, .off)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Tree file (.npz)."),
+    leaf_size: int = typer.Option(4, "--leaf-size", min=1, help="Most triangles per leaf."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+):
+    """Build the covariance tree of a mesh; print build time, nodes, depth, query timings."""
+    from ctfix.covtree.timing import build_and_time
+    from ctfix.mesh import load_mesh
+
+    with user_errors():
+        tree, report = build_and_time(load_mesh(mesh), leaf_size=leaf_size, source=mesh)
+        tree.save(output)
+    report["output"] = str(output)
+    if as_json:
+        print_json(report)
+        return
+    out_console.print(f"[green]ok[/] {output}: {report['faces']:,} faces, {report['nodes']:,} nodes, depth "
+                      f"{report['depth']}, built in {report['build_s']:.3f} s; "
+                      f"{'watertight' if report['watertight'] else 'NOT watertight (signed distance off)'}")
+    out_console.print(f"closest point: median {report['closest_us']['median']:.1f} us, p99 "
+                      f"{report['closest_us']['p99']:.1f} us; features within 5 mm: median "
+                      f"{report['features_us']['median']:.1f} us ({report['features_median_count']:.0f} features)")
+
+
+@app.command()
+def query(
+    tree_path: Path = typer.Argument(..., metavar="TREE", help="Tree file from ctfix build."),
+    mesh: Path = typer.Argument(..., help="The mesh the tree was built on."),
+    x: float = typer.Argument(...), y: float = typer.Argument(...), z: float = typer.Argument(...),
+    radius: float = typer.Option(5.0, min=0.0, help="Radius for the features listing, mm."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+):
+    """Closest point and the features within a radius of (X, Y, Z) mm, for debugging."""
+    from ctfix.covtree import CovarianceTree
+    from ctfix.covtree.topology import FEATURE_NAMES
+    from ctfix.mesh import load_mesh
+
+    with user_errors():
+        tree = CovarianceTree.load(tree_path, load_mesh(mesh))
+        p = (x, y, z)
+        res = tree.closest_point(p)
+        feats = tree.features_within(p, radius)
+    record = {
+        "query_mm": list(p),
+        "closest": {"point_mm": res.point.tolist(), "distance_mm": res.distance,
+                    "signed_distance_mm": None if res.signed_distance != res.signed_distance else res.signed_distance,
+                    "face": res.face, "feature": FEATURE_NAMES[res.kind], "feature_id": res.feature_id},
+        "features_within": [{"feature": FEATURE_NAMES[int(k)], "id": int(i), "face": int(f),
+                             "point_mm": c.tolist(), "distance_mm": float(d), "normal": n.tolist()}
+                            for k, i, f, c, d, n in zip(feats.kind, feats.feature_id, feats.face, feats.point,
+                                                        feats.distance, feats.normal)],
+        "radius_mm": radius,
+    }
+    if as_json:
+        print_json(record)
+        return
+    c = record["closest"]
+    out_console.print(f"closest {c['feature']} {c['feature_id']} on face {c['face']}: "
+                      f"({', '.join(f'{v:.4f}' for v in c['point_mm'])}) mm, distance {c['distance_mm']:.4f} mm, "
+                      f"signed {c['signed_distance_mm'] if c['signed_distance_mm'] is None else round(c['signed_distance_mm'], 4)}")
+    table = Table(title=f"{len(feats)} features within {radius:g} mm")
+    for col in ("feature", "id", "distance mm", "closest point mm", "normal"):
+        table.add_column(col)
+    for r in record["features_within"]:
+        table.add_row(r["feature"], str(r["id"]), f"{r['distance_mm']:.4f}",
+                      " ".join(f"{v:.3f}" for v in r["point_mm"]), " ".join(f"{v:.3f}" for v in r["normal"]))
+    out_console.print(table)
 
 
 if __name__ == "__main__":

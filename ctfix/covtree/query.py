@@ -1,0 +1,186 @@
+"""Query kernels (numba, float64, no allocation): closest point and features near p.
+
+Per-slot triangle data is stored in slot order for locality: ``tri`` (M, 9) vertex
+coordinates and ``tri_feat`` (M, 7) global feature ids ``[face, v0, v1, v2, e01, e12,
+e20]``, so a region code from :func:`closest_on_triangle` indexes ``tri_feat`` directly.
+``stack`` is a caller-owned (depth + 2, 2) float64 scratch array of (node, box d^2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ctfix.covtree.geometry import REGION_FACE, closest_on_triangle
+
+ON_SURFACE_MM = 1e-12
+
+
+@njit(cache=True, inline="always")
+def _box_d2(nodes_f, node, px, py, pz):
+    d2 = 0.0
+    for r in range(3):
+        q = nodes_f[node, 3 * r] * px + nodes_f[node, 3 * r + 1] * py + nodes_f[node, 3 * r + 2] * pz
+        lo = nodes_f[node, 9 + r]
+        hi = nodes_f[node, 12 + r]
+        if q < lo:
+            d2 += (lo - q) * (lo - q)
+        elif q > hi:
+            d2 += (q - hi) * (q - hi)
+    return d2
+
+
+@njit(cache=True)
+def closest_point_kernel(px, py, pz, warm, nodes_f, nodes_i, tri, tri_feat, feat_normals, stack, out):
+    """Exact closest point on the mesh to p.
+
+    Parameters
+    ----------
+    px, py, pz : float
+        Query point, mm.
+    warm : int
+        Slot of a triangle likely near p (e.g. the previous answer), or -1.
+    out : numpy.ndarray
+        (8,) receives closest point (3), distance, signed distance, feature normal (3).
+
+    Returns
+    -------
+    tuple of int
+        ``(slot, region, feature_id)``.
+    """
+    best = np.inf
+    slot, region = -1, 0
+    cx = cy = cz = 0.0
+    if 0 <= warm < tri.shape[0]:
+        x, y, z, reg = closest_on_triangle(px, py, pz, tri[warm])
+        best = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
+        slot, region, cx, cy, cz = warm, reg, x, y, z
+    stack[0, 0] = 0.0
+    stack[0, 1] = _box_d2(nodes_f, 0, px, py, pz)
+    top = 1
+    while top > 0:
+        top -= 1
+        if stack[top, 1] >= best:
+            continue
+        node = int(stack[top, 0])
+        left = nodes_i[node, 2]
+        if left < 0:
+            for s in range(nodes_i[node, 0], nodes_i[node, 1]):
+                x, y, z, reg = closest_on_triangle(px, py, pz, tri[s])
+                d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
+                if d2 < best:
+                    best, slot, region, cx, cy, cz = d2, s, reg, x, y, z
+            continue
+        right = nodes_i[node, 3]
+        dl = _box_d2(nodes_f, left, px, py, pz)
+        dr = _box_d2(nodes_f, right, px, py, pz)
+        # Push the farther child first so the nearer one is searched first.
+        if dl <= dr:
+            if dr < best:
+                stack[top, 0], stack[top, 1] = right, dr
+                top += 1
+            if dl < best:
+                stack[top, 0], stack[top, 1] = left, dl
+                top += 1
+        else:
+            if dl < best:
+                stack[top, 0], stack[top, 1] = left, dl
+                top += 1
+            if dr < best:
+                stack[top, 0], stack[top, 1] = right, dr
+                top += 1
+    feature = tri_feat[slot, region]
+    dist = np.sqrt(best)
+    nx, ny, nz = feat_normals[feature, 0], feat_normals[feature, 1], feat_normals[feature, 2]
+    side = (px - cx) * nx + (py - cy) * ny + (pz - cz) * nz
+    out[0], out[1], out[2], out[3] = cx, cy, cz, dist
+    out[4] = dist if side >= 0.0 else -dist
+    out[5], out[6], out[7] = nx, ny, nz
+    return slot, region, feature
+
+
+@njit(cache=True)
+def closest_points_kernel(points, nodes_f, nodes_i, tri, tri_feat, feat_normals, stack, out_f, out_i):
+    """Batch closest points; each query warm-starts from the previous answer.
+
+    ``out_f`` (K, 8) as in :func:`closest_point_kernel`; ``out_i`` (K, 3) slot, region,
+    feature id.
+    """
+    warm = -1
+    row = np.empty(8)
+    for k in range(points.shape[0]):
+        slot, region, feature = closest_point_kernel(points[k, 0], points[k, 1], points[k, 2], warm, nodes_f,
+                                                     nodes_i, tri, tri_feat, feat_normals, stack, row)
+        out_f[k] = row
+        out_i[k, 0], out_i[k, 1], out_i[k, 2] = slot, region, feature
+        warm = slot
+
+
+@njit(cache=True)
+def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_feat, feat_normals,
+                    stamp, stack, out_f, out_i):
+    """Every feature whose closest point to p lies within a ball or an axis-aligned box.
+
+    Each triangle near p contributes the feature holding its closest point to p; a
+    feature found through several triangles is reported once (``stamp`` holds, per
+    feature, the id of the last query that reported it; ``stamp[-1]`` is the counter).
+
+    Parameters
+    ----------
+    radius : float
+        Ball radius in mm, or a negative value to use the box ``|c - p| <= (hx, hy, hz)``.
+    out_f : numpy.ndarray
+        (cap, 7): closest point (3), distance, constraint normal (3): the face normal for
+        a face interior, else (p - c) / |p - c|, or the pseudonormal when p is on it.
+    out_i : numpy.ndarray
+        (cap, 2): feature id, slot of the triangle that found it.
+
+    Returns
+    -------
+    int
+        Number of features; when it exceeds ``cap`` only the first ``cap`` are written.
+    """
+    use_ball = radius >= 0.0
+    limit = radius * radius if use_ball else hx * hx + hy * hy + hz * hz
+    stamp[-1] += 1
+    query = stamp[-1]
+    count = 0
+    cap = out_f.shape[0]
+    stack[0, 0] = 0.0
+    top = 1
+    while top > 0:
+        top -= 1
+        node = int(stack[top, 0])
+        if _box_d2(nodes_f, node, px, py, pz) > limit:
+            continue
+        left = nodes_i[node, 2]
+        if left >= 0:
+            stack[top, 0] = left
+            stack[top + 1, 0] = nodes_i[node, 3]
+            top += 2
+            continue
+        for s in range(nodes_i[node, 0], nodes_i[node, 1]):
+            x, y, z, reg = closest_on_triangle(px, py, pz, tri[s])
+            dx, dy, dz = px - x, py - y, pz - z
+            d2 = dx * dx + dy * dy + dz * dz
+            if use_ball:
+                if d2 > limit:
+                    continue
+            elif abs(dx) > hx or abs(dy) > hy or abs(dz) > hz:
+                continue
+            feature = tri_feat[s, reg]
+            if stamp[feature] == query:
+                continue
+            stamp[feature] = query
+            if count < cap:
+                d = np.sqrt(d2)
+                out_f[count, 0], out_f[count, 1], out_f[count, 2], out_f[count, 3] = x, y, z, d
+                if reg == REGION_FACE or d <= ON_SURFACE_MM:
+                    out_f[count, 4] = feat_normals[feature, 0]
+                    out_f[count, 5] = feat_normals[feature, 1]
+                    out_f[count, 6] = feat_normals[feature, 2]
+                else:
+                    out_f[count, 4], out_f[count, 5], out_f[count, 6] = dx / d, dy / d, dz / d
+                out_i[count, 0], out_i[count, 1] = feature, s
+            count += 1
+    return count

@@ -1,0 +1,294 @@
+"""The covariance tree: build, query, save and load."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from ctfix.atomic import atomic_file
+from ctfix.covtree.build import build_tree, slot_features
+from ctfix.covtree.query import closest_point_kernel, closest_points_kernel, features_kernel
+from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
+from ctfix.errors import InputError
+from ctfix.mesh import Mesh
+
+FORMAT_VERSION = 1
+
+
+class ClosestPoint(NamedTuple):
+    """Result of :meth:`CovarianceTree.closest_point` (all lengths in mm, mesh frame).
+
+    ``signed_distance`` is positive outside and negative inside; it is exact on a
+    watertight mesh and ``nan`` on any other (see :attr:`CovarianceTree.watertight`).
+    ``kind`` is ``FEATURE_FACE`` (interior), ``FEATURE_EDGE`` or ``FEATURE_VERTEX``;
+    ``feature_id`` is the face, edge or vertex id within that kind.
+    """
+
+    point: np.ndarray
+    distance: float
+    signed_distance: float
+    face: int
+    kind: int
+    feature_id: int
+    normal: np.ndarray
+
+
+@dataclass
+class Features:
+    """Features near a query point, one row per feature (each reported once).
+
+    Attributes
+    ----------
+    kind : numpy.ndarray
+        (K,) ``FEATURE_FACE``, ``FEATURE_EDGE`` or ``FEATURE_VERTEX``.
+    feature_id : numpy.ndarray
+        (K,) face, edge or vertex id within its kind.
+    face : numpy.ndarray
+        (K,) a face that holds the feature (the one whose closest point found it).
+    point : numpy.ndarray
+        (K, 3) closest point of the feature to the query, mm.
+    distance : numpy.ndarray
+        (K,) |p - point|, mm.
+    normal : numpy.ndarray
+        (K, 3) constraint normal: face normal for a face interior, (p - c)/|p - c| for an
+        edge or vertex, or its pseudonormal when p lies on it (zero only for a feature
+        all of whose faces have zero area: such a feature constrains nothing).
+    """
+
+    kind: np.ndarray
+    feature_id: np.ndarray
+    face: np.ndarray
+    point: np.ndarray
+    distance: np.ndarray
+    normal: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+
+@dataclass(frozen=True)
+class BuildParams:
+    """Attributes: ``leaf_size``, the most triangles a leaf holds."""
+
+    leaf_size: int = 4
+
+
+def validate_mesh(mesh: Mesh, source: str | os.PathLike | None = None) -> None:
+    """Refuse meshes no query can be exact on.
+
+    Raises
+    ------
+    InputError
+        Empty mesh, faces not (M, 3), indices out of range or negative, non-finite
+        vertex coordinates.
+    """
+    v, f = mesh.vertices, mesh.faces
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise InputError(source, f"mesh has no triangles (faces shape {f.shape})")
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise InputError(source, f"mesh has no vertices (shape {v.shape})")
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputError(source, f"face indices {f.min()}..{f.max()} outside the {len(v)} vertices")
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise InputError(source, f"{int(bad.sum())} vertices have non-finite coordinates (first: {np.flatnonzero(bad)[0]})")
+
+
+class CovarianceTree:
+    """Covariance tree over a triangle mesh with exact float64 queries.
+
+    Build with :meth:`build`; query with :meth:`closest_point`,
+    :meth:`features_within` and :meth:`features_in_box` (single point) or
+    :meth:`closest_points` (batch). Degenerate (zero-area) faces are kept and act
+    through their edges and vertices only; duplicate faces are kept (their features
+    are reported once). On a mesh that is not watertight the closest points stay exact
+    but signed distances are ``nan``.
+    """
+
+    def __init__(self, mesh: Mesh, topology: MeshTopology, nodes_f, nodes_i, perm, depth: int,
+                 params: BuildParams, mesh_sha256: str, tri_slots: np.ndarray | None = None):
+        self.mesh = mesh
+        self.topology = topology
+        self.nodes_f, self.nodes_i, self.perm = nodes_f, nodes_i, perm
+        self.depth = int(depth)
+        self.params = params
+        self.mesh_sha256 = mesh_sha256
+        if tri_slots is None:
+            tri_slots = mesh.vertices[mesh.faces[perm]].reshape(-1, 9)
+        self._tri = np.ascontiguousarray(tri_slots)
+        m, e = topology.n_faces, topology.n_edges
+        self._tri_feat = slot_features(mesh.faces, topology.face_edges, perm, m, e)
+        self._feat_normals = topology.feature_normals
+        self._offsets = np.array([0, m, m + e])
+        self._stack = np.zeros((self.depth + 3, 2))
+        self._out = np.zeros(8)
+        self._stamp = np.zeros(m + e + topology.n_vertices + 1, np.int64)
+        self._feat_f = np.zeros((256, 7))
+        self._feat_i = np.zeros((256, 2), np.int64)
+        self._warm = -1
+
+    # -- construction ----------------------------------------------------------------
+    @classmethod
+    def build(cls, mesh: Mesh, leaf_size: int = 4, source: str | os.PathLike | None = None) -> "CovarianceTree":
+        """Build the tree over ``mesh``.
+
+        Parameters
+        ----------
+        mesh : Mesh
+            Vertices in mm; any frame (queries answer in the same frame).
+        leaf_size : int
+            Most triangles per leaf (default 4: small leaves keep queries exact and fast
+            on million-triangle meshes, unlike a fixed leaf size in mm).
+        source : path, optional
+            Named in error messages.
+
+        Raises
+        ------
+        InputError
+            See :func:`validate_mesh`; ``leaf_size`` below 1.
+        """
+        if leaf_size < 1:
+            raise InputError(source, f"leaf size must be at least 1, not {leaf_size}")
+        validate_mesh(mesh, source)
+        topology = MeshTopology.from_mesh(mesh.vertices, mesh.faces)
+        nodes_f, nodes_i, perm, depth, tri_slots = build_tree(mesh.vertices, mesh.faces, int(leaf_size))
+        return cls(mesh, topology, nodes_f, nodes_i, perm, depth, BuildParams(leaf_size), mesh.sha256(), tri_slots)
+
+    @property
+    def watertight(self) -> bool:
+        """Whether signed distances are exact (closed, consistently wound mesh)."""
+        return self.topology.watertight
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.nodes_i)
+
+    # -- queries ---------------------------------------------------------------------
+    def _split_feature(self, feature: int) -> tuple[int, int]:
+        kind = 2 if feature >= self._offsets[2] else (1 if feature >= self._offsets[1] else 0)
+        return kind, int(feature - self._offsets[kind])
+
+    def closest_point(self, p, warm_start: bool = True) -> ClosestPoint:
+        """Exact closest point on the mesh to ``p`` (3,) mm.
+
+        Parameters
+        ----------
+        p : array_like
+            Query point in the mesh frame, mm.
+        warm_start : bool
+            Start from the previous query's triangle (a tool tip moves little between
+            control ticks); the answer is exact either way.
+        """
+        x, y, z = float(p[0]), float(p[1]), float(p[2])
+        slot, _, feature = closest_point_kernel(x, y, z, self._warm if warm_start else -1, self.nodes_f,
+                                                self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
+                                                self._stack, self._out)
+        self._warm = slot
+        out = self._out
+        kind, local = self._split_feature(feature)
+        signed = float(out[4]) if self.topology.watertight else float("nan")
+        return ClosestPoint(out[:3].copy(), float(out[3]), signed, int(self.perm[slot]), kind, local,
+                            out[5:8].copy())
+
+    def closest_points(self, points) -> dict[str, np.ndarray]:
+        """Batch closest points for (K, 3) mm points.
+
+        Returns
+        -------
+        dict
+            ``point`` (K, 3), ``distance`` (K,), ``signed_distance`` (K,) (nan unless
+            watertight), ``face`` (K,), ``kind`` (K,), ``feature_id`` (K,), ``normal``
+            (K, 3): the pseudonormal of the closest feature.
+        """
+        pts = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
+        if not np.isfinite(pts).all():
+            raise ValueError("query points must be finite")
+        out_f = np.empty((len(pts), 8))
+        out_i = np.empty((len(pts), 3), np.int64)
+        if len(pts):
+            closest_points_kernel(pts, self.nodes_f, self.nodes_i, self._tri, self._tri_feat,
+                                  self._feat_normals, self._stack, out_f, out_i)
+        feature = out_i[:, 2]
+        kind = np.searchsorted(self._offsets, feature, side="right") - 1
+        signed = out_f[:, 4] if self.topology.watertight else np.full(len(pts), np.nan)
+        return {"point": out_f[:, :3], "distance": out_f[:, 3], "signed_distance": signed,
+                "face": self.perm[out_i[:, 0]], "kind": kind, "feature_id": feature - self._offsets[kind],
+                "normal": out_f[:, 5:8]}
+
+    def _features(self, p, radius: float, half: tuple[float, float, float]) -> Features:
+        x, y, z = float(p[0]), float(p[1]), float(p[2])
+        while True:
+            n = features_kernel(x, y, z, radius, half[0], half[1], half[2], self.nodes_f, self.nodes_i,
+                                self._tri, self._tri_feat, self._feat_normals, self._stamp, self._stack,
+                                self._feat_f, self._feat_i)
+            if n <= len(self._feat_f):
+                break
+            self._feat_f = np.zeros((2 * n, 7))
+            self._feat_i = np.zeros((2 * n, 2), np.int64)
+        f, i = self._feat_f[:n], self._feat_i[:n]
+        kind = np.searchsorted(self._offsets, i[:, 0], side="right") - 1
+        return Features(kind=kind, feature_id=i[:, 0] - self._offsets[kind], face=self.perm[i[:, 1]],
+                        point=f[:, :3].copy(), distance=f[:, 3].copy(), normal=f[:, 4:7].copy())
+
+    def features_within(self, p, radius: float) -> Features:
+        """Every feature whose closest point to ``p`` is within ``radius`` mm."""
+        if not radius >= 0:
+            raise ValueError(f"radius must be >= 0, not {radius}")
+        return self._features(p, float(radius), (0.0, 0.0, 0.0))
+
+    def features_in_box(self, p, half_extent) -> Features:
+        """Every feature whose closest point ``c`` to ``p`` has ``|c - p| <= half_extent``
+        on each axis: the travel box of the tool tip, axis-aligned in the mesh frame."""
+        h = np.broadcast_to(np.asarray(half_extent, np.float64), (3,))
+        if not (h >= 0).all():
+            raise ValueError(f"half extents must be >= 0, not {h}")
+        return self._features(p, -1.0, (float(h[0]), float(h[1]), float(h[2])))
+
+    # -- persistence -----------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the tree to ``.npz`` (atomically) with the mesh hash and build parameters."""
+        path = Path(path)
+        header = {"format_version": FORMAT_VERSION, "mesh_sha256": self.mesh_sha256,
+                  "build": asdict(self.params), "depth": self.depth,
+                  "n_faces": self.topology.n_faces, "n_vertices": self.topology.n_vertices}
+        with atomic_file(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, header=np.array(json.dumps(header)), nodes_f=self.nodes_f, nodes_i=self.nodes_i,
+                         perm=self.perm)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, mesh: Mesh) -> "CovarianceTree":
+        """Load a tree saved by :meth:`save` for ``mesh``.
+
+        Raises
+        ------
+        InputError
+            Unreadable file, unknown format, or a mesh whose SHA-256 differs from the one
+            the tree was built on.
+        """
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                header = json.loads(str(data["header"]))
+                nodes_f, nodes_i, perm = data["nodes_f"], data["nodes_i"], data["perm"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(path, f"not a ctfix tree file ({exc})") from None
+        if header.get("format_version") != FORMAT_VERSION:
+            raise InputError(path, f"tree format {header.get('format_version')} is not {FORMAT_VERSION}")
+        digest = mesh.sha256()
+        if digest != header["mesh_sha256"]:
+            raise InputError(path, f"tree was built for mesh {header['mesh_sha256'][:12]}..., "
+                                   f"not this mesh ({digest[:12]}...)")
+        validate_mesh(mesh, path)
+        topology = MeshTopology.from_mesh(mesh.vertices, mesh.faces)
+        return cls(mesh, topology, nodes_f, nodes_i, perm, header["depth"], BuildParams(**header["build"]), digest)
+
+
+__all__ = ["CovarianceTree", "ClosestPoint", "Features", "BuildParams", "validate_mesh",
+           "FEATURE_FACE", "FEATURE_EDGE", "FEATURE_VERTEX"]
