@@ -210,5 +210,57 @@ def query(
     out_console.print(table)
 
 
+@app.command()
+def simulate(
+    mesh_or_tree: Path = typer.Argument(..., metavar="MESH_OR_TREE",
+                                        help="Mesh file, or a tree .npz from ctfix build (it embeds its mesh)."),
+    outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder."),
+    scenario: str = typer.Option("random", help="approach, slide, corner, insertion, plane or random."),
+    rate: float = typer.Option(1000.0, "--rate", min=1.0, help="Control rate, Hz."),
+    duration: float = typer.Option(5.0, "--duration", min=0.001, help="Simulated time, s."),
+    seed: int = typer.Option(0, "--seed"),
+    tool_radius: float = typer.Option(0.0, "--tool-radius", min=0.0, help="Burr radius, mm."),
+    solver: str = typer.Option("daqp", "--solver", help="daqp (active set) or osqp."),
+    calibration_error: float = typer.Option(0.0, "--calibration-error-mm", min=0.0,
+                                            help="Length errors of the simulated robot against its model."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    as_json: bool = typer.Option(False, "--json", help="Print metrics as JSON."),
+):
+    """Drive the simulated Mark I against a mesh fixture; write trajectory, metrics, plots."""
+    from ctfix.control import ControlConfig
+    from ctfix.covtree import CovarianceTree
+    from ctfix.mesh import load_mesh
+    from ctfix.sim.run import SimConfig, simulate as run_sim, write_outputs
+    from ctfix.sim.scenarios import SCENARIOS
+    from ctfix.solver import SOLVERS
+
+    with user_errors():
+        if scenario not in SCENARIOS:
+            raise ValueError(f"--scenario must be one of {', '.join(SCENARIOS)}, not {scenario!r}")
+        if solver not in SOLVERS:
+            raise ValueError(f"--solver must be one of {', '.join(SOLVERS)}, not {solver!r}")
+        if mesh_or_tree.suffix.lower() == ".npz":
+            tree = CovarianceTree.load(mesh_or_tree)
+        else:
+            tree = CovarianceTree.build(load_mesh(mesh_or_tree), source=mesh_or_tree)
+        if not tree.watertight:
+            raise ValueError(f"{mesh_or_tree}: mesh is not watertight; a fixture needs a closed surface")
+        result = run_sim(tree, SimConfig(scenario=scenario, duration_s=duration, seed=seed,
+                                         calibration_error_mm=calibration_error),
+                         ControlConfig(rate_hz=rate, tool_radius_mm=tool_radius, solver=solver))
+        write_outputs(result, tree.mesh, outdir)
+    m = result.metrics
+    if as_json:
+        print_json(m)
+        return
+    if not quiet:
+        out_console.print(f"[green]ok[/] {scenario}: {m['ticks']} ticks at {rate:g} Hz, tick median "
+                          f"{m['tick_us']['median']:.0f} us / p99 {m['tick_us']['p99']:.0f} us, "
+                          f"{m['deadline_misses']} deadline misses, max penetration "
+                          f"{m['penetration_mm']['max']:.4f} mm, {m['fail_safe_stops']} fail-safe stops, "
+                          f"{m['mode_switches']} mode switches")
+        out_console.print(f"outputs in {outdir}: trajectory.npz, metrics.json, distance.png, ticks.png, path.png")
+
+
 if __name__ == "__main__":
     app()

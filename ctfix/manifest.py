@@ -43,13 +43,14 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def _jsonable(value):
+def jsonable(value):
+    """Convert numpy values, paths and non-finite floats to plain JSON types."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, Path):
@@ -86,7 +87,7 @@ class Manifest:
         return _Timer(self.timings_s, name)
 
     def to_dict(self) -> dict:
-        return _jsonable({
+        return jsonable({
             "stage": self.stage,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "frame": self.frame,

@@ -251,7 +251,11 @@ class CovarianceTree:
 
     # -- persistence -----------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the tree to ``.npz`` (atomically) with the mesh hash and build parameters."""
+        """Write the tree to ``.npz`` (atomically) with the mesh hash and build parameters.
+
+        The mesh's arrays are stored too, so a tree file stands alone (``load(path)``);
+        loading it against a separate mesh file still checks that mesh's hash.
+        """
         path = Path(path)
         header = {"format_version": FORMAT_VERSION, "mesh_sha256": self.mesh_sha256,
                   "build": asdict(self.params), "depth": self.depth,
@@ -259,25 +263,29 @@ class CovarianceTree:
         with atomic_file(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, header=np.array(json.dumps(header)), nodes_f=self.nodes_f, nodes_i=self.nodes_i,
-                         perm=self.perm)
+                         perm=self.perm, vertices=self.mesh.vertices, faces=self.mesh.faces)
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, mesh: Mesh) -> "CovarianceTree":
-        """Load a tree saved by :meth:`save` for ``mesh``.
+    def load(cls, path: str | os.PathLike, mesh: Mesh | None = None) -> "CovarianceTree":
+        """Load a tree saved by :meth:`save`, for ``mesh`` or for the mesh it embeds.
 
         Raises
         ------
         InputError
-            Unreadable file, unknown format, or a mesh whose SHA-256 differs from the one
-            the tree was built on.
+            Missing or unreadable file, unknown format, or a mesh whose SHA-256 differs
+            from the one the tree was built on.
         """
         path = Path(path)
+        if not path.is_file():
+            raise InputError(path, "no such file")
         try:
             with np.load(path, allow_pickle=False) as data:
                 header = json.loads(str(data["header"]))
                 nodes_f, nodes_i, perm = data["nodes_f"], data["nodes_i"], data["perm"]
-        except (OSError, ValueError, KeyError) as exc:
+                if mesh is None:
+                    mesh = Mesh(data["vertices"], data["faces"])
+        except (OSError, ValueError, KeyError, EOFError) as exc:
             raise InputError(path, f"not a ctfix tree file ({exc})") from None
         if header.get("format_version") != FORMAT_VERSION:
             raise InputError(path, f"tree format {header.get('format_version')} is not {FORMAT_VERSION}")

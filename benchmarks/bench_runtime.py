@@ -1,0 +1,99 @@
+"""Full control tick (query + rows + QP) on meshes of 20k to 1.3M triangles, and the
+tick time against the number of active plane constraints, for both QP back ends.
+
+Each mesh runs the ``random`` scenario (pushes toward random faces, edges and vertices
+at up to 50 mm/s) at 1 kHz with the exact active-set back end (DAQP) and with OSQP in
+the same run. The plane sweep repeats the original report's experiment: K planes, all
+within the travel box and all in the QP, timed per tick. Targets (DESIGN.md): p99 <=
+250 us at 1M triangles (Li et al. IROS 2020: 180 Hz, 5.6 ms, at 989,376 triangles, a
+published figure, not rerun here); max penetration <= 0.05 mm.
+
+    .venv/bin/python benchmarks/bench_runtime.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_covtree import bumpy_sphere  # noqa: E402
+
+from ctfix.control import ControlConfig, FixtureController  # noqa: E402
+from ctfix.covtree import CovarianceTree  # noqa: E402
+from ctfix.fixtures import MultiPlane  # noqa: E402
+from ctfix.robot import MarkI  # noqa: E402
+from ctfix.sim.run import SimConfig, simulate  # noqa: E402
+
+
+def mesh_rows(subdivisions, duration):
+    rows = []
+    for sub in subdivisions:
+        tree = CovarianceTree.build(bumpy_sphere(sub))
+        for solver in ("daqp", "osqp"):
+            res = simulate(tree, SimConfig(scenario="random", duration_s=duration, seed=1),
+                           ControlConfig(solver=solver))
+            m = res.metrics
+            rows.append((tree.topology.n_faces, solver, m["tick_us"]["median"], m["tick_us"]["p99"],
+                         m["tick_us"]["max"], m["deadline_misses"], m["penetration_mm"]["max"], m["max_active_rows"]))
+    return rows
+
+
+def plane_sweep(counts, ticks):
+    robot = MarkI()
+    q0 = robot.home()
+    tip = robot.tip(q0)
+    rng = np.random.default_rng(0)
+    out = []
+    for k in counts:
+        normals = rng.normal(size=(k, 3))
+        normals[:, 2] = np.abs(normals[:, 2]) + 0.5  # planes below and around the tip
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        points = tip - 1.0 * normals  # each plane 1 mm from the tip: all active
+        for solver in ("daqp", "osqp"):
+            fixture = MultiPlane(points, normals, travel_box_mm=5.0)
+            ctl = FixtureController(robot, [fixture], ControlConfig(solver=solver, max_rows=k + 16))
+            q = q0.copy()
+            times, stops = [], 0
+            for i in range(ticks):
+                dx = ctl.desired_from_wrench(np.array([np.sin(i / 50), np.cos(i / 70), -3.0, 0, 0, 0]))
+                t = time.perf_counter()
+                res = ctl.tick(q, dx)
+                times.append(time.perf_counter() - t)
+                stops += res.fail_safe
+                q = q + res.dq
+            us = np.array(times[5:]) * 1e6
+            out.append((k, solver, float(np.median(us)), float(np.percentile(us, 99)), stops))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    subs = (5, 6) if args.quick else (5, 6, 7, 8)
+    CovarianceTree.build(bumpy_sphere(2))
+    simulate(CovarianceTree.build(bumpy_sphere(3)), SimConfig(duration_s=0.1))  # compile
+    print("full tick, random scenario at 1 kHz")
+    print(f"{'faces':>9s} {'solver':>6s} {'median us':>10s} {'p99 us':>8s} {'max us':>8s} {'misses':>7s} "
+          f"{'max pen mm':>11s} {'max rows':>8s}")
+    rows = mesh_rows(subs, 2.0 if args.quick else 5.0)
+    for faces, solver, med, p99, mx, miss, pen, nrows in rows:
+        print(f"{faces:9d} {solver:>6s} {med:10.1f} {p99:8.1f} {mx:8.0f} {miss:7d} {pen:11.5f} {nrows:8d}")
+    by = {(f, s): p for f, s, _, p, *_ in rows}
+    for faces in sorted({r[0] for r in rows}):
+        print(f"  {faces:9d} faces: OSQP/DAQP p99 ratio {by[(faces, 'osqp')] / by[(faces, 'daqp')]:.2f}")
+    print("\nplane sweep: tick time against active plane constraints")
+    print(f"{'planes':>7s} {'solver':>6s} {'median us':>10s} {'p99 us':>9s} {'stops':>6s}")
+    counts = (500, 1000, 2000) if args.quick else (500, 1000, 1500, 2000, 2500, 5000, 10000)
+    sweep = plane_sweep(counts, 60 if args.quick else 200)
+    for k, solver, med, p99, stops in sweep:
+        print(f"{k:7d} {solver:>6s} {med:10.1f} {p99:9.1f} {stops:6d}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""The per-tick loop: fixtures, switching, recovery, solve, fail safe.
+
+Each tick the handle wrench (cooperative mode) or a commanded tip pose (teleoperation)
+gives a desired tool displacement; the controller stacks the rows of every fixture and
+the joint limits and solves
+
+    minimize   || W (J dq - dx) ||^2 + dq' E dq   subject to   lower <= A dq <= upper
+
+W weighs rotation against translation and E damps the rotational joints more than the
+delta stage, which keeps a 6-DOF fixture from answering a tip constraint with a jerk of
+the wrist. A failed or infeasible solve commands ``dq = 0`` and says why.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ctfix.fixtures.base import N_JOINTS, Rows, TickState
+from ctfix.fixtures.limits import JointLimits
+from ctfix.robot.markI import MarkI
+from ctfix.solver import make_solver, quadratic_cost
+
+FREE, FIXTURE = "free", "fixture"
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Controller settings (mm, rad, s, N).
+
+    Attributes
+    ----------
+    rate_hz : float
+        Control rate; the tick deadline is its period.
+    admittance_mm_s_per_n : float
+        Tip speed per newton on the handle.
+    admittance_rad_s_per_nmm : float
+        Tool angular speed per newton-millimetre of handle torque.
+    v_max_mm_s : float
+        Recovery push-out speed limit.
+    tool_radius_mm : float
+        Burr radius kept clear of every fixture surface.
+    eta : float
+        Fraction of the clearance the tip may close per tick.
+    rotation_weight_mm_per_rad : float
+        Task weight of orientation error against tip error.
+    damping : tuple of float
+        Per-joint regularisation ``E`` (mm^2 per mm^2, per rad^2).
+    solver : str
+        ``"daqp"`` (exact active set) or ``"osqp"``.
+    max_rows : int
+        Constraint rows the solver is padded to (OSQP) and the most a tick may use.
+    """
+
+    rate_hz: float = 1000.0
+    admittance_mm_s_per_n: float = 10.0
+    admittance_rad_s_per_nmm: float = 0.002
+    v_max_mm_s: float = 50.0
+    tool_radius_mm: float = 0.0
+    eta: float = 0.9
+    rotation_weight_mm_per_rad: float = 100.0
+    damping: tuple = (1e-6, 1e-6, 1e-6, 10.0, 10.0)
+    solver: str = "daqp"
+    max_rows: int = 256
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass
+class TickResult:
+    """Attributes: ``dq``, ``mode``, ``rows``, ``status``, ``fail_safe``, ``elapsed_s``."""
+
+    dq: np.ndarray
+    mode: str
+    rows: int
+    status: str
+    fail_safe: bool
+    elapsed_s: float
+    recovering: bool = False
+
+
+@dataclass
+class Switch:
+    """A logged change between free motion and fixture mode."""
+
+    tick: int
+    time_s: float
+    from_mode: str
+    to_mode: str
+
+
+class FixtureController:
+    """Turns handle wrenches into joint increments that respect every fixture.
+
+    Parameters
+    ----------
+    robot : MarkI
+        The controller's kinematic model (may differ from the real robot).
+    fixtures : list
+        Fixture objects (see :mod:`ctfix.fixtures`); joint limits are always added.
+    config : ControlConfig
+    """
+
+    def __init__(self, robot: MarkI, fixtures: list, config: ControlConfig = ControlConfig()):
+        self.robot = robot
+        self.fixtures = list(fixtures)
+        self.config = config
+        self.limits = JointLimits(robot.q_min, robot.q_max, robot.qdot_max)
+        self.solver = make_solver(config.solver, N_JOINTS, config.max_rows)
+        w = config.rotation_weight_mm_per_rad
+        self.W = np.diag([1.0, 1.0, 1.0, w, w, w])
+        self.E = np.diag(np.asarray(config.damping, float))
+        self.mode = FREE
+        self.switches: list[Switch] = []
+        self.ticks = 0
+
+    def desired_from_wrench(self, wrench: np.ndarray) -> np.ndarray:
+        """Admittance: (6,) force N and torque N mm to a (6,) tool displacement this tick."""
+        w = np.asarray(wrench, float)
+        c = self.config
+        return c.dt * np.concatenate([c.admittance_mm_s_per_n * w[:3], c.admittance_rad_s_per_nmm * w[3:]])
+
+    def desired_from_pose(self, q: np.ndarray, T_target: np.ndarray) -> np.ndarray:
+        """Teleoperation: displacement toward a commanded tip pose, capped at v_max."""
+        T = self.robot.pose(q)
+        dp = T_target[:3, 3] - T[:3, 3]
+        step = self.config.v_max_mm_s * self.config.dt
+        dp *= min(1.0, step / max(np.linalg.norm(dp), 1e-12))
+        R_err = T_target[:3, :3] @ T[:3, :3].T
+        angle = np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))
+        axis = np.array([R_err[2, 1] - R_err[1, 2], R_err[0, 2] - R_err[2, 0], R_err[1, 0] - R_err[0, 1]])
+        rot = axis / (2 * np.sin(angle)) * angle if angle > 1e-9 else 0.5 * axis
+        return np.concatenate([dp, rot])
+
+    def tick(self, q: np.ndarray, dx_desired: np.ndarray, tip_measured: np.ndarray | None = None) -> TickResult:
+        """One control tick.
+
+        Parameters
+        ----------
+        q : numpy.ndarray
+            (5,) measured joint positions.
+        dx_desired : numpy.ndarray
+            (6,) desired tip displacement (mm) and rotation vector (rad) this tick.
+        tip_measured : numpy.ndarray, optional
+            Tracked tip position; without it the model's forward kinematics is used.
+
+        Returns
+        -------
+        TickResult
+            ``dq`` to command (zeros on a fail-safe stop).
+        """
+        t0 = time.perf_counter()
+        c = self.config
+        q = np.asarray(q, float)
+        try:
+            J = self.robot.jacobian(q)
+            tip = self.robot.tip(q) if tip_measured is None else np.asarray(tip_measured, float)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            return self._stop(t0, f"kinematics failed: {exc}", 0)
+        state = TickState(q=q, tip=tip, J=J, dt=c.dt, v_max=c.v_max_mm_s, tool_radius=c.tool_radius_mm, eta=c.eta)
+        parts = [f.rows(state) for f in self.fixtures]
+        engaged = any(p.engaged for p in parts)
+        recovering = any(p.recovering for p in parts)
+        mode = FIXTURE if engaged else FREE
+        if mode != self.mode:
+            self.switches.append(Switch(self.ticks, self.ticks * c.dt, self.mode, mode))
+            self.mode = mode
+        rows = Rows.stack([self.limits.rows(state)] + parts)
+        self.ticks += 1
+        if len(rows) > c.max_rows:
+            return self._stop(t0, f"{len(rows)} constraint rows exceed max_rows={c.max_rows}", len(rows))
+        H, f = quadratic_cost(J, np.asarray(dx_desired, float), self.W, self.E)
+        result = self.solver.solve(H, f, rows.A, rows.lower, rows.upper)
+        if not result.ok:
+            return self._stop(t0, result.status, len(rows))
+        dq = result.dq
+        for fixture in self.fixtures:
+            refine = getattr(fixture, "refine", None)
+            if refine is not None:
+                dq = refine(self.robot, q, dq)
+        return TickResult(dq, mode, len(rows), result.status, False, time.perf_counter() - t0, recovering)
+
+    def _stop(self, t0: float, reason: str, n_rows: int) -> TickResult:
+        return TickResult(np.zeros(N_JOINTS), self.mode, n_rows, reason, True, time.perf_counter() - t0)

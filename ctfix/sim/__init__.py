@@ -1,0 +1,1 @@
+"""Simulation of the fixture runtime on the Mark I: scenarios, metrics, plots."""

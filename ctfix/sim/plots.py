@@ -1,0 +1,70 @@
+"""Plots of a simulation: distance over time, tick-time histogram, the tip path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ctfix.atomic import atomic_file  # noqa: E402
+
+
+def _save(fig, path: Path) -> None:
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
+
+
+def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Path]:
+    """Write ``distance.png``, ``ticks.png`` and ``path.png`` into ``folder``."""
+    folder = Path(folder)
+    r = result.metrics["tool_radius_mm"]
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    ax.plot(result.t, result.signed_distance_mm - r, lw=1)
+    ax.axhline(0.0, color="crimson", lw=0.8, ls="--", label="surface (+ tool radius)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("signed distance of tip (mm)")
+    ax.set_title(f"{result.metrics['scenario']}: max penetration {result.metrics['penetration_mm']['max']:.4f} mm")
+    ax.legend(loc="upper right", fontsize=8)
+    _save(fig, folder / "distance.png")
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.hist(result.tick_us, bins=80, color="steelblue")
+    ax.axvline(deadline_us, color="crimson", ls="--", lw=0.8, label=f"deadline {deadline_us:.0f} us")
+    m = result.metrics["tick_us"]
+    ax.set_title(f"tick time: median {m['median']:.0f} us, p99 {m['p99']:.0f} us")
+    ax.set_xlabel("tick time (us)")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    _save(fig, folder / "ticks.png")
+
+    fig = plt.figure(figsize=(6, 6))
+    ax = fig.add_subplot(projection="3d")
+    tip = result.tip_mm
+    lo, hi = tip.min(axis=0) - 10, tip.max(axis=0) + 10
+    tri = mesh.vertices[mesh.faces]
+    near = np.all((tri.min(axis=1) <= hi) & (tri.max(axis=1) >= lo), axis=1)
+    faces = mesh.faces[near]
+    if len(faces) > 20000:
+        faces = faces[np.random.default_rng(0).choice(len(faces), 20000, replace=False)]
+    if len(faces):
+        ax.plot_trisurf(mesh.vertices[:, 0], mesh.vertices[:, 1], mesh.vertices[:, 2], triangles=faces,
+                        color="wheat", alpha=0.35, linewidth=0)
+    ax.plot(tip[:, 0], tip[:, 1], tip[:, 2], color="navy", lw=1.2)
+    ax.scatter(*tip[0], color="green", s=20, label="start")
+    center, half = (lo + hi) / 2, float((hi - lo).max()) / 2
+    ax.set_xlim(center[0] - half, center[0] + half)
+    ax.set_ylim(center[1] - half, center[1] + half)
+    ax.set_zlim(center[2] - half, center[2] + half)
+    ax.set_box_aspect((1, 1, 1))  # millimetres look like millimetres on every axis
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.set_title("tool-tip path over the mesh (mesh frame)")
+    ax.legend(fontsize=8)
+    _save(fig, folder / "path.png")
+    return {"distance": folder / "distance.png", "ticks": folder / "ticks.png", "path": folder / "path.png"}

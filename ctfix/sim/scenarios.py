@@ -1,0 +1,124 @@
+"""Handle-force scenarios: where the tip starts and where the surgeon pushes it.
+
+A scenario picks surface targets on the mesh (mesh frame) and returns, per tick, the
+point the simulated hand pulls the tip toward and the free-motion speed of that pull.
+Targets sit below the surface (``c - depth * n``), so every push drives the tip into the
+forbidden region unless the fixture stops it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ctfix.covtree import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, CovarianceTree
+
+SCENARIOS = ("approach", "slide", "corner", "insertion", "plane", "random")
+
+
+@dataclass
+class Segment:
+    """Pull toward ``target`` (mesh frame, mm) at ``speed`` (mm/s) until ``t_end`` (s)."""
+
+    t_end: float
+    target: np.ndarray
+    speed: float
+    velocity: np.ndarray | None = None  # the target moves (slide) at this rate, mm/s
+
+    def target_at(self, t: float, t_start: float) -> np.ndarray:
+        if self.velocity is None:
+            return self.target
+        return self.target + self.velocity * (t - t_start)
+
+
+@dataclass
+class Scenario:
+    """Start point, outward normal there, and the pull segments, all in the mesh frame."""
+
+    name: str
+    start: np.ndarray
+    start_normal: np.ndarray
+    segments: list[Segment]
+
+
+def _feature_point(tree: CovarianceTree, kind: int, fid: int) -> tuple[np.ndarray, np.ndarray]:
+    """A point on a feature and its outward (pseudo)normal."""
+    mesh, topo = tree.mesh, tree.topology
+    if kind == FEATURE_FACE:
+        p = mesh.vertices[mesh.faces[fid]].mean(axis=0)
+    elif kind == FEATURE_EDGE:
+        p = mesh.vertices[topo.edges[fid]].mean(axis=0)
+    else:
+        p = mesh.vertices[fid]
+    return p, topo.feature_normals[topo.global_feature_id(kind, fid)]
+
+
+def _upper_face(tree: CovarianceTree, rng) -> int:
+    """A face that points up (reachable by a vertical tool from above)."""
+    n = tree.topology.face_normals
+    area_ok = np.flatnonzero(n[:, 2] > 0.7)
+    return int(rng.choice(area_ok)) if len(area_ok) else int(rng.integers(len(n)))
+
+
+def _sharpest_vertex(tree: CovarianceTree) -> int:
+    """The vertex with the largest angle deficit among upward-facing ones (a corner)."""
+    mesh = tree.mesh
+    tri = mesh.vertices[mesh.faces]
+    angles = np.zeros(len(mesh.vertices))
+    for k in range(3):
+        u = tri[:, (k + 1) % 3] - tri[:, k]
+        w = tri[:, (k + 2) % 3] - tri[:, k]
+        cos = np.einsum("ij,ij->i", u, w) / np.maximum(np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), 1e-300)
+        np.add.at(angles, mesh.faces[:, k], np.arccos(np.clip(cos, -1, 1)))
+    deficit = 2 * np.pi - angles
+    up = tree.topology.vertex_normals[:, 2] > 0.3
+    deficit[~up] = -np.inf
+    return int(np.argmax(deficit))
+
+
+def make_scenario(name: str, tree: CovarianceTree, duration_s: float, rng: np.random.Generator,
+                  max_speed_mm_s: float = 50.0) -> Scenario:
+    """Build one of :data:`SCENARIOS` on the mesh of ``tree``.
+
+    Raises
+    ------
+    ValueError
+        Unknown scenario name.
+    """
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
+    if name == "corner":
+        c, n = _feature_point(tree, FEATURE_VERTEX, _sharpest_vertex(tree))
+    else:
+        c, n = _feature_point(tree, FEATURE_FACE, _upper_face(tree, rng))
+    if name == "approach":
+        return Scenario(name, c + 10.0 * n, n, [Segment(duration_s, c - 5.0 * n, 20.0)])
+    if name == "slide":
+        t = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        t /= np.linalg.norm(t)
+        return Scenario(name, c + 1.0 * n, n, [Segment(duration_s, c - 3.0 * n, 15.0, velocity=10.0 * t)])
+    if name == "corner":
+        return Scenario(name, c + 8.0 * n, n, [Segment(duration_s, c - 5.0 * n, 30.0)])
+    if name in ("insertion", "plane"):
+        # Push down the tool axis and sideways at once: the fixture keeps what it allows.
+        side = rng.normal(size=3)
+        side -= side[2] * np.array([0.0, 0.0, 1.0])
+        side /= np.linalg.norm(side)
+        start = c + 8.0 * n + np.array([0.0, 0.0, 4.0])
+        return Scenario(name, start, n, [Segment(duration_s, start - np.array([0.0, 0.0, 30.0]) + 10.0 * side, 20.0)])
+    # random: faces, edges (convex and concave) and vertices, pushed at up to max speed.
+    segments, t = [], 0.0
+    topo = tree.topology
+    start_c = c
+    while t < duration_s:
+        kind = int(rng.integers(3))
+        count = (topo.n_faces, topo.n_edges, topo.n_vertices)[kind]
+        for _ in range(50):
+            fid = int(rng.integers(count))
+            p, nn = _feature_point(tree, kind, fid)
+            if nn[2] > -0.2 and np.linalg.norm(p - start_c) < 60.0:
+                break
+        t = min(t + float(rng.uniform(0.3, 1.0)), duration_s)
+        segments.append(Segment(t, p - 3.0 * nn, float(rng.uniform(5.0, max_speed_mm_s))))
+    return Scenario(name, c + 5.0 * n, n, segments)

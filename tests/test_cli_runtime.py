@@ -1,0 +1,43 @@
+"""ctfix build, query and simulate from the command line."""
+
+import json
+
+import numpy as np
+
+from conftest import run_cli
+
+
+def test_build_query_simulate(tmp_path, segmented_phantom):
+    out, _ = segmented_phantom
+    tree = tmp_path / "tree.npz"
+    proc = run_cli("build", out / "bone.ply", "-o", tree, "--json", check=True)
+    report = json.loads(proc.stdout)
+    assert report["watertight"] and report["nodes"] > 0 and report["depth"] > 0
+    proc = run_cli("query", tree, out / "bone.ply", "0", "0", "80", "--radius", "6", "--json", check=True)
+    q = json.loads(proc.stdout)
+    assert q["closest"]["distance_mm"] > 0 and len(q["features_within"]) >= 0
+    proc = run_cli("query", tree, out / "bone.stl", "0", "0", "80")  # STL merges vertices in another order
+    assert proc.returncode != 0 and "built for mesh" in proc.stderr
+    sim = tmp_path / "sim"
+    proc = run_cli("simulate", tree, "-o", sim, "--scenario", "slide", "--duration", "0.5", "--tool-radius", "0.5",
+                   "--quiet", check=True)
+    data = np.load(sim / "trajectory.npz")
+    for key in ("t", "q", "tip_mm", "mode", "active_rows", "tick_us"):
+        assert key in data.files
+    assert data["q"].shape == (500, 5) and data["tip_mm"].shape == (500, 3)
+    metrics = json.loads((sim / "metrics.json").read_text())
+    assert metrics["penetration_mm"]["max"] <= 0.05
+    for key in ("median", "p99", "max"):
+        assert metrics["tick_us"][key] > 0
+    for name in ("distance.png", "ticks.png", "path.png"):
+        assert (sim / name).stat().st_size > 1000
+
+
+def test_simulate_bad_inputs(tmp_path, segmented_phantom):
+    out, _ = segmented_phantom
+    for args, needle in ((["--scenario", "dance"], "--scenario"), (["--solver", "magic"], "--solver")):
+        proc = run_cli("simulate", out / "bone.ply", "-o", tmp_path / "s", *args)
+        assert proc.returncode != 0 and needle in proc.stderr and "Traceback" not in proc.stderr
+        assert not (tmp_path / "s").exists()
+    proc = run_cli("simulate", tmp_path / "missing.npz", "-o", tmp_path / "s")
+    assert proc.returncode != 0 and "missing.npz" in proc.stderr
