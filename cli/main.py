@@ -8,7 +8,10 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from ctfix_cli.report import out_console, print_json, quiet_libraries, step_progress, user_errors
+import numpy as np
+
+from ctfix_cli.report import (err_console, fail, out_console, print_json, quiet_libraries, step_progress,
+                              user_errors)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="CT scans to virtual fixtures for a cooperative surgical robot.")
@@ -260,6 +263,80 @@ def simulate(
                           f"{m['penetration_mm']['max']:.4f} mm, {m['fail_safe_stops']} fail-safe stops, "
                           f"{m['mode_switches']} mode switches")
         out_console.print(f"outputs in {outdir}: trajectory.npz, metrics.json, distance.png, ticks.png, path.png")
+
+
+@app.command("phantom-scan")
+def phantom_scan(
+    mesh: Path = typer.Argument(..., help="Mesh to scan (.stl, .ply, .obj, .off)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Point cloud to write (.ply, .xyz, .csv)."),
+    points: int = typer.Option(200, "--points", min=3),
+    noise_mm: float = typer.Option(0.25, "--noise-mm", min=0.0, help="3D RMS localisation noise."),
+    region: str = typer.Option("cap", "--region", help="cap (cranial cap) or all."),
+    outliers: float = typer.Option(0.0, "--outliers", min=0.0, max=0.9, help="Fraction of outliers."),
+    rotation_deg: Optional[float] = typer.Option(None, "--rotation-deg", help="Pose angle (default: any)."),
+    offset_mm: float = typer.Option(10.0, "--offset-mm", min=0.0),
+    seed: int = typer.Option(0, "--seed"),
+):
+    """Simulate a digitizer scan of a mesh in a random pose; write points and the truth beside them."""
+    from ctfix.mesh import load_mesh
+    from ctfix.register.io import write_fiducials_csv, write_ply
+    from ctfix.register.scan import simulate_scan
+    from ctfix.register.transform import save_json
+
+    with user_errors():
+        if region not in ("cap", "all"):
+            raise ValueError(f"--region must be cap or all, not {region!r}")
+        scan = simulate_scan(load_mesh(mesh), points, noise_mm, region, outliers, rotation_deg, offset_mm, seed=seed)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        stem = output.with_suffix("")
+        if output.suffix.lower() == ".ply":
+            write_ply(scan.points, output)
+        else:
+            from ctfix.atomic import atomic_file
+
+            with atomic_file(output) as tmp:
+                np.savetxt(tmp, scan.points, fmt="%.6f", delimiter=",", header="x,y,z", comments="")
+        save_json(np.linalg.inv(scan.T_points_from_mesh), f"{stem}.truth.json", name="T_mesh_from_points",
+                  extra={"T_points_from_mesh": scan.T_points_from_mesh.tolist(),
+                         "outliers": np.flatnonzero(scan.is_outlier).tolist()})
+        write_fiducials_csv(scan.fiducials_mesh, f"{stem}.fiducials_mesh.csv")
+        write_fiducials_csv(scan.fiducials_points, f"{stem}.fiducials_points.csv")
+        write_fiducials_csv({f"T{i + 1}": t for i, t in enumerate(scan.targets_mesh)}, f"{stem}.targets.csv")
+    out_console.print(f"wrote {output} ({points} points) with {stem}.truth.json, fiducials and targets")
+
+
+@app.command()
+def register(
+    mesh: Path = typer.Argument(..., help="Mesh (.stl, .ply, .obj, .off), e.g. bone.ply from ctfix segment."),
+    points: Path = typer.Argument(..., help="Points (.ply, .pcd, .xyz, .csv), mm."),
+    outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder."),
+    fiducials_mesh: Optional[Path] = typer.Option(None, "--fiducials-mesh", help="Fiducials in the mesh frame."),
+    fiducials_points: Optional[Path] = typer.Option(None, "--fiducials-points", help="Fiducials in the points frame."),
+    method: str = typer.Option("auto", "--method", help="auto, fiducials, icp or kiss-icp."),
+    targets: Optional[Path] = typer.Option(None, "--targets", help="Targets (mesh frame) for predicted TRE."),
+    whole_mesh: bool = typer.Option(False, "--whole-mesh", help="Also match cavity surfaces."),
+    allow_poor: bool = typer.Option(False, "--allow-poor", help="Write the transform even if the verdict fails."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+):
+    """Register a point cloud to a mesh: T_mesh_from_points.json/.tfm, registered_points.ply, residuals.png."""
+    from ctfix.register.stage import run_register
+
+    with user_errors():
+        reg, manifest = run_register(mesh, points, outdir, method, fiducials_mesh, fiducials_points, targets,
+                                     whole_mesh, allow_poor)
+    if as_json:
+        print_json(manifest.to_dict()["metrics"])
+    elif reg.passed:
+        out_console.print(f"[green]PASS[/] {reg.method}: residual RMS {reg.rms_mm:.3f} mm, "
+                          f"{100 * reg.inlier_fraction:.0f}% inliers, {reg.iterations} ICP iterations"
+                          + (f", FRE {reg.fre_mm:.3f} mm" if reg.fre_mm is not None else "")
+                          + f"; outputs in {outdir}")
+    if not reg.passed:
+        message = f"registration failed: {'; '.join(reg.reasons)}"
+        if allow_poor:
+            err_console.print(f"ctfix: warning: {message} (kept: --allow-poor)", markup=False)
+        else:
+            fail(f"{points}: {message}", code=4)
 
 
 if __name__ == "__main__":

@@ -100,20 +100,23 @@ def closest_point_kernel(px, py, pz, warm, nodes_f, nodes_i, tri, tri_feat, feat
 
 
 @njit(cache=True)
-def closest_points_kernel(points, nodes_f, nodes_i, tri, tri_feat, feat_normals, stack, out_f, out_i):
-    """Batch closest points; each query warm-starts from the previous answer.
+def closest_points_kernel(points, warm, nodes_f, nodes_i, tri, tri_feat, feat_normals, stack, out_f, out_i):
+    """Batch closest points.
 
+    ``warm`` (K,) holds a slot per point to start from (-1: the previous point's answer,
+    which suits a path); ICP passes each point's slot from the previous iteration.
     ``out_f`` (K, 8) as in :func:`closest_point_kernel`; ``out_i`` (K, 3) slot, region,
     feature id.
     """
-    warm = -1
+    previous = -1
     row = np.empty(8)
     for k in range(points.shape[0]):
-        slot, region, feature = closest_point_kernel(points[k, 0], points[k, 1], points[k, 2], warm, nodes_f,
+        start = warm[k] if warm[k] >= 0 else previous
+        slot, region, feature = closest_point_kernel(points[k, 0], points[k, 1], points[k, 2], start, nodes_f,
                                                      nodes_i, tri, tri_feat, feat_normals, stack, row)
         out_f[k] = row
         out_i[k, 0], out_i[k, 1], out_i[k, 2] = slot, region, feature
-        warm = slot
+        previous = slot
 
 
 @njit(cache=True)

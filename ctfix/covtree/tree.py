@@ -195,8 +195,17 @@ class CovarianceTree:
         return ClosestPoint(out[:3].copy(), float(out[3]), signed, int(self.perm[slot]), kind, local,
                             out[5:8].copy())
 
-    def closest_points(self, points) -> dict[str, np.ndarray]:
+    def closest_points(self, points, warm_slots: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Batch closest points for (K, 3) mm points.
+
+        Parameters
+        ----------
+        points : array_like
+            (K, 3) query points, mm.
+        warm_slots : numpy.ndarray, optional
+            (K,) int64 updated in place: each point starts from its previous answer
+            (for iterative registration). Without it each point starts from the one
+            before it.
 
         Returns
         -------
@@ -210,9 +219,12 @@ class CovarianceTree:
             raise ValueError("query points must be finite")
         out_f = np.empty((len(pts), 8))
         out_i = np.empty((len(pts), 3), np.int64)
+        warm = np.full(len(pts), -1, np.int64) if warm_slots is None else warm_slots
         if len(pts):
-            closest_points_kernel(pts, self.nodes_f, self.nodes_i, self._tri, self._tri_feat,
+            closest_points_kernel(pts, warm, self.nodes_f, self.nodes_i, self._tri, self._tri_feat,
                                   self._feat_normals, self._stack, out_f, out_i)
+        if warm_slots is not None:
+            warm_slots[:] = out_i[:, 0]
         feature = out_i[:, 2]
         kind = np.searchsorted(self._offsets, feature, side="right") - 1
         signed = out_f[:, 4] if self.topology.watertight else np.full(len(pts), np.nan)

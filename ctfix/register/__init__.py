@@ -1,0 +1,1 @@
+"""Registration of phantom point clouds to the CT mesh: fiducials, ICP, global start, verdict."""

@@ -1,0 +1,236 @@
+"""Register a point cloud to the mesh and judge the result.
+
+``register`` chooses the method: paired fiducials when given (then surface ICP from
+there), otherwise ICP from the given start and, unless that passes the verdict, the
+global start. A registration that fails its verdict says why; ``ctfix register`` then
+exits non-zero, and the runtime is never handed it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ctfix.covtree import CovarianceTree
+from ctfix.errors import InputError
+from ctfix.register.global_start import candidates, robust_score
+from ctfix.register.icp import ICPParams, icp, signed_residuals
+from ctfix.register.paired import check_fiducials, fle_from_fre, fre, paired_point, predicted_tre
+from ctfix.register.transform import apply, rotation_angle_deg
+
+METHODS = ("auto", "fiducials", "icp", "kiss-icp")
+
+
+@dataclass(frozen=True)
+class VerdictParams:
+    """Pass/fail thresholds.
+
+    Attributes
+    ----------
+    inlier_mm : float
+        A point within this distance of the mesh is an inlier.
+    min_inlier_fraction : float
+    max_rms_mm : float
+        Largest inlier residual RMS accepted.
+    ambiguity_ratio : float
+        A distinct solution with as many inliers (within 5 points in 100) and an inlier
+        RMS within this factor of the best makes the result ambiguous (e.g. a symmetric
+        phantom).
+    ambiguity_deg, ambiguity_mm : float
+        How far apart two solutions must be to count as distinct.
+    """
+
+    inlier_mm: float = 1.0
+    min_inlier_fraction: float = 0.8
+    max_rms_mm: float = 0.6
+    ambiguity_ratio: float = 1.25
+    ambiguity_deg: float = 5.0
+    ambiguity_mm: float = 3.0
+
+
+@dataclass
+class Registration:
+    """Result of :func:`register` (``T_mesh_from_points`` maps points onto the mesh)."""
+
+    T_mesh_from_points: np.ndarray
+    method: str
+    passed: bool
+    reasons: list[str]
+    residuals_mm: np.ndarray
+    inlier: np.ndarray
+    rms_mm: float
+    inlier_fraction: float
+    iterations: int
+    converged: bool
+    ambiguous: bool
+    fre_mm: float | None = None
+    predicted_tre_mm: list | None = None
+    timings_s: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        return {"method": self.method, "passed": self.passed, "reasons": self.reasons,
+                "residual_rms_mm": self.rms_mm, "inlier_fraction": self.inlier_fraction,
+                "iterations": self.iterations, "converged": self.converged, "ambiguous": self.ambiguous,
+                "fre_mm": self.fre_mm, "predicted_tre_mm": self.predicted_tre_mm, "timings_s": self.timings_s,
+                "T_mesh_from_points": self.T_mesh_from_points.tolist()}
+
+
+def check_points(points: np.ndarray, tree: CovarianceTree, source=None) -> None:
+    """Refuse clouds no registration can use, and clouds in the wrong unit.
+
+    Raises
+    ------
+    InputError
+        Fewer than 3 points, non-finite values, all points coincident, or a cloud a
+        hundred to a thousand times smaller than the mesh (metres against millimetres).
+    """
+    points = np.asarray(points, float)
+    if len(points) < 3:
+        raise InputError(source, f"{len(points)} point(s): at least 3 are needed")
+    if not np.isfinite(points).all():
+        raise InputError(source, "points contain NaN or infinite coordinates")
+    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    mesh_extent = float(np.linalg.norm(np.ptp(tree.mesh.vertices, axis=0)))
+    if extent < 1e-6:
+        raise InputError(source, "all points coincide")
+    if extent * 50 < mesh_extent and extent * 2000 > mesh_extent * 0.5:
+        raise InputError(source, f"the cloud spans {extent:.3g} units, the mesh {mesh_extent:.3g} mm: the points "
+                                 "look like metres; multiply them by 1000")
+
+
+def _verdict(tree, points, T, params: VerdictParams, icp_iterations, converged, ambiguous_with=None):
+    """Residuals, inliers and the reasons (if any) the registration fails."""
+    _, _, r = signed_residuals(tree, apply(T, points))
+    inlier = np.abs(r) <= params.inlier_mm
+    frac = float(inlier.mean())
+    rms = float(np.sqrt(np.mean(r[inlier] ** 2))) if inlier.any() else float("inf")
+    reasons = []
+    if frac < params.min_inlier_fraction:
+        reasons.append(f"only {100 * frac:.0f}% of points within {params.inlier_mm} mm of the mesh "
+                       f"(need {100 * params.min_inlier_fraction:.0f}%): no overlap or a wrong pose")
+    if rms > params.max_rms_mm:
+        reasons.append(f"inlier residual RMS {rms:.3f} mm exceeds {params.max_rms_mm} mm")
+    if not converged:
+        reasons.append("ICP did not converge")
+    if ambiguous_with is not None:
+        reasons.append(f"ambiguous: another pose {ambiguous_with[0]:.1f} deg / {ambiguous_with[1]:.1f} mm away "
+                       "fits almost as well (symmetric phantom?); add fiducials")
+    return r, inlier, frac, rms, reasons
+
+
+def _distinct(T_a, T_b, points, params: VerdictParams) -> tuple[float, float] | None:
+    angle = rotation_angle_deg(T_a[:3, :3] @ T_b[:3, :3].T)
+    shift = float(np.max(np.linalg.norm(apply(T_a, points) - apply(T_b, points), axis=1)))
+    return (angle, shift) if angle > params.ambiguity_deg or shift > params.ambiguity_mm else None
+
+
+def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.ndarray:
+    """kiss-icp's ``align_points_to_map`` on a voxel map of dense mesh samples."""
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.registration import Registration as KissRegistration
+
+    from ctfix.ct.deviation import surface_samples
+
+    samples = surface_samples(tree.mesh, 200_000)
+    voxel = 0.5
+    vmap = VoxelHashMap(voxel_size=voxel, max_distance=1e6, max_points_per_voxel=20)
+    vmap.add_points(samples)
+    reg = KissRegistration(max_num_iterations=500, convergence_criterion=1e-5, max_num_threads=2)
+    return np.asarray(reg.align_points_to_map(points, vmap, T0, max_correspondance_distance=20.0, kernel=1.0))
+
+
+def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
+             fiducials_mesh: dict | None = None, fiducials_points: dict | None = None,
+             T_init: np.ndarray | None = None, targets_mesh: np.ndarray | None = None,
+             icp_params: ICPParams = ICPParams(), verdict: VerdictParams = VerdictParams(),
+             n_rotations: int = 72, use_fpfh: bool = True, seed: int = 0) -> Registration:
+    """Register ``points`` (their own frame, mm) to the mesh of ``tree``.
+
+    Parameters
+    ----------
+    method : str
+        ``auto``, ``fiducials``, ``icp`` (from ``T_init``, identity by default) or
+        ``kiss-icp`` (from ``T_init``).
+    fiducials_mesh, fiducials_points : dict, optional
+        Label -> (3,) in the mesh and the points frames; matched by label.
+    targets_mesh : numpy.ndarray, optional
+        (K, 3) targets for the predicted TRE (fiducial registrations).
+
+    Raises
+    ------
+    InputError
+        Unusable points or fiducials, unknown method.
+    """
+    if method not in METHODS:
+        raise InputError(None, f"unknown method {method!r} (known: {', '.join(METHODS)})")
+    points = np.asarray(points, float)
+    check_points(points, tree)
+    timings: dict = {}
+    T0 = np.eye(4) if T_init is None else np.asarray(T_init, float)
+    fre_mm = tre_pred = None
+    used = method
+    have_fiducials = fiducials_mesh is not None and fiducials_points is not None
+    if method == "fiducials" and not have_fiducials:
+        raise InputError(None, "method 'fiducials' needs fiducials in both frames")
+    t0 = time.perf_counter()
+    if have_fiducials and method in ("auto", "fiducials"):
+        missing = sorted(set(fiducials_mesh) ^ set(fiducials_points))
+        if missing:
+            raise InputError(None, f"fiducial labels do not match between the files: {', '.join(missing)}")
+        labels = sorted(fiducials_mesh)
+        fm = np.array([fiducials_mesh[k] for k in labels])
+        fp = np.array([fiducials_points[k] for k in labels])
+        check_fiducials(fm, "mesh fiducials")
+        check_fiducials(fp, "point fiducials")
+        T0 = paired_point(fm, fp)
+        fre_mm = fre(fm, fp, T0)
+        if targets_mesh is not None and len(labels) > 2:
+            tre_pred = predicted_tre(fm, targets_mesh, fle_from_fre(fre_mm, len(labels))).tolist()
+        used = "fiducials+icp"
+    timings["initial_s"] = time.perf_counter() - t0
+
+    ambiguous_with = None
+    t0 = time.perf_counter()
+    if method == "kiss-icp":
+        T = _kiss_icp(tree, points, T0)
+        result = icp(tree, points, T, ICPParams(max_iterations=1, point_to_point_iterations=0))
+        result.T, result.iterations, result.converged = T, 0, True
+    else:
+        result = icp(tree, points, T0, icp_params)
+    timings["icp_s"] = time.perf_counter() - t0
+    r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.iterations, result.converged)
+    if method == "auto" and not have_fiducials:
+        # A local answer may be a minimum that looks fine, or one of two poses that a
+        # symmetric phantom allows: compare it with a global search, a quick one when
+        # the local answer already passes, the full one (FPFH too) when it does not.
+        t0 = time.perf_counter()
+        quick = not reasons
+        scale = max(icp_params.min_scale_mm, 0.5)
+        scored = candidates(tree, points, n_rotations=24 if quick else n_rotations,
+                            use_fpfh=use_fpfh and not quick, seed=seed, scale_mm=scale,
+                            subsample=60 if quick else 80)
+        pool = [(robust_score(tree, points, result.T, scale), result)]
+        for _, T in scored[:3 if quick else 5]:
+            refined = icp(tree, points, T, icp_params)
+            pool.append((robust_score(tree, points, refined.T, scale), refined))
+        pool.sort(key=lambda s: s[0])
+        best_score, result = pool[0]
+        _, _, best_frac, best_rms, _ = _verdict(tree, points, result.T, verdict, 0, True)
+        for _, other in pool[1:]:
+            far = _distinct(result.T, other.T, points, verdict)
+            if far is None:
+                continue
+            _, _, frac, rms, _ = _verdict(tree, points, other.T, verdict, 0, True)
+            # Distinct and nearly as good on the measures the verdict itself uses.
+            if frac >= max(verdict.min_inlier_fraction, best_frac - 0.05) and \
+                    rms <= verdict.ambiguity_ratio * best_rms:
+                ambiguous_with = far
+                break
+        timings["global_s"] = time.perf_counter() - t0
+        used = "icp+global-check" if quick else "global+icp"
+        r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.iterations,
+                                                 result.converged, ambiguous_with)
+    return Registration(result.T, used, not reasons, reasons, r, inlier, rms, frac, result.iterations, result.converged,
+                        ambiguous_with is not None, fre_mm, tre_pred, timings)

@@ -1,0 +1,134 @@
+"""Simulated digitizer and surface scans of a mesh, with ground truth.
+
+Points are sampled area-uniformly on the mesh (all of it, or the cranial cap: upward
+faces in the top part), given isotropic Gaussian noise whose 3D RMS is ``noise_mm``
+(a digitizer's accuracy figure; per axis it is ``noise_mm / sqrt(3)``), a fraction replaced by outliers
+5-30 mm off the surface, and expressed in a phantom frame related to the mesh frame by a
+known rigid ``T_points_from_mesh``: a rotation about the points' centroid (random axis,
+a given or uniformly random angle) and an offset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ctfix.mesh import Mesh
+from ctfix.register.transform import apply, from_rt, rotation_about
+
+
+@dataclass
+class Scan:
+    """Attributes: ``points`` (N, 3) phantom frame; ``T_points_from_mesh``;
+    ``is_outlier`` (N,); ``fiducials_mesh`` and ``fiducials_points`` (label -> (3,));
+    ``targets_mesh`` (K, 3) intracranial targets in the mesh frame."""
+
+    points: np.ndarray
+    T_points_from_mesh: np.ndarray
+    is_outlier: np.ndarray
+    fiducials_mesh: dict
+    fiducials_points: dict
+    targets_mesh: np.ndarray
+
+
+def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
+    tri = mesh.vertices[mesh.faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(normal, axis=1)
+    if region == "all":
+        return area
+    if region != "cap":
+        raise ValueError(f"region must be 'cap' or 'all', not {region!r}")
+    unit = normal / np.maximum(2 * area, 1e-300)[:, None]
+    z = tri.mean(axis=1)[:, 2]
+    lo, hi = mesh.vertices[:, 2].min(), mesh.vertices[:, 2].max()
+    cap = (z > lo + 0.55 * (hi - lo)) & (unit[:, 2] > 0.3)
+    return np.where(cap, area, 0.0)
+
+
+def _sample(mesh: Mesh, weights: np.ndarray, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    face = rng.choice(len(weights), size=n, p=weights / weights.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    flip = r1 + r2 > 1
+    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    t = mesh.vertices[mesh.faces[face]]
+    p = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    return p, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+
+def random_rotation(rng, angle_deg: float | None = None) -> np.ndarray:
+    """A rotation by ``angle_deg`` about a random axis, or uniformly random if None."""
+    if angle_deg is None:
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        w, x, y, z = q
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    axis = rng.normal(size=3)
+    return rotation_about(axis / np.linalg.norm(axis), np.deg2rad(angle_deg))
+
+
+def simulate_scan(mesh: Mesh, n_points: int = 200, noise_mm: float = 0.25, region: str = "cap",
+                  outliers: float = 0.0, rotation_deg: float | None = None, offset_mm: float = 10.0,
+                  n_fiducials: int = 6, seed: int = 0) -> Scan:
+    """Sample a digitizer scan of ``mesh`` in a random pose (see the module notes)."""
+    rng = np.random.default_rng(seed)
+    weights = _faces_in_region(mesh, region)
+    if weights.sum() <= 0:
+        weights = _faces_in_region(mesh, "all")
+    p, nrm = _sample(mesh, weights, n_points, rng)
+    sigma = noise_mm / np.sqrt(3.0)
+    p_noisy = p + rng.normal(0.0, sigma, p.shape)
+    is_out = np.zeros(n_points, bool)
+    n_out = int(round(outliers * n_points))
+    if n_out:
+        idx = rng.choice(n_points, n_out, replace=False)
+        is_out[idx] = True
+        p_noisy[idx] = p[idx] + nrm[idx] * rng.uniform(5.0, 30.0, (n_out, 1)) * rng.choice([-1, 1], (n_out, 1))
+    # Fiducials: well-spread surface points of the region (farthest-point order).
+    fp, _ = _sample(mesh, weights, 400, rng)
+    chosen = [0]
+    for _ in range(max(n_fiducials, 0) - 1):
+        d = np.min(np.linalg.norm(fp[:, None] - fp[chosen][None], axis=2), axis=1)
+        chosen.append(int(np.argmax(d)))
+    fid_mesh = {f"F{i + 1}": fp[j] for i, j in enumerate(chosen[:n_fiducials])}
+    center = p.mean(axis=0)
+    R = random_rotation(rng, rotation_deg)
+    offset = rng.normal(size=3)
+    offset *= offset_mm / np.linalg.norm(offset)
+    T = from_rt(R, center + offset - R @ center)
+    fid_points = {k: apply(T, v[None])[0] + rng.normal(0.0, sigma, 3) for k, v in fid_mesh.items()}
+    # Intracranial targets: the mesh centre and points 25 mm around it.
+    c = mesh.vertices.mean(axis=0)
+    targets = c + np.vstack([np.zeros(3), 25.0 * np.eye(3), -25.0 * np.eye(3)])
+    return Scan(apply(T, p_noisy), T, is_out, fid_mesh, fid_points, targets)
+
+
+def tre(T_est_mesh_from_points: np.ndarray, T_true_points_from_mesh: np.ndarray, targets_mesh: np.ndarray) -> np.ndarray:
+    """Target registration error (mm) at mesh-frame targets."""
+    # A target at x in the mesh is at T_true x in the points frame; the estimate maps it back.
+    back = apply(T_est_mesh_from_points, apply(T_true_points_from_mesh, targets_mesh))
+    return np.linalg.norm(back - targets_mesh, axis=1)
+
+
+def outer_surface(mesh: Mesh) -> Mesh:
+    """The mesh without its cavity shells: what a probe or scanner can reach from outside.
+
+    Closed components that enclose negative volume face inward (the cranial cavity's
+    surface); registering digitizer points against them invites matches to the wrong
+    table of the skull, so they are left out. A mesh with no such shell is returned as
+    it is.
+    """
+    from ctfix.ct.repair import _signed_volumes, face_components
+
+    n, labels = face_components(mesh.faces, len(mesh.vertices))
+    volume = _signed_volumes(mesh.vertices, mesh.faces, labels, n)
+    keep = volume[labels] > 0
+    if keep.all() or not keep.any():
+        return mesh
+    faces = mesh.faces[keep]
+    used, local = np.unique(faces, return_inverse=True)
+    return Mesh(mesh.vertices[used], local.reshape(-1, 3))

@@ -1,0 +1,96 @@
+"""The registration stage: files in, transform and report out (what ``ctfix register`` runs)."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ctfix.atomic import staged_dir
+from ctfix.covtree import CovarianceTree
+from ctfix.manifest import Manifest
+from ctfix.mesh import load_mesh
+from ctfix.register.io import read_fiducials, read_points, write_ply
+from ctfix.register.register import Registration, register
+from ctfix.register.scan import outer_surface
+from ctfix.register.transform import apply, save_itk_tfm, save_json
+
+
+def write_residual_plot(reg: Registration, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ctfix.atomic import atomic_file
+
+    r = reg.residuals_mm
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.2))
+    a.bar(np.arange(len(r)), r, color=np.where(reg.inlier, "steelblue", "crimson"), width=1.0)
+    a.set_xlabel("point")
+    a.set_ylabel("signed residual (mm)")
+    a.set_title(f"{reg.method}: RMS {reg.rms_mm:.3f} mm, {100 * reg.inlier_fraction:.0f}% inliers")
+    b.hist(r, bins=40, color="steelblue")
+    b.set_xlabel("signed residual (mm)")
+    b.set_title("PASS" if reg.passed else "FAIL: " + "; ".join(reg.reasons)[:60], fontsize=9)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
+
+
+def run_register(mesh_path: str | os.PathLike, points_path: str | os.PathLike, outdir: str | os.PathLike,
+                 method: str = "auto", fiducials_mesh: str | os.PathLike | None = None,
+                 fiducials_points: str | os.PathLike | None = None, targets: str | os.PathLike | None = None,
+                 whole_mesh: bool = False, allow_poor: bool = False) -> tuple[Registration, Manifest]:
+    """Register a point file to a mesh file and write every output into ``outdir``.
+
+    Writes ``T_mesh_from_points.json``, ``T_mesh_from_points.tfm`` (ITK, for 3D Slicer),
+    ``registered_points.ply``, ``residuals.png`` and ``manifest.json``. A failed
+    registration writes only ``manifest.json`` and ``residuals.png`` (with the verdict),
+    unless ``allow_poor``: its transform must not reach the runtime.
+
+    Parameters
+    ----------
+    whole_mesh : bool
+        Register against every shell, cavities included (default: the outer surface,
+        which is all a probe or scanner can touch).
+    """
+    manifest = Manifest(stage="register")
+    manifest.add_input("mesh", mesh_path)
+    manifest.add_input("points", points_path)
+    t0 = time.perf_counter()
+    mesh = load_mesh(mesh_path)
+    cloud = read_points(points_path)
+    fm = fp = tg = None
+    if (fiducials_mesh is None) != (fiducials_points is None):
+        from ctfix.errors import InputError
+
+        raise InputError(fiducials_mesh or fiducials_points, "fiducials are needed in both frames (mesh and points)")
+    if fiducials_mesh is not None:
+        fm, fp = read_fiducials(fiducials_mesh), read_fiducials(fiducials_points)
+        manifest.add_input("fiducials_mesh", fiducials_mesh)
+        manifest.add_input("fiducials_points", fiducials_points)
+    if targets is not None:
+        tg = np.array(list(read_fiducials(targets).values()))
+        manifest.add_input("targets", targets)
+    surface = mesh if whole_mesh else outer_surface(mesh)
+    tree = CovarianceTree.build(surface, source=mesh_path)
+    manifest.timings_s["load_and_build"] = time.perf_counter() - t0
+    reg = register(tree, cloud.points, method=method, fiducials_mesh=fm, fiducials_points=fp, targets_mesh=tg)
+    manifest.timings_s.update(reg.timings_s)
+    manifest.parameters = {"method": method, "whole_mesh": whole_mesh, "allow_poor": allow_poor}
+    manifest.metrics = {**reg.summary(), "n_points": int(len(cloud.points)), "registered_faces": surface.n_faces}
+    manifest.warnings.extend([] if reg.passed else [f"registration failed: {r}" for r in reg.reasons])
+    with staged_dir(outdir) as tmp:
+        write_residual_plot(reg, tmp / "residuals.png")
+        if reg.passed or allow_poor:
+            extra = {"passed": reg.passed, "method": reg.method, "residual_rms_mm": reg.rms_mm}
+            save_json(reg.T_mesh_from_points, tmp / "T_mesh_from_points.json", extra=extra)
+            save_itk_tfm(reg.T_mesh_from_points, tmp / "T_mesh_from_points.tfm")
+            write_ply(apply(reg.T_mesh_from_points, cloud.points), tmp / "registered_points.ply")
+            manifest.outputs = {"transform": "T_mesh_from_points.json", "itk": "T_mesh_from_points.tfm",
+                                "points": "registered_points.ply", "residuals": "residuals.png"}
+        manifest.write(tmp / "manifest.json")
+    return reg, manifest
