@@ -99,7 +99,7 @@ def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: 
     manifest.metrics["surface"] = surf_stats
     notify("repair")
     with manifest.timer("repair"):
-        mesh, report = decimate_and_repair(raw, config.repair)
+        mesh, report = decimate_and_repair(raw, config.repair, oriented=True)
     # STL and PLY store float32: round once here so every written file, and the hash that
     # later stages check, hold the same coordinates (the rounding is ~1e-5 mm).
     mesh = Mesh(mesh.vertices.astype(np.float32).astype(np.float64), mesh.faces)

@@ -60,20 +60,36 @@ def _summary(d: np.ndarray) -> dict:
             "rms_mm": float(np.sqrt(np.mean(d ** 2)))}
 
 
+def reference_points(reference, n_samples: int, max_points: int = 200_000, seed: int = 1) -> np.ndarray:
+    """Points standing for a reference surface in a deviation measure: face samples plus
+    its vertices, at most ``max_points`` in all (a random subset of the vertices)."""
+    refs = [reference] if isinstance(reference, Mesh) else list(reference)
+    rng = np.random.default_rng(seed)
+    out = []
+    for r in refs:
+        pts = surface_samples(r, n_samples // len(refs), seed)
+        if len(pts) > max_points // len(refs):
+            pts = pts[rng.choice(len(pts), max_points // len(refs), replace=False)]
+        out.append(pts)
+    return np.vstack(out)
+
+
 def surface_deviation(mesh: Mesh, reference, n_samples: int = 100_000, seed: int = 0,
-                      reference_field: DistanceField | None = None) -> dict:
+                      reference_field: DistanceField | None = None,
+                      reference_samples: np.ndarray | None = None) -> dict:
     """Symmetric deviation between ``mesh`` and ``reference`` surface(s).
 
     Parameters
     ----------
     mesh : Mesh
-        The mesh under test.
+        The mesh under test; all its vertices and ``n_samples`` face samples are measured.
     reference : Mesh or sequence of Mesh
         The reference surface (e.g. the raw marching-cubes mesh, or the true surfaces).
     n_samples : int
         Face samples added to each side's vertices.
-    reference_field : DistanceField, optional
-        A prebuilt field of ``reference``, to save rebuilding it across calls.
+    reference_field, reference_samples : optional
+        A prebuilt field of ``reference`` and its points (:func:`reference_points`), to
+        save recomputing them when many meshes are compared with one reference.
 
     Returns
     -------
@@ -81,11 +97,11 @@ def surface_deviation(mesh: Mesh, reference, n_samples: int = 100_000, seed: int
         ``to_reference`` and ``from_reference`` summaries (max, mean, p95, rms in mm),
         ``hausdorff_mm`` (larger max), ``mean_mm`` (mean of both directions).
     """
-    refs = [reference] if isinstance(reference, Mesh) else list(reference)
-    field_ref = reference_field or DistanceField(refs)
-    field_mesh = DistanceField(mesh)
+    field_ref = reference_field or DistanceField(reference)
+    if reference_samples is None:
+        reference_samples = reference_points(reference, n_samples, seed=seed + 1)
     d_to = field_ref.distance(surface_samples(mesh, n_samples, seed))
-    d_from = field_mesh.distance(np.vstack([surface_samples(r, n_samples // len(refs), seed + 1) for r in refs]))
+    d_from = DistanceField(mesh).distance(reference_samples)
     return {
         "to_reference": _summary(d_to),
         "from_reference": _summary(d_from),

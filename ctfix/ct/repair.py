@@ -17,7 +17,7 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ctfix.ct.deviation import DistanceField, surface_deviation
+from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
 from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh
 
@@ -127,7 +127,13 @@ def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
     open flap, removing both closes the surface.
     """
     key = np.sort(faces, axis=1)
-    _, group, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    # One int64 key per sorted triple (exact while vertex ids stay below 2^21), else rows.
+    n = int(faces.max()) + 1 if len(faces) else 1
+    if n < 2 ** 21:
+        _, group, counts = np.unique((key[:, 0] * n + key[:, 1]) * n + key[:, 2], return_inverse=True,
+                                     return_counts=True)
+    else:
+        _, group, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     group = group.ravel()
     # Winding: rotate each face to start at its smallest vertex; it is "even" when the
     # next vertex is the middle one of the sorted key.
@@ -147,14 +153,16 @@ def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def _drop_degenerate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
-    tri = vertices[faces]
-    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    u, w = b - a, c - a
+    area2 = np.sqrt((u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1]) ** 2 + (u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2]) ** 2
+                    + (u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]) ** 2)
     repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
     good = ~repeated & (area2 > 1e-12)
     return faces[good], int((~good).sum())
 
 
-def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams()) -> tuple[Mesh, dict]:
+def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), oriented: bool = False) -> tuple[Mesh, dict]:
     """Remove degenerate and duplicate faces and debris, fill small holes, orient outward.
 
     Parameters
@@ -162,6 +170,10 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams()) -> tuple[Mesh,
     mesh : Mesh
     params : RepairParams
         Debris and hole limits.
+    oriented : bool
+        The mesh is known to face outward already (marching cubes from
+        :func:`ctfix.ct.surface.extract_surface`); skip the per-component orientation
+        test, unless hole filling changed the surface.
 
     Returns
     -------
@@ -187,9 +199,12 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams()) -> tuple[Mesh,
         before = len(tm.faces)
         trimesh.repair.fill_holes(tm)
         holes = len(tm.faces) - before
-    if not tm.is_winding_consistent:
-        trimesh.repair.fix_winding(tm)
-    out = _orient_components_outward(Mesh(tm.vertices, tm.faces))
+    if oriented and holes == 0:
+        out = Mesh(tm.vertices, tm.faces)
+    else:
+        if not tm.is_winding_consistent:
+            trimesh.repair.fix_winding(tm)
+        out = _orient_components_outward(Mesh(tm.vertices, tm.faces))
     return out, {"degenerate_faces_removed": degenerate, "duplicate_faces_removed": int(duplicate),
                  "components_removed": int((~keep).sum()), "hole_faces_added": int(holes)}
 
@@ -232,15 +247,20 @@ def _manifold_simplify(mesh: Mesh, tolerance_mm: float) -> Mesh:
     return Mesh(np.asarray(simplified.vert_properties[:, :3], np.float64), np.asarray(simplified.tri_verts))
 
 
-def _accept(candidate: Mesh, params: RepairParams, field: DistanceField, raw: Mesh):
+def _accept(candidate: Mesh, params: RepairParams, reference: tuple):
     cleaned = _tidy_decimated(candidate)
     if not is_closed_manifold(cleaned):
         return None, None
-    dev = surface_deviation(cleaned, raw, params.n_samples, reference_field=field)
-    return cleaned, dev
+    return cleaned, _deviation(cleaned, params, reference)
 
 
-def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams()) -> tuple[Mesh, dict]:
+def _deviation(mesh: Mesh, params: RepairParams, reference: tuple) -> dict:
+    raw, field, samples = reference
+    return surface_deviation(mesh, raw, params.n_samples, reference_field=field, reference_samples=samples)
+
+
+def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), oriented: bool = False
+                        ) -> tuple[Mesh, dict]:
     """Decimate ``raw`` and return a verified closed 2-manifold with measured error.
 
     Without ``target_faces``, the mesh is decimated to 10 % of its faces, then halved
@@ -255,6 +275,8 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams()) -> tup
     raw : Mesh
         The surface straight from marching cubes (or any mesh).
     params : RepairParams
+    oriented : bool
+        ``raw`` already faces outward (see :func:`clean_mesh`).
 
     Returns
     -------
@@ -269,34 +291,41 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams()) -> tup
     ProcessingError
         If no watertight 2-manifold can be produced.
     """
-    raw_clean, repair_stats = clean_mesh(raw, params)
-    field = DistanceField(raw_clean)
+    raw_clean, repair_stats = clean_mesh(raw, params, oriented)
+    # The raw side of every deviation is the same: build its field and points once.
+    reference = (raw_clean, DistanceField(raw_clean), reference_points(raw_clean, params.n_samples))
     n_raw = raw_clean.n_faces
     warnings: list[str] = []
     best, best_dev, method = None, None, "fast-simplification"
     if params.target_faces is not None:
         reduction = max(0.0, 1.0 - params.target_faces / n_raw)
-        best, best_dev = _accept(_decimate(raw_clean, reduction), params, field, raw_clean)
+        best, best_dev = _accept(_decimate(raw_clean, reduction), params, reference)
         if best is not None and best_dev["hausdorff_mm"] > params.max_error_mm:
             warnings.append(f"decimation to {params.target_faces} faces deviates "
                             f"{best_dev['hausdorff_mm']:.3f} mm from the raw surface "
                             f"(bound {params.max_error_mm} mm)")
     else:
         within = lambda cand, dev: cand is not None and dev["hausdorff_mm"] <= params.max_error_mm
-        cand, dev = _accept(_decimate(raw_clean, MIN_REDUCTION), params, field, raw_clean)
+        cand, dev = _accept(_decimate(raw_clean, MIN_REDUCTION), params, reference)
         if within(cand, dev):
             best, best_dev = cand, dev
-            # Halve from the accepted mesh: cheap, and the error is always against raw.
+            # Keep reducing from the accepted mesh (cheap; the error is always measured
+            # against raw): by 75 % while the error is under half the bound, else by 50 %,
+            # and a failed 75 % step is retried at 50 % before stopping.
             while best.n_faces > 2 * MIN_DECIMATE_FACES:
-                cand, dev = _accept(_decimate(best, 0.5), params, field, raw_clean)
-                if not within(cand, dev) or cand.n_faces >= best.n_faces:
+                steps = (0.75, 0.5) if best_dev["hausdorff_mm"] < 0.5 * params.max_error_mm else (0.5,)
+                for step in steps:
+                    cand, dev = _accept(_decimate(best, step), params, reference)
+                    if within(cand, dev) and cand.n_faces < best.n_faces:
+                        break
+                else:
                     break
                 best, best_dev = cand, dev
         else:
             lo, hi = 0.0, MIN_REDUCTION
             for _ in range(4):
                 mid = 0.5 * (lo + hi)
-                cand, dev = _accept(_decimate(raw_clean, mid), params, field, raw_clean)
+                cand, dev = _accept(_decimate(raw_clean, mid), params, reference)
                 if within(cand, dev):
                     best, best_dev, lo = cand, dev, mid
                 else:
@@ -304,12 +333,12 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams()) -> tup
             # manifold3d collapses only edges whose removal keeps the surface within its
             # tolerance: slower to reduce, but it may go further where quadrics stop.
             cand = _manifold_simplify(raw_clean, params.max_error_mm)
-            dev = surface_deviation(cand, raw_clean, params.n_samples, reference_field=field)
+            dev = _deviation(cand, params, reference)
             if within(cand, dev) and (best is None or cand.n_faces < best.n_faces):
                 best, best_dev, method = cand, dev, "manifold3d.simplify"
     if best is None:
         best = raw_clean
-        best_dev = surface_deviation(best, raw_clean, params.n_samples, reference_field=field)
+        best_dev = _deviation(best, params, reference)
         method = "none"
         warnings.append("no decimation stayed a closed 2-manifold; the undecimated surface is kept")
     if best_dev["hausdorff_mm"] > params.max_error_mm and params.target_faces is None:

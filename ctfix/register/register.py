@@ -134,11 +134,14 @@ def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.nd
     from ctfix.ct.deviation import surface_samples
 
     samples = surface_samples(tree.mesh, 200_000)
-    voxel = 0.5
+    # kiss-icp searches the voxels around each point: 2 mm voxels give it a few
+    # millimetres of reach on a head-sized map, with a matching robust kernel.
+    voxel = 2.0
     vmap = VoxelHashMap(voxel_size=voxel, max_distance=1e6, max_points_per_voxel=20)
     vmap.add_points(samples)
     reg = KissRegistration(max_num_iterations=500, convergence_criterion=1e-5, max_num_threads=2)
-    return np.asarray(reg.align_points_to_map(points, vmap, T0, max_correspondance_distance=20.0, kernel=1.0))
+    return np.asarray(reg.align_points_to_map(points, vmap, T0, max_correspondance_distance=3 * voxel,
+                                              kernel=voxel / 3))
 
 
 def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
