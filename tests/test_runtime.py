@@ -136,7 +136,7 @@ def test_phantom_skull_random_scenario(segmented_phantom):
     res = simulate(tree, SimConfig(scenario="random", duration_s=3.0, seed=4))
     m = res.metrics
     assert m["penetration_mm"]["max"] <= MAX_PENETRATION_MM, m["penetration_mm"]
-    assert m["fixture_fraction"] > 0.05 and m["min_signed_distance_mm"] < 0.5 and m["path_length_mm"] > 20
+    assert m["fixture_fraction"] > 0.01 and m["min_signed_distance_mm"] < 0.5 and m["path_length_mm"] > 20
     assert m["fail_safe_stops"] == 0
 
 

@@ -74,21 +74,14 @@ def closest_point_kernel(px, py, pz, warm, nodes_f, nodes_i, tri, tri_feat, feat
         right = nodes_i[node, 3]
         dl = _box_d2(nodes_f, left, px, py, pz)
         dr = _box_d2(nodes_f, right, px, py, pz)
+        near, d_near, far, d_far = (left, dl, right, dr) if dl <= dr else (right, dr, left, dl)
         # Push the farther child first so the nearer one is searched first.
-        if dl <= dr:
-            if dr < best:
-                stack[top, 0], stack[top, 1] = right, dr
-                top += 1
-            if dl < best:
-                stack[top, 0], stack[top, 1] = left, dl
-                top += 1
-        else:
-            if dl < best:
-                stack[top, 0], stack[top, 1] = left, dl
-                top += 1
-            if dr < best:
-                stack[top, 0], stack[top, 1] = right, dr
-                top += 1
+        if d_far < best:
+            stack[top, 0], stack[top, 1] = far, d_far
+            top += 1
+        if d_near < best:
+            stack[top, 0], stack[top, 1] = near, d_near
+            top += 1
     feature = tri_feat[slot, region]
     dist = np.sqrt(best)
     nx, ny, nz = feat_normals[feature, 0], feat_normals[feature, 1], feat_normals[feature, 2]

@@ -22,7 +22,8 @@ from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh
 
 MIN_REDUCTION = 0.9
-MIN_DECIMATE_FACES = 200
+MIN_DECIMATE_FACES = 200  # smaller components are kept whole
+MIN_COMPONENT_FACES = 20  # no component is decimated below this
 
 
 @dataclass(frozen=True)
@@ -228,14 +229,16 @@ def _decimate(mesh: Mesh, reduction: float) -> Mesh:
     sesamoid) to nothing, which the Hausdorff bound then rejects at every level.
     """
     n, labels = face_components(mesh.faces, len(mesh.vertices))
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(n + 1))
     pieces_v, pieces_f, offset = [], [], 0
     for c in range(n):
-        faces = mesh.faces[labels == c]
+        faces = mesh.faces[order[bounds[c]:bounds[c + 1]]]
         used, local = np.unique(faces, return_inverse=True)
         verts, local = mesh.vertices[used], local.reshape(-1, 3)
         target = int(np.ceil(len(faces) * (1.0 - reduction)))
         if len(faces) >= MIN_DECIMATE_FACES and target < len(faces):
-            verts, local = fast_simplification.simplify(verts, local, target_count=max(target, MIN_DECIMATE_FACES // 10))
+            verts, local = fast_simplification.simplify(verts, local, target_count=max(target, MIN_COMPONENT_FACES))
         pieces_v.append(verts)
         pieces_f.append(np.asarray(local) + offset)
         offset += len(verts)

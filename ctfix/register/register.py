@@ -16,7 +16,7 @@ import numpy as np
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.register.global_start import candidates, robust_score
-from ctfix.register.icp import ICPParams, icp, signed_residuals
+from ctfix.register.icp import ICPParams, ICPResult, icp, signed_residuals
 from ctfix.register.paired import check_fiducials, fle_from_fre, fre, paired_point, predicted_tre
 from ctfix.register.transform import apply, rotation_angle_deg
 
@@ -100,7 +100,7 @@ def check_points(points: np.ndarray, tree: CovarianceTree, source=None) -> None:
                                  "look like metres; multiply them by 1000")
 
 
-def _verdict(tree, points, T, params: VerdictParams, icp_iterations, converged, ambiguous_with=None):
+def _verdict(tree, points, T, params: VerdictParams, converged, ambiguous_with=None):
     """Residuals, inliers and the reasons (if any) the registration fails."""
     _, _, r = signed_residuals(tree, apply(T, points))
     inlier = np.abs(r) <= params.inlier_mm
@@ -142,6 +142,30 @@ def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.nd
     reg = KissRegistration(max_num_iterations=500, convergence_criterion=1e-5, max_num_threads=2)
     return np.asarray(reg.align_points_to_map(points, vmap, T0, max_correspondance_distance=3 * voxel,
                                               kernel=voxel / 3))
+
+
+def _global_check(tree, points, local: ICPResult, quick: bool, icp_params: ICPParams, verdict: VerdictParams,
+                  n_rotations: int, use_fpfh: bool, seed: int) -> tuple[ICPResult, tuple | None]:
+    """Best of the local answer and the refined global candidates, and an ambiguity."""
+    scale = max(icp_params.min_scale_mm, 0.5)
+    scored = candidates(tree, points, n_rotations=24 if quick else n_rotations, use_fpfh=use_fpfh, seed=seed,
+                        scale_mm=scale, subsample=60 if quick else 80)
+    pool = [(robust_score(tree, points, local.T, scale), local)]
+    for _, T in scored[:3 if quick else 5]:
+        refined = icp(tree, points, T, icp_params)
+        pool.append((robust_score(tree, points, refined.T, scale), refined))
+    pool.sort(key=lambda s: s[0])
+    best = pool[0][1]
+    _, _, best_frac, best_rms, _ = _verdict(tree, points, best.T, verdict, True)
+    for _, other in pool[1:]:
+        far = _distinct(best.T, other.T, points, verdict)
+        if far is None:
+            continue
+        _, _, frac, rms, _ = _verdict(tree, points, other.T, verdict, True)
+        # Distinct and nearly as good on the measures the verdict itself uses.
+        if frac >= max(verdict.min_inlier_fraction, best_frac - 0.05) and rms <= verdict.ambiguity_ratio * best_rms:
+            return best, far
+    return best, None
 
 
 def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
@@ -197,43 +221,23 @@ def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
     ambiguous_with = None
     t0 = time.perf_counter()
     if method == "kiss-icp":
-        T = _kiss_icp(tree, points, T0)
-        result = icp(tree, points, T, ICPParams(max_iterations=1, point_to_point_iterations=0))
-        result.T, result.iterations, result.converged = T, 0, True
+        # kiss-icp reports no convergence; the verdict's residual checks judge it.
+        result = ICPResult(_kiss_icp(tree, points, T0), 0, True, np.zeros(0), np.zeros(0))
     else:
         result = icp(tree, points, T0, icp_params)
     timings["icp_s"] = time.perf_counter() - t0
-    r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.iterations, result.converged)
+    r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.converged)
     if method == "auto" and not have_fiducials:
         # A local answer may be a minimum that looks fine, or one of two poses that a
         # symmetric phantom allows: compare it with a global search, a quick one when
         # the local answer already passes, the full one (FPFH too) when it does not.
         t0 = time.perf_counter()
         quick = not reasons
-        scale = max(icp_params.min_scale_mm, 0.5)
-        scored = candidates(tree, points, n_rotations=24 if quick else n_rotations,
-                            use_fpfh=use_fpfh and not quick, seed=seed, scale_mm=scale,
-                            subsample=60 if quick else 80)
-        pool = [(robust_score(tree, points, result.T, scale), result)]
-        for _, T in scored[:3 if quick else 5]:
-            refined = icp(tree, points, T, icp_params)
-            pool.append((robust_score(tree, points, refined.T, scale), refined))
-        pool.sort(key=lambda s: s[0])
-        best_score, result = pool[0]
-        _, _, best_frac, best_rms, _ = _verdict(tree, points, result.T, verdict, 0, True)
-        for _, other in pool[1:]:
-            far = _distinct(result.T, other.T, points, verdict)
-            if far is None:
-                continue
-            _, _, frac, rms, _ = _verdict(tree, points, other.T, verdict, 0, True)
-            # Distinct and nearly as good on the measures the verdict itself uses.
-            if frac >= max(verdict.min_inlier_fraction, best_frac - 0.05) and \
-                    rms <= verdict.ambiguity_ratio * best_rms:
-                ambiguous_with = far
-                break
+        result, ambiguous_with = _global_check(tree, points, result, quick, icp_params, verdict, n_rotations,
+                                               use_fpfh and not quick, seed)
         timings["global_s"] = time.perf_counter() - t0
         used = "icp+global-check" if quick else "global+icp"
-        r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.iterations,
-                                                 result.converged, ambiguous_with)
-    return Registration(result.T, used, not reasons, reasons, r, inlier, rms, frac, result.iterations, result.converged,
-                        ambiguous_with is not None, fre_mm, tre_pred, timings)
+        r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.converged,
+                                                 ambiguous_with)
+    return Registration(result.T, used, not reasons, reasons, r, inlier, rms, frac, result.iterations,
+                        result.converged, ambiguous_with is not None, fre_mm, tre_pred, timings)

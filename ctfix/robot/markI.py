@@ -133,7 +133,7 @@ class MarkIGeometry:
     tool_mm: float = 150.0
     q_min: tuple = (100.0, 100.0, 100.0, -np.deg2rad(170.0), -np.deg2rad(60.0))
     q_max: tuple = (420.0, 420.0, 420.0, np.deg2rad(170.0), np.deg2rad(60.0))
-    qdot_max: tuple = (200.0, 200.0, 200.0, 2.0, 2.0)
+    qdot_max: tuple = (100.0, 100.0, 100.0, 1.0, 1.0)
 
     def perturbed(self, error_mm: float, seed: int = 0) -> "MarkIGeometry":
         """A copy with calibration errors of about ``error_mm`` on the lengths."""

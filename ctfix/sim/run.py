@@ -32,7 +32,7 @@ class SimConfig:
     tracked : bool
         Give the controller the true tip position each tick.
     travel_box_mm : float
-        Mesh fixture travel box half extent beyond the tool radius.
+        Smallest mesh fixture travel box half extent beyond the tool radius.
     """
 
     scenario: str = "random"
@@ -41,7 +41,7 @@ class SimConfig:
     max_speed_mm_s: float = 50.0
     calibration_error_mm: float = 0.0
     tracked: bool = True
-    travel_box_mm: float = 2.0
+    travel_box_mm: float = 1.0
 
 
 @dataclass
