@@ -132,6 +132,7 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
         holes_filled = int(small.sum())
         if holes_filled:
             sub = sub | small[background]
+    del background  # a volume-sized int32 image: free it before the next one
     labels, n = ndimage.label(sub)
     sizes = np.bincount(labels.ravel())[1:]
     if params.islands == "largest":
@@ -145,6 +146,7 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
         raise ProcessingError(source, f"no bone component of at least {params.min_island_mm3:g} mm^3 "
                                       f"(largest is {sizes.max() * voxel_mm3:.1f} mm^3)")
     sub = np.concatenate([[False], keep])[labels]
+    del labels
     out = np.zeros_like(mask)
     out[box] = sub
     stats = {

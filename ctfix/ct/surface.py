@@ -27,6 +27,7 @@ from ctfix.mesh import Mesh
 from ctfix.volume import Mask, Volume
 
 PAD_VOXELS = 2
+SLAB_PLANES = 24  # marching cubes runs on slabs this thick: a float copy of a slab, not the volume
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,41 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso
     return a + t[:, None] * d, iso
 
 
+def marching_cubes_binary(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of a bool ``[z, y, x]`` array at 0.5, slab by slab.
+
+    Consecutive slabs share one plane; the vertices on it lie on grid-edge midpoints, so
+    both slabs produce them at identical coordinates and they are merged exactly. Only a
+    slab at a time is converted to float32.
+
+    Returns
+    -------
+    vertices : numpy.ndarray
+        (N, 3) in voxel ``(z, y, x)`` coordinates.
+    faces : numpy.ndarray
+        (M, 3), oriented with the mask's inside on the back side.
+    """
+    nz, ny, nx = mask.shape
+    verts, faces, offset = [], [], 0
+    for z0 in range(0, nz - 1, SLAB_PLANES):
+        slab = mask[z0:min(z0 + SLAB_PLANES, nz - 1) + 1]
+        if not slab.any() or slab.all():
+            continue
+        v, f, _, _ = marching_cubes(slab.astype(np.float32), level=0.5, allow_degenerate=False)
+        v[:, 0] += z0
+        verts.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    if not verts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    verts, faces = np.vstack(verts).astype(np.float64), np.vstack(faces).astype(np.int64)
+    # Vertices sit at half-voxel multiples: an exact integer key per position.
+    twice = np.rint(2.0 * verts).astype(np.int64)
+    key = (twice[:, 0] * (2 * ny + 1) + twice[:, 1]) * (2 * nx + 1) + twice[:, 2]
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    return verts[first], inverse.ravel()[faces]
+
+
 def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceParams(),
                     hu_floor: float = 226.0) -> tuple[Mesh, dict]:
     """Marching cubes over the mask's padded bounding box, vertices in LPS mm.
@@ -158,7 +194,7 @@ def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceP
     # Padding with the volume's minimum keeps the surface closed where bone meets the grid edge.
     sub_hu = np.pad(volume.hu[box], PAD_VOXELS, mode="constant", constant_values=int(volume.hu.min()))
     stats: dict = {}
-    verts_zyx, faces, _, _ = marching_cubes(sub_mask.astype(np.float32), level=0.5, allow_degenerate=False)
+    verts_zyx, faces = marching_cubes_binary(sub_mask)
     iso = None
     if params.iso_hu != "mask":
         fixed = None if params.iso_hu == "half_max" else float(params.iso_hu)

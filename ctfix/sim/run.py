@@ -85,18 +85,17 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
     real = MarkI(geometry.perturbed(config.calibration_error_mm, config.seed) if config.calibration_error_mm
                  else geometry)
     q = model.home()
+    home_tip = real.tip(q)
     T_robot_from_mesh = np.eye(4)
-    T_robot_from_mesh[:3, 3] = real.tip(q) - scenario.start
+    T_robot_from_mesh[:3, 3] = home_tip - scenario.start
     T_mesh_from_robot = np.linalg.inv(T_robot_from_mesh)
-    mesh_fixture = MeshFixture(tree, T_mesh_from_robot, config.travel_box_mm)
-    fixtures: list = [mesh_fixture]
+    fixtures: list = [MeshFixture(tree, T_mesh_from_robot, config.travel_box_mm)]
     axis = None
-    start_robot = scenario.start + T_robot_from_mesh[:3, 3]
     if scenario.name == "insertion":
         axis = InsertionAxis(model.tip(q), model.tool_axis(q))
         fixtures.append(axis)
     elif scenario.name == "plane":
-        fixtures.append(Plane(start_robot - np.array([0.0, 0.0, 5.0]), [0.0, 0.0, 1.0], lock_orientation=True,
+        fixtures.append(Plane(home_tip - np.array([0.0, 0.0, 5.0]), [0.0, 0.0, 1.0], lock_orientation=True,
                               engage_mm=config.travel_box_mm))
     controller = FixtureController(model, fixtures, control)
     dt = control.dt
