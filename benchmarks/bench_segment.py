@@ -16,7 +16,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import textwrap
 from pathlib import Path
 
 CHILD_COMMON = """

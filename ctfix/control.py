@@ -14,7 +14,7 @@ the wrist. A failed or infeasible solve commands ``dq = 0`` and says why.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

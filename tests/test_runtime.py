@@ -209,7 +209,7 @@ def test_six_dof_plane_has_no_rotational_jerk():
     p = robot.tip(q)
     ctl = FixtureController(robot, [Plane(p - [0, 0, 0.5], [0.3, 0.0, 1.0])])
     rot_steps = []
-    for k in range(600):
+    for _ in range(600):
         wrench = np.array([2.0, 1.0, -4.0, 0.0, 0.0, 0.0])
         res = ctl.tick(q, ctl.desired_from_wrench(wrench))
         assert not res.fail_safe

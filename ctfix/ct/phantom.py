@@ -112,6 +112,11 @@ def _bone_hu(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cortical, diploe
 
 
+def _inside(radius: np.ndarray, rho: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Blurred indicator of lying inside the star-shaped surface ``radius(u)``."""
+    return ndtr((radius - rho) / sigma)
+
+
 def synthesize(params: PhantomParams = PhantomParams()) -> Volume:
     """Generate the phantom CT.
 
@@ -146,12 +151,10 @@ def synthesize(params: PhantomParams = PhantomParams()) -> Volume:
         width = 1.0 / np.maximum(np.linalg.norm(vox_along, axis=-1), 1e-9)
         sigma = np.sqrt(params.blur_mm ** 2 + (width ** 2) / 12.0)
 
-        def inside(radius):
-            return ndtr((radius - rho) / sigma)
-
         cortical, diploe = _bone_hu(u)
-        s_scalp, s_out, s_in = inside(r_out + SCALP_MM * params.scale), inside(r_out), inside(r_in)
-        s_dip = np.clip(inside(r_out - table) - inside(r_in + table), 0.0, 1.0)
+        s_scalp = _inside(r_out + SCALP_MM * params.scale, rho, sigma)
+        s_out, s_in = _inside(r_out, rho, sigma), _inside(r_in, rho, sigma)
+        s_dip = np.clip(_inside(r_out - table, rho, sigma) - _inside(r_in + table, rho, sigma), 0.0, 1.0)
         value = (AIR_HU + (SCALP_HU - AIR_HU) * s_scalp + (cortical - SCALP_HU) * s_out
                  + (BRAIN_HU - cortical) * s_in + (diploe - cortical) * s_dip)
         value += rng.normal(0.0, params.noise_hu, size=value.shape)

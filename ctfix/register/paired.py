@@ -60,6 +60,12 @@ def fre(fixed: np.ndarray, moving: np.ndarray, T: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((apply(T, moving) - fixed) ** 2, axis=1))))
 
 
+def _axis_distance2(points: np.ndarray, center: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Squared distances of points from the line through ``center`` along unit ``axis``."""
+    q = points - center
+    return np.sum(q ** 2, axis=1) - (q @ axis) ** 2
+
+
 def predicted_tre(fiducials: np.ndarray, targets: np.ndarray, fle_mm: float) -> np.ndarray:
     """Expected TRE (RMS, mm) at each target for a fiducial configuration (same frame)."""
     fiducials, targets = np.asarray(fiducials, float), np.atleast_2d(np.asarray(targets, float))
@@ -68,11 +74,8 @@ def predicted_tre(fiducials: np.ndarray, targets: np.ndarray, fle_mm: float) -> 
     _, _, Vt = np.linalg.svd(fiducials - c)
     ratio = np.zeros(len(targets))
     for axis in Vt:
-        def dist2(p):
-            q = p - c
-            return np.sum(q ** 2, axis=1) - (q @ axis) ** 2
-        f2 = np.mean(dist2(fiducials))
-        ratio += dist2(targets) / f2
+        f2 = np.mean(_axis_distance2(fiducials, c, axis))
+        ratio += _axis_distance2(targets, c, axis) / f2
     return np.sqrt(fle_mm ** 2 / n * (1.0 + ratio / 3.0))
 
 
