@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from pydicom.dataset import FileDataset, FileMetaDataset
-from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, RLELossless, generate_uid
+from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 
 SPHERE_CENTER_LPS = np.array([6.0, -4.0, 12.0])
 SPHERE_RADIUS_MM = 14.0
@@ -29,7 +29,7 @@ def scene_hu(points_lps: np.ndarray) -> np.ndarray:
 def write_series(folder: Path, n_slices: int = 30, step_mm: float = 2.0, size: int = 96,
                  pixel_mm: float = 1.0, tilt_deg: float = 0.0, drop: tuple[int, ...] = (),
                  gaps_mm: np.ndarray | None = None, slope: float = 1.0, intercept: float = -1024.0,
-                 compress: bool = False, series_uid: str | None = None, shuffle_instance: bool = True,
+                 compress: str | None = None, series_uid: str | None = None, shuffle_instance: bool = True,
                  seed: int = 0) -> dict:
     """Write one series; returns its UID and geometry.
 
@@ -42,6 +42,9 @@ def write_series(folder: Path, n_slices: int = 30, step_mm: float = 2.0, size: i
         Slice indices to leave out (missing slices).
     gaps_mm : array, optional
         Explicit positions along S (uneven spacing); overrides ``step_mm``.
+    compress : str, optional
+        Transfer syntax UID to compress the pixels with (RLE Lossless natively, JPEG 2000
+        through pylibjpeg-openjpeg).
     shuffle_instance : bool
         Give InstanceNumbers in a scrambled order, so only positions sort correctly.
     """
@@ -96,7 +99,7 @@ def write_series(folder: Path, n_slices: int = 30, step_mm: float = 2.0, size: i
         ds.RescaleIntercept = f"{intercept:g}"
         ds.PixelData = stored.tobytes()
         if compress:
-            ds.compress(RLELossless)
+            ds.compress(compress)
         ds.save_as(folder / f"slice{k:03d}.dcm", enforce_file_format=True)
         written.append(folder / f"slice{k:03d}.dcm")
     return {"uid": uid, "files": written, "positions_s": z}

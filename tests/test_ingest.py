@@ -48,11 +48,14 @@ def test_rescale_slope_and_intercept(tmp_path):
     _check_sphere(v, tol_mm=1e-6)
 
 
-def test_compressed_transfer_syntax(tmp_path):
+@pytest.mark.parametrize("syntax", ["1.2.840.10008.1.2.5", "1.2.840.10008.1.2.4.90"])  # RLE, JPEG 2000 lossless
+def test_compressed_transfer_syntax(tmp_path, syntax):
+    if syntax.endswith(".90"):
+        pytest.importorskip("openjpeg", reason="pylibjpeg-openjpeg encodes the JPEG 2000 test series")
     write_series(tmp_path / "plain", seed=1, series_uid="1.2.3.4")
-    write_series(tmp_path / "rle", seed=1, series_uid="1.2.3.4", compress=True)
-    a, b = read_volume(tmp_path / "plain"), read_volume(tmp_path / "rle")
-    assert b.meta["transfer_syntax"] == "1.2.840.10008.1.2.5"
+    write_series(tmp_path / "packed", seed=1, series_uid="1.2.3.4", compress=syntax)
+    a, b = read_volume(tmp_path / "plain"), read_volume(tmp_path / "packed")
+    assert b.meta["transfer_syntax"] == syntax
     np.testing.assert_array_equal(a.hu, b.hu)
 
 
