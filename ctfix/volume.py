@@ -120,10 +120,6 @@ class Mask:
     def spacing_mm(self) -> np.ndarray:
         return np.linalg.norm(self.affine[:3, :3], axis=0)
 
-    @property
-    def voxel_volume_mm3(self) -> float:
-        return float(abs(np.linalg.det(self.affine[:3, :3])))
-
 
 def to_itk(array: np.ndarray, affine: np.ndarray) -> sitk.Image:
     """Wrap a ``[z, y, x]`` array and its affine as a SimpleITK image."""

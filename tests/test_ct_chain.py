@@ -68,7 +68,12 @@ def test_segment_outputs_and_manifest(segmented_phantom, phantom_path):
 
 def test_mask_keeps_the_volume_geometry(segmented_phantom, phantom_path):
     out, _ = segmented_phantom
+    from ctfix.volume import read_mask
+
     src, mask = sitk.ReadImage(str(phantom_path)), sitk.ReadImage(str(out / "mask.nii.gz"))
+    loaded = read_mask(out / "mask.nii.gz")
+    np.testing.assert_allclose(loaded.affine, read_volume(phantom_path).affine, atol=1e-4)
+    assert loaded.data.dtype == bool and loaded.data.any()
     assert src.GetSize() == mask.GetSize()
     np.testing.assert_allclose(src.GetSpacing(), mask.GetSpacing(), atol=1e-6)
     np.testing.assert_allclose(src.GetOrigin(), mask.GetOrigin(), atol=1e-4)

@@ -186,6 +186,27 @@ def test_recovery_from_one_mm_inside_exits_no_faster_than_vmax():
     assert exit_tick >= int(1.0 / (v_max * ControlConfig().dt)) - 1  # not faster than v_max
 
 
+def test_teleoperation_follows_a_commanded_pose_and_respects_the_plane():
+    robot = MarkI()
+    q = robot.home()
+    start = robot.tip(q)
+    plane = Plane(start - [0, 0, 3.0], [0, 0, 1.0])
+    ctl = FixtureController(robot, [plane])
+    target = robot.pose(q)
+    target[:3, 3] = start + [4.0, -2.0, -10.0]  # 7 mm through the plane
+    steps = []
+    for _ in range(2500):
+        before = robot.tip(q)
+        res = ctl.tick(q, ctl.desired_from_pose(q, target))
+        assert not res.fail_safe
+        q = q + res.dq
+        steps.append(np.linalg.norm(robot.tip(q) - before))
+    tip = robot.tip(q)
+    np.testing.assert_allclose(tip[:2], target[:3, 3][:2], atol=1e-3)  # reached in the plane
+    assert plane.distance(tip) == pytest.approx(0.0, abs=1e-3)  # and stopped on it
+    assert max(steps) <= ControlConfig().v_max_mm_s * ControlConfig().dt * (1 + 1e-3)  # at most v_max
+
+
 def test_infeasible_fixtures_stop_the_robot():
     robot = MarkI()
     q = robot.home()

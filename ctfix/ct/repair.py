@@ -82,7 +82,8 @@ def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray
     return n, vertex_label[faces[:, 0]]
 
 
-def _signed_volumes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+def signed_volumes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Enclosed volume of each of ``n`` labelled components (negative when inward-facing)."""
     tri = vertices[faces]
     six_v = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
     return np.bincount(labels, weights=six_v, minlength=n) / 6.0
@@ -98,7 +99,7 @@ def _orient_components_outward(mesh: Mesh) -> Mesh:
     n, labels = face_components(mesh.faces, len(mesh.vertices))
     faces = mesh.faces.copy()
     if n <= 1:
-        if _signed_volumes(mesh.vertices, faces, labels, 1)[0] < 0:
+        if signed_volumes(mesh.vertices, faces, labels, 1)[0] < 0:
             faces = faces[:, ::-1]
         return Mesh(mesh.vertices, faces)
     whole = DistanceField(mesh)
@@ -188,7 +189,7 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), oriented: bool
     faces, duplicate = _drop_duplicate_faces(faces)
     n, labels = face_components(faces, len(tm.vertices))
     counts = np.bincount(labels, minlength=n)
-    volumes = np.abs(_signed_volumes(tm.vertices, faces, labels, n))
+    volumes = np.abs(signed_volumes(tm.vertices, faces, labels, n))
     keep = (counts >= params.min_component_faces) & (volumes >= params.min_component_mm3)
     if not keep.any():
         raise ProcessingError(None, "no mesh component survives debris removal")

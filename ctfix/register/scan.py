@@ -122,10 +122,10 @@ def outer_surface(mesh: Mesh) -> Mesh:
     table of the skull, so they are left out. A mesh with no such shell is returned as
     it is.
     """
-    from ctfix.ct.repair import _signed_volumes, face_components
+    from ctfix.ct.repair import face_components, signed_volumes
 
     n, labels = face_components(mesh.faces, len(mesh.vertices))
-    volume = _signed_volumes(mesh.vertices, mesh.faces, labels, n)
+    volume = signed_volumes(mesh.vertices, mesh.faces, labels, n)
     keep = volume[labels] > 0
     if keep.all() or not keep.any():
         return mesh
