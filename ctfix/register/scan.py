@@ -17,6 +17,8 @@ import numpy as np
 from ctfix.mesh import Mesh
 from ctfix.register.transform import apply, from_rt, rotation_about
 
+LID_MM = 1.0
+
 
 @dataclass
 class Scan:
@@ -44,7 +46,11 @@ def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
     z = tri.mean(axis=1)[:, 2]
     lo, hi = mesh.vertices[:, 2].min(), mesh.vertices[:, 2].max()
     cap = (z > lo + 0.55 * (hi - lo)) & (unit[:, 2] > 0.3)
-    return np.where(cap, area, 0.0)
+    # A scan that stops short of the vertex closes the bone with a flat lid at the top of
+    # the grid: no probe touches that, so faces near the top plane that face straight up
+    # are not cap.
+    lid = (tri[:, :, 2].min(axis=1) > hi - LID_MM) & (unit[:, 2] > np.cos(np.deg2rad(10.0)))
+    return np.where(cap & ~lid, area, 0.0)
 
 
 def _sample(mesh: Mesh, weights: np.ndarray, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -115,19 +121,31 @@ def tre(T_est_mesh_from_points: np.ndarray, T_true_points_from_mesh: np.ndarray,
 
 
 def outer_surface(mesh: Mesh) -> Mesh:
-    """The mesh without its cavity shells: what a probe or scanner can reach from outside.
+    """The part of the mesh a probe or scanner can reach from outside.
 
-    Closed components that enclose negative volume face inward (the cranial cavity's
-    surface); registering digitizer points against them invites matches to the wrong
-    table of the skull, so they are left out. A mesh with no such shell is returned as
-    it is.
+    A face is kept when a ray leaving it along its outward normal escapes without hitting
+    the mesh again. That drops cavity shells (the cranial cavity's surface) and the inner
+    table where it joins the outer one through foramina or a cut: registering digitizer
+    points against them invites matches to the wrong side of the bone. If almost nothing
+    would be left (an inside-out or very open mesh), the mesh is returned as it is.
     """
-    from ctfix.ct.repair import face_components, signed_volumes
+    import open3d as o3d
 
-    n, labels = face_components(mesh.faces, len(mesh.vertices))
-    volume = signed_volumes(mesh.vertices, mesh.faces, labels, n)
-    keep = volume[labels] > 0
-    if keep.all() or not keep.any():
+    tri = mesh.vertices[mesh.faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(normal, axis=1)
+    ok = length > 0
+    unit = np.zeros_like(normal)
+    unit[ok] = normal[ok] / length[ok, None]
+    center = mesh.vertices.mean(axis=0)
+    eps = 1e-4 * float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((mesh.vertices - center).astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    rays = np.hstack([tri.mean(axis=1) - center + eps * unit, unit]).astype(np.float32)
+    hits = scene.count_intersections(o3d.core.Tensor(rays)).numpy()
+    keep = ok & (hits == 0)
+    if keep.sum() < 0.05 * len(keep):
         return mesh
     faces = mesh.faces[keep]
     used, local = np.unique(faces, return_inverse=True)
