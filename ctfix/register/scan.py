@@ -17,8 +17,6 @@ import numpy as np
 from ctfix.mesh import Mesh
 from ctfix.register.transform import apply, from_rt, rotation_about
 
-LID_MM = 1.0
-
 
 @dataclass
 class Scan:
@@ -46,11 +44,7 @@ def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
     z = tri.mean(axis=1)[:, 2]
     lo, hi = mesh.vertices[:, 2].min(), mesh.vertices[:, 2].max()
     cap = (z > lo + 0.55 * (hi - lo)) & (unit[:, 2] > 0.3)
-    # A scan that stops short of the vertex closes the bone with a flat lid at the top of
-    # the grid: no probe touches that, so faces near the top plane that face straight up
-    # are not cap.
-    lid = (tri[:, :, 2].min(axis=1) > hi - LID_MM) & (unit[:, 2] > np.cos(np.deg2rad(10.0)))
-    return np.where(cap & ~lid, area, 0.0)
+    return np.where(cap, area, 0.0)
 
 
 def _sample(mesh: Mesh, weights: np.ndarray, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
