@@ -66,6 +66,18 @@ def test_truncated_dicom(tmp_path):
     _assert_clean_failure(_segment(tmp_path / "s", out), out, bad.name)
 
 
+def test_multiframe_dicom_is_refused_clearly(tmp_path):
+    import pydicom
+
+    info = write_series(tmp_path / "s", n_slices=4)
+    ds = pydicom.dcmread(info["files"][0])
+    ds.NumberOfFrames = 2
+    ds.PixelData = ds.PixelData * 2
+    ds.save_as(info["files"][0])
+    out = tmp_path / "out"
+    _assert_clean_failure(_segment(tmp_path / "s", out), out, info["files"][0].name, "multi-frame")
+
+
 def test_two_series_without_choice(tmp_path):
     write_series(tmp_path / "s", n_slices=10)
     write_series(tmp_path / "s" / "b", n_slices=10)

@@ -116,6 +116,9 @@ def scan_dicom_folder(folder: str | os.PathLike) -> tuple[list[DicomSeries], lis
         sop_class = ds.get("SOPClassUID") or getattr(ds, "file_meta", {}).get("MediaStorageSOPClassUID")
         if magic and (sop_class is None or len(ds) == 0):
             raise InputError(path, "corrupt DICOM file (no SOP class; header unreadable)")
+        if int(ds.get("NumberOfFrames", 1) or 1) > 1:
+            raise InputError(path, "multi-frame (enhanced) DICOM is not supported yet; convert it to NIfTI "
+                                   "(e.g. with dcm2niix) and pass that file")
         if "Rows" not in ds or "ImagePositionPatient" not in ds or "SeriesInstanceUID" not in ds:
             skipped.append(f"{path.name}: not a DICOM image slice")
             continue
