@@ -54,13 +54,35 @@ class Mesh:
         return h.hexdigest()
 
 
+def validate_mesh(mesh: Mesh, source: str | os.PathLike | None = None) -> None:
+    """Refuse meshes no query can be exact on.
+
+    Raises
+    ------
+    InputError
+        Empty mesh, faces not (M, 3), indices out of range or negative, non-finite
+        vertex coordinates.
+    """
+    v, f = mesh.vertices, mesh.faces
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise InputError(source, f"mesh has no triangles (faces shape {f.shape})")
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise InputError(source, f"mesh has no vertices (shape {v.shape})")
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputError(source, f"face indices {f.min()}..{f.max()} outside the {len(v)} vertices")
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise InputError(source, f"{int(bad.sum())} vertices have non-finite coordinates (first: {np.flatnonzero(bad)[0]})")
+
+
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read an STL, PLY, OBJ or OFF file; duplicate STL vertices are merged.
 
     Raises
     ------
     InputError
-        Missing file, unknown suffix, unreadable content or no triangles.
+        Missing file, unknown suffix, unreadable content, no triangles, faces indexing
+        past the vertices, non-finite coordinates.
     """
     path = Path(path)
     if not path.is_file():
@@ -76,7 +98,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         tm = tm.to_mesh() if len(tm.geometry) else None
     if tm is None or not hasattr(tm, "faces") or len(tm.faces) == 0:
         raise InputError(path, "mesh has no triangles")
-    return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+    mesh = Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+    validate_mesh(mesh, path)
+    return mesh
 
 
 def save_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:

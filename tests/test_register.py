@@ -161,6 +161,20 @@ def test_point_and_fiducial_formats(tmp_path):
         read_points(tmp_path / "empty.ply")
 
 
+def test_cli_bad_mesh_is_one_line(tmp_path):
+    bad = tmp_path / "oob.ply"
+    bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                   "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                   "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    pts = tmp_path / "p.csv"
+    pts.write_text("1,2,3\n4,5,6\n7,8,9\n")
+    for args in (["register", bad, pts, "-o", tmp_path / "r"], ["build", bad, "-o", tmp_path / "t.npz"],
+                 ["simulate", bad, "-o", tmp_path / "s"]):
+        proc = run_cli(*args)
+        assert proc.returncode != 0 and proc.stderr.count("\n") == 1, proc.stderr
+        assert "oob.ply" in proc.stderr and "outside the 3 vertices" in proc.stderr
+
+
 def test_itk_transform_round_trip(tmp_path):
     T = from_rt(random_rotation(np.random.default_rng(3)), [1.0, -2.0, 3.0])
     save_itk_tfm(T, tmp_path / "t.tfm")

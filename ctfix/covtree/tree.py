@@ -15,7 +15,7 @@ from ctfix.covtree.build import build_tree, slot_features
 from ctfix.covtree.query import closest_point_kernel, closest_points_kernel, features_kernel
 from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
 from ctfix.errors import InputError
-from ctfix.mesh import Mesh
+from ctfix.mesh import Mesh, validate_mesh
 
 FORMAT_VERSION = 1
 
@@ -76,27 +76,6 @@ class BuildParams:
     """Attributes: ``leaf_size``, the most triangles a leaf holds."""
 
     leaf_size: int = 4
-
-
-def validate_mesh(mesh: Mesh, source: str | os.PathLike | None = None) -> None:
-    """Refuse meshes no query can be exact on.
-
-    Raises
-    ------
-    InputError
-        Empty mesh, faces not (M, 3), indices out of range or negative, non-finite
-        vertex coordinates.
-    """
-    v, f = mesh.vertices, mesh.faces
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise InputError(source, f"mesh has no triangles (faces shape {f.shape})")
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        raise InputError(source, f"mesh has no vertices (shape {v.shape})")
-    if f.min() < 0 or f.max() >= len(v):
-        raise InputError(source, f"face indices {f.min()}..{f.max()} outside the {len(v)} vertices")
-    bad = ~np.isfinite(v).all(axis=1)
-    if bad.any():
-        raise InputError(source, f"{int(bad.sum())} vertices have non-finite coordinates (first: {np.flatnonzero(bad)[0]})")
 
 
 class CovarianceTree:
@@ -310,5 +289,5 @@ class CovarianceTree:
         return cls(mesh, topology, nodes_f, nodes_i, perm, header["depth"], BuildParams(**header["build"]), digest)
 
 
-__all__ = ["CovarianceTree", "ClosestPoint", "Features", "BuildParams", "validate_mesh",
+__all__ = ["CovarianceTree", "ClosestPoint", "Features", "BuildParams",
            "FEATURE_FACE", "FEATURE_EDGE", "FEATURE_VERTEX"]
