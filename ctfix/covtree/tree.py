@@ -110,6 +110,7 @@ class CovarianceTree:
         self._feat_f = np.zeros((256, 7))
         self._feat_i = np.zeros((256, 2), np.int64)
         self._warm = -1
+        self._watertight = topology.watertight
 
     # -- construction ----------------------------------------------------------------
     @classmethod
@@ -168,11 +169,10 @@ class CovarianceTree:
                                                 self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
                                                 self._stack, self._out)
         self._warm = slot
-        out = self._out
+        out = self._out.copy()  # one copy; point and normal are views of it
         kind, local = self._split_feature(feature)
-        signed = float(out[4]) if self.topology.watertight else float("nan")
-        return ClosestPoint(out[:3].copy(), float(out[3]), signed, int(self.perm[slot]), kind, local,
-                            out[5:8].copy())
+        signed = float(out[4]) if self._watertight else float("nan")
+        return ClosestPoint(out[:3], float(out[3]), signed, int(self.perm[slot]), kind, local, out[5:8])
 
     def closest_points(self, points, warm_slots: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Batch closest points for (K, 3) mm points.
