@@ -95,7 +95,9 @@ def check_points(points: np.ndarray, tree: CovarianceTree, source=None) -> None:
     mesh_extent = float(np.linalg.norm(np.ptp(tree.mesh.vertices, axis=0)))
     if extent < 1e-6:
         raise InputError(source, "all points coincide")
-    if extent * 50 < mesh_extent and extent * 2000 > mesh_extent * 0.5:
+    # Metres against millimetres shrink a cloud a thousandfold; a real partial scan covers
+    # far more than 1 % of the mesh.
+    if extent * 100 < mesh_extent and extent * 2000 > mesh_extent * 0.5:
         raise InputError(source, f"the cloud spans {extent:.3g} units, the mesh {mesh_extent:.3g} mm: the points "
                                  "look like metres; multiply them by 1000")
 
