@@ -23,7 +23,7 @@ _VIEWS = {
 
 
 def overlay_slice(volume: Volume, mesh: Mesh, view: str, index: int | None = None,
-                  min_pixels: int = 512) -> np.ndarray:
+                  min_pixels: int = 512, max_pixels: int = 1600) -> np.ndarray:
     """Render one CT slice with the mesh contour, as a BGR uint8 image in mm aspect.
 
     Parameters
@@ -36,8 +36,9 @@ def overlay_slice(volume: Volume, mesh: Mesh, view: str, index: int | None = Non
         ``"axial"``, ``"coronal"`` or ``"sagittal"``.
     index : int, optional
         Slice index along the cut axis; default through the mesh's centre.
-    min_pixels : int
-        The shorter image side is upsampled to at least this many pixels.
+    min_pixels, max_pixels : int
+        The shorter side is drawn with about ``min_pixels`` pixels, unless that would
+        make the longer side exceed ``max_pixels``.
     """
     axis, row_ax, col_ax, flip = _VIEWS[view]
     verts_zyx = volume.lps_to_index(mesh.vertices)[:, ::-1]
@@ -49,9 +50,10 @@ def overlay_slice(volume: Volume, mesh: Mesh, view: str, index: int | None = Non
     lo, hi = WINDOW_HU
     gray = np.clip((img - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
     spacing_zyx = volume.spacing_mm[::-1]
-    px_mm = min(spacing_zyx[row_ax], spacing_zyx[col_ax])
-    scale = max(min_pixels / min(gray.shape) * px_mm, 1.0)  # output pixels per mm
-    sy, sx = spacing_zyx[row_ax] * scale / px_mm, spacing_zyx[col_ax] * scale / px_mm
+    h_mm, w_mm = gray.shape[0] * spacing_zyx[row_ax], gray.shape[1] * spacing_zyx[col_ax]
+    # Output pixels per mm: the shorter side gets min_pixels, the longer at most max_pixels.
+    per_mm = min(min_pixels / min(h_mm, w_mm), max_pixels / max(h_mm, w_mm))
+    sy, sx = spacing_zyx[row_ax] * per_mm, spacing_zyx[col_ax] * per_mm
     out = cv2.resize(gray, (int(round(gray.shape[1] * sx)), int(round(gray.shape[0] * sy))),
                      interpolation=cv2.INTER_LINEAR)
     out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
