@@ -339,5 +339,36 @@ def register(
             fail(f"{points}: {message}", code=4)
 
 
+@app.command()
+def run(
+    pipeline: Path = typer.Argument(..., help="Pipeline file, e.g. pipelines/default.toml."),
+    input: Path = typer.Argument(..., help="DICOM folder or NIfTI/NRRD/MHA file."),
+    outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder (one subfolder per stage)."),
+    points: Optional[Path] = typer.Option(None, "--points", help="Digitizer points (default: a simulated scan)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a parameter: stage.key=value (repeatable)."),
+    force: bool = typer.Option(False, "--force", help="Rerun stages that are up to date."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    as_json: bool = typer.Option(False, "--json", help="Print the per-stage report as JSON."),
+):
+    """Run every stage of a pipeline on one scan; unchanged stages are skipped."""
+    from ctfix.pipeline.run import run_pipeline
+    from ctfix.pipeline.schema import load_pipeline
+
+    with user_errors():
+        config = load_pipeline(pipeline, set_)
+
+        def show(stage: str, what: str) -> None:
+            if not (quiet or as_json):
+                out_console.print(f"{'skip' if what == 'skip' else 'run '} {stage}")
+
+        report = run_pipeline(config, input, outdir, points=points, force=force, progress=show)
+    if as_json:
+        print_json(report)
+    elif not quiet:
+        out_console.print(f"[green]ok[/] {config.name}: " + ", ".join(
+            f"{k} {v['status']}" + (f" {v['seconds']:.1f} s" if v["status"] == "ran" else "")
+            for k, v in report.items()) + f"; outputs in {outdir}")
+
+
 if __name__ == "__main__":
     app()

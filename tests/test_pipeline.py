@@ -1,0 +1,75 @@
+"""Pipeline files and ctfix run: validation, end to end on the phantom, resume."""
+
+import json
+
+import pytest
+
+from conftest import ROOT, run_cli
+from ctfix.errors import InputError
+from ctfix.pipeline.schema import load_pipeline
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[segment]\nmax_eror_mm = 0.2\n", "unknown key segment.max_eror_mm"),
+    ("[segmnt]\n", "unknown key segmnt"),
+    ("[segment]\nmax_error_mm = \"fine\"\n", "segment.max_error_mm must be float"),
+    ("[build]\nleaf_size = 0\n", "build.leaf_size = 0 is outside 1..1024"),
+    ("[evaluate]\nscenario = \"dance\"\n", "evaluate.scenario must be one of"),
+    ("stages = [\"build\"]\n", "stage build needs stage segment"),
+    ("[segment\n", "not valid TOML"),
+])
+def test_bad_pipeline_files_name_the_key_and_file(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=message) as err:
+        load_pipeline(path)
+    assert "bad.toml" in str(err.value)
+
+
+def test_bundled_pipelines_are_valid():
+    for path in sorted((ROOT / "pipelines").glob("*.toml")):
+        p = load_pipeline(path)
+        assert p.stages and p.name == path.stem
+    p = load_pipeline(ROOT / "pipelines" / "default.toml", ["segment.max_error_mm=0.5", "evaluate.scenario=slide"])
+    assert p.segment.max_error_mm == 0.5 and p.evaluate.scenario == "slide"
+    with pytest.raises(InputError, match="segment.preset must be one of"):
+        load_pipeline(ROOT / "pipelines" / "default.toml", ["segment.preset=marrow"])
+
+
+def test_run_end_to_end_and_resume(tmp_path, phantom_path):
+    out = tmp_path / "run"
+    base = ["run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--json",
+            "--set", "evaluate.duration_s=0.3"]
+    first = json.loads(run_cli(*base, check=True).stdout)
+    assert [v["status"] for v in first.values()] == ["ran"] * 4
+    for rel in ("segment/bone.stl", "segment/qa/axial.png", "segment/manifest.json", "build/tree.npz",
+                "register/T_mesh_from_points.json", "register/T_mesh_from_points.tfm", "register/residuals.png",
+                "evaluate/metrics.json", "evaluate/trajectory.npz", "evaluate/distance.png"):
+        assert (out / rel).is_file(), rel
+    for stage in ("segment", "build", "register", "evaluate"):
+        assert len(json.loads((out / stage / "manifest.json").read_text())["stage_key"]) == 64
+    assert json.loads((out / "evaluate" / "metrics.json").read_text())["penetration_mm"]["max"] <= 0.05
+    second = json.loads(run_cli(*base, check=True).stdout)
+    assert [v["status"] for v in second.values()] == ["skipped"] * 4
+    changed = json.loads(run_cli(*base[:-1], "evaluate.duration_s=0.4", check=True).stdout)
+    assert [changed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == \
+        ["skipped", "skipped", "skipped", "ran"]
+    forced = json.loads(run_cli(*base, "--force", check=True).stdout)
+    assert [v["status"] for v in forced.values()] == ["ran"] * 4
+
+
+def test_a_failing_stage_keeps_the_finished_ones_and_resumes(tmp_path, phantom_path):
+    out = tmp_path / "run"
+    far = tmp_path / "far.csv"
+    far.write_text("x,y,z\n" + "\n".join(f"{500 + i},{i % 7},{i % 5}" for i in range(50)) + "\n")
+    base = ["run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--set",
+            "evaluate.duration_s=0.3", "--set", "register.method=\"icp\""]
+    proc = run_cli(*base, "--points", far)
+    assert proc.returncode != 0 and "registration failed" in proc.stderr
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+    assert (out / "segment" / "bone.ply").is_file() and (out / "build" / "tree.npz").is_file()
+    assert not (out / "register" / "T_mesh_from_points.json").exists()
+    assert not (out / "evaluate").exists()
+    resumed = json.loads(run_cli(*base, "--json", check=True).stdout)
+    assert [resumed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == \
+        ["skipped", "skipped", "ran", "ran"]
