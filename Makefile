@@ -11,12 +11,8 @@ $(STAMP): pyproject.toml scripts/bootstrap.sh
 bootstrap: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/ctfix segment data/phantom_head.nii.gz -o $(DEMO_OUT)/segment
-	$(VENV)/bin/ctfix build $(DEMO_OUT)/segment/bone.ply -o $(DEMO_OUT)/tree.npz
-	$(VENV)/bin/ctfix phantom-scan $(DEMO_OUT)/segment/bone.ply -o $(DEMO_OUT)/scan/points.ply --rotation-deg 30 --outliers 0.05
-	$(VENV)/bin/ctfix register $(DEMO_OUT)/segment/bone.ply $(DEMO_OUT)/scan/points.ply -o $(DEMO_OUT)/register
-	$(VENV)/bin/ctfix simulate $(DEMO_OUT)/tree.npz -o $(DEMO_OUT)/simulate --scenario random --duration 3
-	@echo "demo outputs in $(DEMO_OUT): segment/ (bone.stl, bone.ply, mask.nii.gz, qa/*.png, manifest.json), tree.npz, scan/, register/, simulate/"
+	$(VENV)/bin/ctfix run pipelines/default.toml data/phantom_head.nii.gz -o $(DEMO_OUT)
+	@echo "demo outputs in $(DEMO_OUT): segment/ (bone.stl, bone.ply, mask.nii.gz, qa/*.png, manifest.json), build/tree.npz, register/ (T_mesh_from_points.json/.tfm, residuals.png), evaluate/ (metrics.json, trajectory.npz, distance.png, ticks.png, path.png)"
 
 # pytest exits 5 when it collected no test: that is a failure here, not a pass.
 test: $(STAMP)
