@@ -370,5 +370,48 @@ def run(
             for k, v in report.items()) + f"; outputs in {outdir}")
 
 
+@app.command()
+def batch(
+    pipeline: Path = typer.Argument(..., help="Pipeline file, e.g. pipelines/default.toml."),
+    scans: Path = typer.Argument(..., help="Folder tree of scans (DICOM series folders, NIfTI/NRRD/MHA files)."),
+    outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder: one subfolder per scan."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Local processes."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, e.g. tcp://host:8786."),
+    set_: list[str] = typer.Option([], "--set", help="Override a parameter: stage.key=value (repeatable)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary records as JSON."),
+):
+    """Run a pipeline over every scan in a folder tree; summary.csv and summary.json list every scan."""
+    from rich.progress import Progress
+
+    from ctfix.pipeline.batch import run_batch
+
+    with user_errors():
+        if not scans.is_dir():
+            raise ValueError(f"{scans}: not a folder of scans")
+        with Progress(console=err_console, transient=True, disable=quiet or as_json) as bar:
+            task = bar.add_task("scans", total=None)
+
+            def show(record: dict, done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total, description=f"{Path(record['scan']).name}")
+
+            records = run_batch(pipeline, scans, outdir, workers, scheduler, set_, progress=show)
+    failed = [r for r in records if r["status"] != "ok"]
+    if as_json:
+        print_json(records)
+    elif not quiet:
+        table = Table(title=f"{len(records) - len(failed)} ok, {len(failed)} failed")
+        for col in ("scan", "status", "seconds", "faces", "penetration mm", "error"):
+            table.add_column(col)
+        for r in records:
+            table.add_row(Path(r["scan"]).name, r["status"], f"{r['seconds']:.1f}", str(r.get("faces") or ""),
+                          "" if r.get("penetration_max_mm") is None else f"{r['penetration_max_mm']:.4f}",
+                          r["error"])
+        out_console.print(table)
+        out_console.print(f"summary: {outdir}/summary.csv, {outdir}/summary.json")
+    if failed:
+        raise typer.Exit(1)
+
+
 if __name__ == "__main__":
     app()

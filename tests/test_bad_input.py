@@ -115,11 +115,12 @@ def test_non_finite_value(tmp_path, bad, suffix):
     _assert_clean_failure(_segment(path, out), out, path.name, "non-finite")
 
 
-def test_truncated_nifti(tmp_path, phantom_path):
+@pytest.mark.parametrize("keep", [3000, 20000, 600000])
+def test_truncated_nifti(tmp_path, phantom_path, keep):
     path = tmp_path / "cut.nii.gz"
-    path.write_bytes(phantom_path.read_bytes()[:20000])
+    path.write_bytes(phantom_path.read_bytes()[:keep])
     out = tmp_path / "out"
-    _assert_clean_failure(_segment(path, out), out, "cut.nii.gz")
+    _assert_clean_failure(_segment(path, out), out, "cut.nii.gz", "truncated")
 
 
 def test_info_errors_are_one_line(tmp_path):

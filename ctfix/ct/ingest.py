@@ -412,6 +412,8 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
         image = reader.Execute()
     except RuntimeError as exc:
         raise InputError(path, f"cannot read image data, truncated or corrupt ({_itk_reason(exc)})") from None
+    if ".nii" in path.name.lower():
+        _check_nifti_complete(path)
     array = sitk.GetArrayViewFromImage(image)
     if np.issubdtype(array.dtype, np.floating) and ".nii" in path.name.lower():
         _check_nifti_finite(path)
@@ -426,6 +428,26 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
             raise InputError(path, f"values {lo}..{hi} do not fit Hounsfield units in int16")
         hu = array.astype(np.int16)
     return Volume(hu=hu, affine=affine, meta=meta)
+
+
+def _check_nifti_complete(path: Path) -> None:
+    # ITK's NIfTI reader zero-fills a truncated file without a word; count the payload.
+    import gzip
+
+    import nibabel
+
+    header = nibabel.load(str(path)).header
+    expected = int(header.get_data_offset()) + int(np.prod(header.get_data_shape())) * header.get_data_dtype().itemsize
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
+    size = 0
+    try:
+        with opener(path, "rb") as fh:
+            while chunk := fh.read(1 << 24):
+                size += len(chunk)
+    except (EOFError, OSError, gzip.BadGzipFile) as exc:
+        raise InputError(path, f"truncated or corrupt file ({exc})") from None
+    if size < expected:
+        raise InputError(path, f"truncated file: {size:,} bytes of image data, {expected:,} expected")
 
 
 def _check_nifti_finite(path: Path) -> None:
