@@ -41,6 +41,8 @@ def test_local_pool_reports_failures_and_reruns_skip(tmp_path, scans):
     assert "empty_dicom" in status["empty_dicom"][1] and "empty" in status["empty_dicom"][1]
     assert (out / "summary.csv").read_text().count("\n") == 5
     assert (out / "good1" / "evaluate" / "metrics.json").is_file()
+    index = (out / "index.html").read_text()
+    assert "good1/report.html" in index and "failed" in index
     assert (out / "site2__good2" / "segment" / "bone.stl").is_file()
     again = json.loads(run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", out, *ARGS).stdout)
     assert {Path(r["scan"]).name: r.get("stages_run") for r in again if r["status"] == "ok"} == \

@@ -73,3 +73,33 @@ def test_a_failing_stage_keeps_the_finished_ones_and_resumes(tmp_path, phantom_p
     resumed = json.loads(run_cli(*base, "--json", check=True).stdout)
     assert [resumed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == \
         ["skipped", "skipped", "ran", "ran"]
+
+
+def _chromium():
+    import shutil
+
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def test_report_loads_in_headless_chromium_with_its_images(tmp_path, phantom_path):
+    import re
+    import subprocess
+
+    out = tmp_path / "run"
+    run_cli("run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--set", "evaluate.duration_s=0.2",
+            "-q", check=True)
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") >= 8 and "http://" not in page and "https://" not in page
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("Debian's chromium is not installed (scripts/bootstrap.sh installs it as root)")
+    proc = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                           f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr", "--v=0",
+                           "--virtual-time-budget=5000", "--dump-dom", (out / "report.html").as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ok = re.search(r'data-images-ok="(\d+)/(\d+)"', proc.stdout)
+    assert ok and ok.group(1) == ok.group(2) and int(ok.group(2)) >= 8, proc.stdout[-500:]
+    console_errors = [ln for ln in proc.stderr.splitlines() if "CONSOLE" in ln and ("Error" in ln or "Uncaught" in ln)]
+    assert not console_errors, console_errors

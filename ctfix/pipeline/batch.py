@@ -129,6 +129,9 @@ def run_batch(pipeline_path: str | os.PathLike, scans_root: str | os.PathLike, o
                 notify(records[-1], len(records), len(jobs))
     records.sort(key=lambda r: r["scan"])
     write_summary(records, outdir)
+    from ctfix.pipeline.report import write_index
+
+    write_index(outdir, records)
     return records
 
 

@@ -144,7 +144,8 @@ def run_pipeline(pipeline: Pipeline, input_path: str | os.PathLike, outdir: str 
     Returns
     -------
     dict
-        Per stage: ``status`` (``ran`` or ``skipped``), ``seconds``, ``folder``.
+        Per stage: ``status`` (``ran`` or ``skipped``), ``seconds``, ``folder``; the
+        run's ``report.html`` is rewritten at the end.
 
     Raises
     ------
@@ -185,4 +186,7 @@ def run_pipeline(pipeline: Pipeline, input_path: str | os.PathLike, outdir: str 
             _evaluate(pipeline, tree_path, folder)
         _record_key(folder, key)
         report[stage] = {"status": "ran", "seconds": time.perf_counter() - t0, "folder": str(folder)}
+    from ctfix.pipeline.report import write_report
+
+    write_report(outdir, f"ctfix {pipeline.name}: {input_path.name}")
     return report

@@ -1,0 +1,146 @@
+"""Self-contained HTML reports: one page per run, an index page per batch.
+
+Images are embedded as data URIs and the styling is inline, so a page opens from disk in
+any browser with no server and no network. A small inline script marks, once the page
+has loaded, how many of its images decoded (``<body data-images-ok="N/M">``), which the
+tests read back from headless Chromium.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ctfix.atomic import atomic_file
+
+STYLE = """body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
+h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;margin-top:1.6em}
+table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ddd;padding:3px 8px;text-align:left;
+font-size:.9em}th{background:#f4f4f4}img{max-width:100%;border:1px solid #ddd;margin:4px 0}
+.ok{color:#176f2c;font-weight:600}.failed{color:#b00020;font-weight:600}.grid{display:flex;flex-wrap:wrap;gap:8px}
+.grid img{max-width:32%}"""
+SCRIPT = """window.addEventListener('load',function(){var im=document.images,n=0;
+for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0){n++;}}
+document.body.setAttribute('data-images-ok',n+'/'+im.length);});"""
+
+
+def _img(path: Path, alt: str) -> str:
+    data = base64.b64encode(path.read_bytes()).decode()
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def _table(record: dict) -> str:
+    rows = []
+    for key, value in record.items():
+        if isinstance(value, dict):
+            value = ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items() if not isinstance(v, (dict, list)))
+        elif isinstance(value, list):
+            continue
+        rows.append(f"<tr><th>{html.escape(str(key))}</th><td>{html.escape(_fmt(value))}</td></tr>")
+    return "<table>" + "".join(rows) + "</table>"
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def render_mesh_png(mesh_path: Path, png_path: Path, max_faces: int = 20000) -> None:
+    """A shaded view of the mesh (matplotlib, a face subset for large meshes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ctfix.mesh import load_mesh
+
+    mesh = load_mesh(mesh_path)
+    faces = mesh.faces
+    if len(faces) > max_faces:
+        faces = faces[np.random.default_rng(0).choice(len(faces), max_faces, replace=False)]
+    v = mesh.vertices
+    fig = plt.figure(figsize=(6, 6))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=faces, color="wheat", linewidth=0, shade=True)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    c, r = (lo + hi) / 2, float((hi - lo).max()) / 2
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[1] - r, c[1] + r)
+    ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_title(f"{mesh_path.name}: {mesh.n_faces:,} faces (LPS mm)")
+    with atomic_file(png_path) as tmp:
+        fig.savefig(tmp, dpi=100, bbox_inches="tight", format="png")
+    plt.close(fig)
+
+
+def _manifest(folder: Path) -> dict:
+    try:
+        return json.loads((folder / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def write_report(outdir: str | os.PathLike, title: str) -> Path:
+    """Write ``outdir/report.html`` for a ``ctfix run`` folder."""
+    outdir = Path(outdir)
+    parts = [f"<h1>{html.escape(title)}</h1>"]
+    seg = outdir / "segment"
+    if (seg / "bone.ply").exists():
+        mesh_png = seg / "mesh.png"
+        render_mesh_png(seg / "bone.ply", mesh_png)
+        m = _manifest(seg)
+        parts.append("<h2>CT to bone mesh</h2><div class='grid'>"
+                     + "".join(_img(seg / "qa" / f"{v}.png", f"{v} QA") for v in ("axial", "coronal", "sagittal")
+                               if (seg / "qa" / f"{v}.png").exists()) + "</div>")
+        parts.append(_img(mesh_png, "mesh rendering"))
+        parts.append(_table(m.get("metrics", {}).get("mesh", {})) + _table(m.get("timings_s", {})))
+        if m.get("warnings"):
+            parts.append("<p>Warnings: " + html.escape("; ".join(m["warnings"])) + "</p>")
+    build = _manifest(outdir / "build")
+    if build:
+        parts.append("<h2>Covariance tree</h2>" + _table(build.get("metrics", {})))
+    reg = outdir / "register"
+    if (reg / "manifest.json").exists():
+        m = _manifest(reg).get("metrics", {})
+        verdict = "ok" if m.get("passed") else "failed"
+        parts.append(f"<h2>Registration <span class='{verdict}'>{'PASS' if m.get('passed') else 'FAIL'}</span></h2>")
+        if (reg / "residuals.png").exists():
+            parts.append(_img(reg / "residuals.png", "registration residuals"))
+        parts.append(_table({k: v for k, v in m.items() if k != "T_mesh_from_points"}))
+    ev = outdir / "evaluate"
+    if (ev / "metrics.json").exists():
+        parts.append("<h2>Fixture simulation</h2><div class='grid'>"
+                     + "".join(_img(ev / f"{n}.png", n) for n in ("distance", "ticks", "path") if (ev / f"{n}.png").exists())
+                     + "</div>" + _table(json.loads((ev / "metrics.json").read_text())))
+    return _write_page(outdir / "report.html", title, "".join(parts))
+
+
+def write_index(outdir: str | os.PathLike, records: list[dict]) -> Path:
+    """Write ``outdir/index.html`` for a batch: one row per scan, linking its report."""
+    outdir = Path(outdir)
+    rows = []
+    for r in records:
+        link = Path(r["outdir"]) / "report.html"
+        name = html.escape(Path(r["scan"]).name)
+        cell = f"<a href='{html.escape(os.path.relpath(link, outdir))}'>{name}</a>" if link.exists() else name
+        rows.append(f"<tr><td>{cell}</td><td class='{r['status']}'>{r['status']}</td>"
+                    f"<td>{_fmt(r.get('seconds'))}</td><td>{_fmt(r.get('faces'))}</td>"
+                    f"<td>{_fmt(r.get('penetration_max_mm'))}</td><td>{html.escape(r.get('error') or '')}</td></tr>")
+    body = ("<h1>ctfix batch</h1><table><tr><th>scan</th><th>status</th><th>s</th><th>faces</th>"
+            "<th>max penetration mm</th><th>error</th></tr>" + "".join(rows) + "</table>")
+    return _write_page(outdir / "index.html", "ctfix batch", body)
+
+
+def _write_page(path: Path, title: str, body: str) -> Path:
+    page = (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{STYLE}</style></head><body>{body}<script>{SCRIPT}</script></body></html>\n")
+    with atomic_file(path) as tmp:
+        tmp.write_text(page)
+    return path
