@@ -48,7 +48,10 @@ def test_run_end_to_end_and_resume(tmp_path, phantom_path):
         assert (out / rel).is_file(), rel
     for stage in ("segment", "build", "register", "evaluate"):
         assert len(json.loads((out / stage / "manifest.json").read_text())["stage_key"]) == 64
-    assert json.loads((out / "evaluate" / "metrics.json").read_text())["penetration_mm"]["max"] <= 0.05
+    metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
+    assert metrics["penetration_mm"]["max"] <= 0.05
+    # The fixture guards the registered mesh; the truth of the simulated scan measures what it protects.
+    assert "max" in metrics["penetration_true_mm"] and metrics["registration_error_mm_at_tip"] < 0.5
     second = json.loads(run_cli(*base, check=True).stdout)
     assert [v["status"] for v in second.values()] == ["skipped"] * 4
     changed = json.loads(run_cli(*base[:-1], "evaluate.duration_s=0.4", check=True).stdout)

@@ -109,7 +109,17 @@ def _register(p: Pipeline, mesh_path: Path, points: Path | None, folder: Path) -
         raise ProcessingError(points, f"registration failed: {'; '.join(reg.reasons)}")
 
 
-def _evaluate(p: Pipeline, tree_path: Path, folder: Path) -> None:
+def _registration_error(register_folder: Path) -> np.ndarray | None:
+    """True-from-registered mesh pose, when the register stage used a simulated scan."""
+    from ctfix.register.transform import load_json
+
+    truth, estimate = register_folder / "scan" / "points.truth.json", register_folder / "T_mesh_from_points.json"
+    if not (truth.exists() and estimate.exists()):
+        return None
+    return load_json(truth) @ np.linalg.inv(load_json(estimate))
+
+
+def _evaluate(p: Pipeline, tree_path: Path, register_folder: Path, folder: Path) -> None:
     from ctfix.control import ControlConfig
     from ctfix.covtree import CovarianceTree
     from ctfix.sim.run import SimConfig, simulate, write_outputs
@@ -117,7 +127,8 @@ def _evaluate(p: Pipeline, tree_path: Path, folder: Path) -> None:
     e = p.evaluate
     tree = CovarianceTree.load(tree_path)
     result = simulate(tree, SimConfig(scenario=e.scenario, duration_s=e.duration_s, seed=e.seed),
-                      ControlConfig(rate_hz=e.rate_hz, tool_radius_mm=e.tool_radius_mm, solver=e.solver))
+                      ControlConfig(rate_hz=e.rate_hz, tool_radius_mm=e.tool_radius_mm, solver=e.solver),
+                      T_true_from_registered=_registration_error(register_folder))
     write_outputs(result, tree.mesh, folder)
     manifest = Manifest(stage="evaluate", parameters=asdict(e), metrics=result.metrics)
     manifest.add_input("tree", tree_path)
@@ -168,7 +179,9 @@ def run_pipeline(pipeline: Pipeline, input_path: str | os.PathLike, outdir: str 
         elif stage == "register":
             inputs = {"mesh": sha256_path(mesh_path), "points": sha256_path(points) if points else "simulated"}
         else:
-            inputs = {"tree": sha256_path(tree_path)}
+            registered = outdir / "register" / "T_mesh_from_points.json"
+            inputs = {"tree": sha256_path(tree_path),
+                      "registration": sha256_path(registered) if registered.exists() else "none"}
         key = stage_key(stage, getattr(pipeline, stage), inputs)
         t0 = time.perf_counter()
         if not force and _is_done(folder, stage, key):
@@ -183,7 +196,7 @@ def run_pipeline(pipeline: Pipeline, input_path: str | os.PathLike, outdir: str 
         elif stage == "register":
             _register(pipeline, mesh_path, points, folder)
         else:
-            _evaluate(pipeline, tree_path, folder)
+            _evaluate(pipeline, tree_path, outdir / "register", folder)
         _record_key(folder, key)
         report[stage] = {"status": "ran", "seconds": time.perf_counter() - t0, "folder": str(folder)}
     from ctfix.pipeline.report import write_report

@@ -67,8 +67,14 @@ class SimResult:
 
 
 def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: ControlConfig = ControlConfig(),
-             geometry: MarkIGeometry = MarkIGeometry(), scenario: Scenario | None = None) -> SimResult:
+             geometry: MarkIGeometry = MarkIGeometry(), scenario: Scenario | None = None,
+             T_true_from_registered: np.ndarray | None = None) -> SimResult:
     """Simulate ``config.scenario`` (or the given ``scenario``) against the mesh of ``tree``.
+
+    With ``T_true_from_registered`` (the registration's error: the true mesh pose from
+    the registered one), the fixture guards the registered mesh while the phantom sits at
+    its true pose, and ``penetration_true_mm`` measures the tip against the truth: what
+    the registered fixture really protects.
 
     The mesh is placed in the robot's workspace by a translation that puts the
     scenario's start point at the robot's home tip position; ``tip_mm`` is reported back
@@ -100,7 +106,8 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
     controller = FixtureController(model, fixtures, control)
     dt = control.dt
     n = int(round(config.duration_s / dt))
-    out = {k: np.zeros(n) for k in ("t", "sd", "mode", "rows", "tick_us", "fail", "lateral")}
+    out = {k: np.zeros(n) for k in ("t", "sd", "sd_true", "mode", "rows", "tick_us", "fail", "lateral")}
+    E = np.eye(4) if T_true_from_registered is None else np.asarray(T_true_from_registered, float)
     q_log, tip_log = np.zeros((n, 5)), np.zeros((n, 3))
     seg, seg_start = 0, 0.0
     r = control.tool_radius_mm
@@ -124,6 +131,8 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
         tip_mesh = T_mesh_from_robot[:3, :3] @ tip_true + T_mesh_from_robot[:3, 3]
         out["t"][i] = t + dt
         out["sd"][i] = tree.closest_point(tip_mesh).signed_distance
+        if T_true_from_registered is not None:
+            out["sd_true"][i] = tree.closest_point(E[:3, :3] @ tip_mesh + E[:3, 3]).signed_distance
         out["mode"][i] = 1 if res.mode == FIXTURE else 0
         out["rows"][i] = res.rows
         out["tick_us"][i] = res.elapsed_s * 1e6
@@ -137,6 +146,11 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
         "tool_radius_mm": r, "faces": tree.topology.n_faces,
         "tick_us": {"median": float(np.median(out["tick_us"])), "p99": float(np.percentile(out["tick_us"], 99)),
                     "max": float(out["tick_us"].max())},
+        **({} if T_true_from_registered is None else {"penetration_true_mm": {
+            "max": float(np.maximum(r - out["sd_true"], 0.0).max()),
+            "mean": float(np.maximum(r - out["sd_true"], 0.0).mean())},
+            "registration_error_mm_at_tip": float(np.linalg.norm(
+                (E[:3, :3] - np.eye(3)) @ tip_log.mean(axis=0) + E[:3, 3]))}),
         "penetration_mm": {"max": float(penetration.max()), "mean": float(penetration.mean()),
                            "ticks_penetrating": int((penetration > 0).sum())},
         "min_signed_distance_mm": float(out["sd"].min()),
