@@ -1,6 +1,7 @@
 """Pipeline files and ctfix run: validation, end to end on the phantom, resume."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -59,6 +60,31 @@ def test_run_end_to_end_and_resume(tmp_path, phantom_path):
         ["skipped", "skipped", "skipped", "ran"]
     forced = json.loads(run_cli(*base, "--force", check=True).stdout)
     assert [v["status"] for v in forced.values()] == ["ran"] * 4
+
+
+def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    exe = Path(sys.executable).with_name("ctfix")
+    proc = subprocess.Popen([str(exe), "run", str(ROOT / "pipelines" / "default.toml"), str(phantom_path), "-o", str(out),
+                             "--set", "evaluate.duration_s=0.2", "-q"])
+    time.sleep(2.0)  # somewhere in the first stages
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    from ctfix.pipeline.run import OUTPUTS
+
+    for stage, names in OUTPUTS.items():  # whatever is visible is complete
+        if (out / stage / "manifest.json").exists():
+            assert all((out / stage / n).exists() for n in names), stage
+    done = json.loads(run_cli("run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--set",
+                              "evaluate.duration_s=0.2", "--json", check=True).stdout)
+    assert all(v["status"] in ("ran", "skipped") for v in done.values())
+    assert (out / "evaluate" / "metrics.json").is_file() and (out / "report.html").is_file()
+    assert not [p for p in out.rglob(".*.tmp*")]  # the killed run's staging is gone
 
 
 def test_a_failing_stage_keeps_the_finished_ones_and_resumes(tmp_path, phantom_path):

@@ -31,6 +31,19 @@ OUTPUTS = {
 }
 
 
+def remove_stale_staging(outdir: Path) -> None:
+    """Delete staging files and folders a killed run left behind (``.<name>.*.tmp*``); a run that was
+    stopped by Ctrl-C already removed its own."""
+    import shutil
+
+    for folder in [outdir, *[p for p in outdir.iterdir() if p.is_dir() and not p.name.startswith(".")]]:
+        for stale in folder.glob(".*.tmp*"):
+            if stale.is_dir():
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                stale.unlink(missing_ok=True)
+
+
 def stage_key(stage: str, params, inputs: dict[str, str]) -> str:
     """Hash of a stage's parameters and its inputs' SHA-256."""
     blob = json.dumps({"stage": stage, "params": asdict(params) if params is not None else None,
@@ -167,6 +180,7 @@ def run_pipeline(pipeline: Pipeline, input_path: str | os.PathLike, outdir: str 
     points = None if points is None else Path(points)
     notify = progress or (lambda stage, what: None)
     outdir.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(outdir)
     report: dict[str, dict] = {}
     mesh_path = outdir / "segment" / "bone.ply"
     tree_path = outdir / "build" / "tree.npz"
