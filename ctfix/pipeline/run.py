@@ -32,8 +32,9 @@ OUTPUTS = {
 
 
 def remove_stale_staging(outdir: Path) -> None:
-    """Delete staging files and folders a killed run left behind (``.<name>.*.tmp*``); a run that was
-    stopped by Ctrl-C already removed its own."""
+    """Delete staging files and folders a killed run left behind (``.<name>.*.tmp*``).
+
+    A run stopped by Ctrl-C removes its own; SIGKILL gives it no chance to."""
     import shutil
 
     for folder in [outdir, *[p for p in outdir.iterdir() if p.is_dir() and not p.name.startswith(".")]]:
