@@ -33,6 +33,14 @@ def sha256_path(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def read_manifest(folder: str | os.PathLike) -> dict:
+    """The ``manifest.json`` in ``folder`` as a dict, or ``{}`` when it is missing or unreadable."""
+    try:
+        return json.loads((Path(folder) / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for name in _PACKAGES:

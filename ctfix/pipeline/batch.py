@@ -20,6 +20,7 @@ from typing import Callable
 
 from ctfix.atomic import atomic_file
 from ctfix.ct.ingest import is_image_file
+from ctfix.manifest import read_manifest
 
 SUMMARY_FIELDS = ("scan", "status", "error", "seconds", "stages_run", "faces", "hausdorff_mm",
                   "registration_rms_mm", "penetration_max_mm", "tick_p99_us", "outdir")
@@ -73,13 +74,10 @@ def run_one(pipeline_path: str, overrides: list[str], scan: str, outdir: str) ->
 
 
 def _figures(outdir: Path) -> dict:
-    def manifest(stage):
-        try:
-            return json.loads((outdir / stage / "manifest.json").read_text()).get("metrics", {})
-        except (OSError, ValueError):
-            return {}
+    def metrics(stage):
+        return read_manifest(outdir / stage).get("metrics", {})
 
-    seg, reg, ev = manifest("segment").get("mesh", {}), manifest("register"), manifest("evaluate")
+    seg, reg, ev = metrics("segment").get("mesh", {}), metrics("register"), metrics("evaluate")
     return {"faces": seg.get("faces"), "hausdorff_mm": seg.get("hausdorff_mm"),
             "registration_rms_mm": reg.get("residual_rms_mm"),
             "penetration_max_mm": ev.get("penetration_mm", {}).get("max"),

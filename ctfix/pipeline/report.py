@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ctfix.atomic import atomic_file
+from ctfix.manifest import read_manifest
 
 STYLE = """body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
 h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;margin-top:1.6em}
@@ -80,13 +81,6 @@ def render_mesh_png(mesh_path: Path, png_path: Path, max_faces: int = 20000) -> 
     plt.close(fig)
 
 
-def _manifest(folder: Path) -> dict:
-    try:
-        return json.loads((folder / "manifest.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
 def write_report(outdir: str | os.PathLike, title: str) -> Path:
     """Write ``outdir/report.html`` for a ``ctfix run`` folder."""
     outdir = Path(outdir)
@@ -95,7 +89,7 @@ def write_report(outdir: str | os.PathLike, title: str) -> Path:
     if (seg / "bone.ply").exists():
         mesh_png = seg / "mesh.png"
         render_mesh_png(seg / "bone.ply", mesh_png)
-        m = _manifest(seg)
+        m = read_manifest(seg)
         parts.append("<h2>CT to bone mesh</h2><div class='grid'>"
                      + "".join(_img(seg / "qa" / f"{v}.png", f"{v} QA") for v in ("axial", "coronal", "sagittal")
                                if (seg / "qa" / f"{v}.png").exists()) + "</div>")
@@ -103,12 +97,12 @@ def write_report(outdir: str | os.PathLike, title: str) -> Path:
         parts.append(_table(m.get("metrics", {}).get("mesh", {})) + _table(m.get("timings_s", {})))
         if m.get("warnings"):
             parts.append("<p>Warnings: " + html.escape("; ".join(m["warnings"])) + "</p>")
-    build = _manifest(outdir / "build")
+    build = read_manifest(outdir / "build")
     if build:
         parts.append("<h2>Covariance tree</h2>" + _table(build.get("metrics", {})))
     reg = outdir / "register"
     if (reg / "manifest.json").exists():
-        m = _manifest(reg).get("metrics", {})
+        m = read_manifest(reg).get("metrics", {})
         verdict = "ok" if m.get("passed") else "failed"
         parts.append(f"<h2>Registration <span class='{verdict}'>{'PASS' if m.get('passed') else 'FAIL'}</span></h2>")
         if (reg / "residuals.png").exists():

@@ -20,7 +20,7 @@ import numpy as np
 
 from ctfix.atomic import atomic_file, staged_dir
 from ctfix.errors import ProcessingError
-from ctfix.manifest import Manifest, sha256_path
+from ctfix.manifest import Manifest, read_manifest, sha256_path
 from ctfix.pipeline.schema import Pipeline
 
 OUTPUTS = {
@@ -53,10 +53,7 @@ def stage_key(stage: str, params, inputs: dict[str, str]) -> str:
 
 
 def _is_done(folder: Path, stage: str, key: str) -> bool:
-    try:
-        recorded = json.loads((folder / "manifest.json").read_text()).get("stage_key")
-    except (OSError, ValueError):
-        return False
+    recorded = read_manifest(folder).get("stage_key")
     return recorded == key and all((folder / name).exists() for name in OUTPUTS[stage])
 
 

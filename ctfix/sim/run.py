@@ -141,14 +141,14 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
             out["lateral"][i] = np.linalg.norm(axis.lateral_error(tip_true))
         q_log[i], tip_log[i] = q, tip_mesh
     penetration = np.maximum(r - out["sd"], 0.0)
+    penetration_true = np.maximum(r - out["sd_true"], 0.0)
     metrics = {
         "scenario": scenario.name, "ticks": n, "rate_hz": control.rate_hz, "solver": control.solver,
         "tool_radius_mm": r, "faces": tree.topology.n_faces,
         "tick_us": {"median": float(np.median(out["tick_us"])), "p99": float(np.percentile(out["tick_us"], 99)),
                     "max": float(out["tick_us"].max())},
         **({} if T_true_from_registered is None else {"penetration_true_mm": {
-            "max": float(np.maximum(r - out["sd_true"], 0.0).max()),
-            "mean": float(np.maximum(r - out["sd_true"], 0.0).mean())},
+            "max": float(penetration_true.max()), "mean": float(penetration_true.mean())},
             "registration_error_mm_at_tip": float(np.linalg.norm(
                 (E[:3, :3] - np.eye(3)) @ tip_log.mean(axis=0) + E[:3, 3]))}),
         "penetration_mm": {"max": float(penetration.max()), "mean": float(penetration.mean()),
