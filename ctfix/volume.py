@@ -150,7 +150,7 @@ def write_image(array: np.ndarray, affine: np.ndarray, path: str | os.PathLike) 
     """
     path = Path(path)
     if array.dtype == bool:
-        array = array.astype(np.uint8)
+        array = array.view(np.uint8)  # same bytes: no copy of a volume-sized mask
     with atomic_file(path) as tmp:
         sitk.WriteImage(to_itk(array, affine), str(tmp), useCompression=True)
     return path

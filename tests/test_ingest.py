@@ -135,6 +135,34 @@ def test_nifti_nrrd_mha_round_trip(tmp_path):
         np.testing.assert_allclose(w.affine, v.affine, atol=1e-4)
 
 
+@pytest.mark.parametrize("dtype, slope, inter", [("<i2", 1.0, 0.0), (">i2", 1.0, 0.0), ("<u2", 1.0, -1024.0),
+                                                 ("<f4", 0.5, -1000.0), (">f8", 2.0, 10.0)])
+def test_nifti_voxels_and_scaling_match_itk(tmp_path, dtype, slope, inter):
+    # ctfix reads NIfTI voxels with nibabel and geometry with ITK: both must agree with
+    # ITK's own reading of the file, whatever the stored type, byte order and scaling.
+    import nibabel
+
+    rng = np.random.default_rng(3)
+    stored = rng.integers(0, 3000, size=(7, 6, 5)).astype(dtype)
+    c, s = np.cos(0.3), np.sin(0.3)
+    affine = np.eye(4)
+    affine[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([0.7, 0.8, 1.5])
+    affine[:3, 3] = (12.0, -3.0, 40.0)
+    image = nibabel.Nifti1Image(stored, affine)
+    image.header.set_data_dtype(np.dtype(dtype))
+    image.header.set_slope_inter(slope, inter)
+    path = tmp_path / "scaled.nii.gz"
+    nibabel.save(image, str(path))
+    v = read_volume(path)
+    itk = sitk.ReadImage(str(path))
+    expected = np.clip(np.rint(sitk.GetArrayFromImage(itk).astype(np.float64)), -32768, 32767)
+    np.testing.assert_array_equal(v.hu, expected)
+    assert v.hu.dtype == np.int16
+    from ctfix.volume import affine_from_itk
+
+    np.testing.assert_allclose(v.affine, affine_from_itk(itk.GetSpacing(), itk.GetOrigin(), itk.GetDirection()))
+
+
 def test_shared_phantom_dicom(shared_data):
     v = read_volume(shared_data / "ct" / "phantom_head_dicom")
     assert v.hu.shape == (28, 512, 512)

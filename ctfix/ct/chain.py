@@ -15,7 +15,7 @@ import numpy as np
 
 from ctfix.atomic import staged_dir
 from ctfix.ct.ingest import read_volume
-from ctfix.ct.qa import write_overlays
+from ctfix.ct.qa import cut_slices, write_overlays
 from ctfix.ct.repair import RepairParams, decimate_and_repair
 from ctfix.ct.segment import SegmentParams, segment_bone
 from ctfix.ct.surface import SurfaceParams, extract_surface
@@ -95,10 +95,16 @@ def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: 
     notify("surface")
     with manifest.timer("surface"):
         raw, surf_stats = extract_surface(volume, mask, config.surface, hu_floor=config.segment.hu_min)
+        qa = cut_slices(volume, raw)
     manifest.metrics["surface"] = surf_stats
+    # Mesh repair needs neither the CT nor the mask: keep the QA slices and the mask's
+    # bits (1/8 of its bytes), so the mesh stages run beside no volume-sized array.
+    mask_shape, mask_affine, mask_bits = mask.data.shape, mask.affine, np.packbits(mask.data)
+    del volume, mask
     notify("repair")
     with manifest.timer("repair"):
-        mesh, report = decimate_and_repair(raw, config.repair, oriented=True)
+        mesh, report = decimate_and_repair(raw, config.repair, marching_cubes=True)
+    del raw
     # STL and PLY store float32: round once here so every written file, and the hash that
     # later stages check, hold the same coordinates (the rounding is ~1e-5 mm).
     mesh = Mesh(mesh.vertices.astype(np.float32).astype(np.float64), mesh.faces)
@@ -107,12 +113,13 @@ def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: 
     with staged_dir(outdir) as tmp:
         notify("qa")
         with manifest.timer("qa"):
-            write_overlays(volume, mesh, tmp / "qa")
+            write_overlays(qa, mesh, tmp / "qa")
         notify("write")
         with manifest.timer("write"):
             save_mesh(mesh, tmp / "bone.stl")
             save_mesh(mesh, tmp / "bone.ply")
-            write_image(mask.data, mask.affine, tmp / "mask.nii.gz")
+            mask_data = np.unpackbits(mask_bits, count=int(np.prod(mask_shape))).reshape(mask_shape).view(bool)
+            write_image(mask_data, mask_affine, tmp / "mask.nii.gz")
         manifest.outputs = {"mesh_stl": "bone.stl", "mesh_ply": "bone.ply", "mask": "mask.nii.gz",
                             "qa": ["qa/axial.png", "qa/coronal.png", "qa/sagittal.png"],
                             "mesh_sha256": mesh.sha256()}

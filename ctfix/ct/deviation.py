@@ -8,18 +8,26 @@ import open3d as o3d
 from ctfix.mesh import Mesh
 
 
+def _face_areas(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
+    # In chunks: a (faces, 3, 3) gather of a CT-sized mesh would be ~100 MB per million faces.
+    area = np.empty(len(faces))
+    for s in range(0, len(faces), chunk):
+        tri = vertices[faces[s:s + chunk]]
+        area[s:s + chunk] = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return area
+
+
 def surface_samples(mesh: Mesh, n_samples: int, seed: int = 0) -> np.ndarray:
     """All vertices plus ``n_samples`` area-uniform points on the faces, (N, 3) LPS mm."""
     rng = np.random.default_rng(seed)
-    tri = mesh.vertices[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = _face_areas(mesh.vertices, mesh.faces)
     if n_samples <= 0 or area.sum() <= 0:
         return mesh.vertices.copy()
-    face = rng.choice(len(tri), size=n_samples, p=area / area.sum())
+    face = rng.choice(len(area), size=n_samples, p=area / area.sum())
     r1, r2 = rng.random(n_samples), rng.random(n_samples)
     flip = r1 + r2 > 1
     r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
-    t = tri[face]
+    t = mesh.vertices[mesh.faces[face]]
     pts = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
     return np.vstack([mesh.vertices, pts])
 

@@ -301,12 +301,6 @@ def _resample_to_uniform(stack: np.ndarray, geometry: SliceGeometry, target_step
     return out, n_out
 
 
-def _to_int16_hu(path, values: np.ndarray) -> np.ndarray:
-    if not np.all(np.isfinite(values)):
-        raise InputError(path, "image contains non-finite values (NaN or infinity)")
-    return np.clip(np.rint(values), -32768, 32767).astype(np.int16)
-
-
 def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None, strict: bool = False,
                       max_bytes: int | None = None) -> Volume:
     """Read one DICOM series from a folder.
@@ -384,7 +378,7 @@ def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None, 
     if meta["slice_thickness_mm"] is not None and abs(meta["slice_thickness_mm"] - step) > 0.05:
         warnings.append(f"SliceThickness {meta['slice_thickness_mm']:g} mm differs from the slice "
                         f"spacing {step:.3f} mm (overlapping or gapped slices); spacing is used")
-    return Volume(hu=_to_int16_hu(folder, stack), affine=affine, meta=meta)
+    return Volume(hu=_array_to_int16_hu(folder, stack, 1.0, 0.0), affine=affine, meta=meta)
 
 
 def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Volume:
@@ -408,55 +402,81 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
     if reader.GetNumberOfComponents() != 1:
         raise InputError(path, f"expected a scalar volume, got {reader.GetNumberOfComponents()} components")
     _check_memory(path, int(np.prod(size)), max_bytes)
-    try:
-        image = reader.Execute()
-    except RuntimeError as exc:
-        raise InputError(path, f"cannot read image data, truncated or corrupt ({_itk_reason(exc)})") from None
     if ".nii" in path.name.lower():
-        _check_nifti_complete(path)
-    array = sitk.GetArrayViewFromImage(image)
-    if np.issubdtype(array.dtype, np.floating) and ".nii" in path.name.lower():
-        _check_nifti_finite(path)
-    affine = affine_from_itk(image.GetSpacing(), image.GetOrigin(), image.GetDirection())
-    meta = {"source": str(path), "format": path.name.split(".", 1)[-1].lower(), "gantry_tilt_deg": 0.0,
-            "resampled": False, "slice_spacing_mm": float(image.GetSpacing()[2]), "warnings": []}
-    if np.issubdtype(array.dtype, np.floating):
-        hu = _to_int16_hu(path, array)
+        hu = _read_nifti_hu(path)
+        spacing, origin, direction = reader.GetSpacing(), reader.GetOrigin(), reader.GetDirection()
     else:
-        lo, hi = int(array.min()), int(array.max())
-        if lo < -32768 or hi > 32767:
-            raise InputError(path, f"values {lo}..{hi} do not fit Hounsfield units in int16")
-        hu = array.astype(np.int16)
+        try:
+            image = reader.Execute()
+        except RuntimeError as exc:
+            raise InputError(path, f"cannot read image data, truncated or corrupt ({_itk_reason(exc)})") from None
+        hu = _array_to_int16_hu(path, sitk.GetArrayViewFromImage(image), 1.0, 0.0)
+        spacing, origin, direction = image.GetSpacing(), image.GetOrigin(), image.GetDirection()
+        del image
+    affine = affine_from_itk(spacing, origin, direction)
+    meta = {"source": str(path), "format": path.name.split(".", 1)[-1].lower(), "gantry_tilt_deg": 0.0,
+            "resampled": False, "slice_spacing_mm": float(spacing[2]), "warnings": []}
     return Volume(hu=hu, affine=affine, meta=meta)
 
 
-def _check_nifti_complete(path: Path) -> None:
-    # ITK's NIfTI reader zero-fills a truncated file without a word; count the payload.
+def _read_nifti_hu(path: Path) -> np.ndarray:
+    """NIfTI voxels as int16 HU ``[z, y, x]``, read once into one buffer.
+
+    Geometry comes from ITK's header reader, voxels from nibabel: ITK's NIfTI reader holds
+    two copies of the volume while reading, zero-fills a truncated file and turns NaN into
+    0, all without a word; nibabel reads the payload into one buffer and reports a short file.
+    """
     import gzip
+    import zlib
 
     import nibabel
 
-    header = nibabel.load(str(path)).header
-    expected = int(header.get_data_offset()) + int(np.prod(header.get_data_shape())) * header.get_data_dtype().itemsize
-    opener = gzip.open if path.name.lower().endswith(".gz") else open
-    size = 0
     try:
-        with opener(path, "rb") as fh:
-            while chunk := fh.read(1 << 24):
-                size += len(chunk)
-    except (EOFError, OSError, gzip.BadGzipFile) as exc:
-        raise InputError(path, f"truncated or corrupt file ({exc})") from None
-    if size < expected:
-        raise InputError(path, f"truncated file: {size:,} bytes of image data, {expected:,} expected")
+        image = nibabel.load(str(path))  # parses the header only
+        proxy = image.dataobj
+        # The proxy's offset, not the header's: dcm2niix may store vox_offset 0 in a .nii.
+        slope, inter, offset = float(proxy.slope), float(proxy.inter), int(proxy.offset)
+        shape, dtype = tuple(int(n) for n in proxy.shape), proxy.dtype
+        raw = np.empty(int(np.prod(shape)), dtype)
+        buffer = memoryview(raw.view(np.uint8))
+        # Chunked readinto: a gzip stream's readinto would first read the whole payload
+        # into a temporary bytes object, a second copy of the volume.
+        with (gzip.open if path.name.lower().endswith(".gz") else open)(path, "rb") as fh:
+            fh.seek(offset)
+            filled = 0
+            while filled < len(buffer) and (n := fh.readinto(buffer[filled:filled + (1 << 24)])):
+                filled += n
+    except (OSError, EOFError, ValueError, zlib.error, gzip.BadGzipFile) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(path, f"truncated or corrupt file ({reason[:200]})") from None
+    if filled < len(buffer):
+        raise InputError(path, f"truncated file: {filled:,} bytes of image data, {len(buffer):,} expected")
+    raw = raw.reshape(shape[:3], order="F")  # NIfTI stores x fastest; trailing unit dimensions go
+    if not raw.dtype.isnative:
+        raw = raw.byteswap(inplace=True).view(raw.dtype.newbyteorder("="))
+    return _array_to_int16_hu(path, raw.T, slope, inter)
 
 
-def _check_nifti_finite(path: Path) -> None:
-    # ITK's NIfTI reader turns NaN into 0 without a word; read the stored values directly.
-    import nibabel
+def _array_to_int16_hu(path, values: np.ndarray, slope: float, inter: float, planes: int = 16) -> np.ndarray:
+    """``rint(values * slope + inter)`` as int16 ``[z, y, x]``, a few planes at a time.
 
-    raw = np.asanyarray(nibabel.load(str(path)).dataobj)
-    if not np.all(np.isfinite(raw)):
-        raise InputError(path, "image contains non-finite values (NaN or infinity)")
+    Stored int16 without scaling is returned as it is, not copied. Scaled or floating
+    values are clipped to the int16 range; unscaled integers outside it are refused.
+    """
+    if values.dtype == np.int16 and slope == 1.0 and inter == 0.0:
+        return values if values.flags.writeable else values.copy()
+    scaled = slope != 1.0 or inter != 0.0 or np.issubdtype(values.dtype, np.floating)
+    if not scaled:
+        lo, hi = int(values.min()), int(values.max())
+        if lo < -32768 or hi > 32767:
+            raise InputError(path, f"values {lo}..{hi} do not fit Hounsfield units in int16")
+    out = np.empty(values.shape, np.int16)
+    for z in range(0, values.shape[0], planes):
+        chunk = values[z:z + planes].astype(np.float64) * slope + inter
+        if not np.all(np.isfinite(chunk)):
+            raise InputError(path, "image contains non-finite values (NaN or infinity)")
+        out[z:z + planes] = np.clip(np.rint(chunk), -32768, 32767)
+    return out
 
 
 def _itk_reason(exc: Exception) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -22,34 +23,58 @@ _VIEWS = {
 }
 
 
-def overlay_slice(volume: Volume, mesh: Mesh, view: str, index: int | None = None,
-                  min_pixels: int = 512, max_pixels: int = 1600) -> np.ndarray:
+@dataclass(frozen=True)
+class QASlices:
+    """The CT slices the overlays show, cut so the volume can be freed before meshing ends.
+
+    Attributes
+    ----------
+    slices : dict
+        View name -> ``(index, image)``: the slice index along the view's cut axis and
+        the 2D HU array, in the volume's ``[z, y, x]`` axes minus the cut one.
+    affine : numpy.ndarray
+        4x4 voxel (i, j, k) to LPS mm of the volume the slices came from.
+    """
+
+    slices: dict
+    affine: np.ndarray
+
+
+def cut_slices(volume: Volume, mesh: Mesh) -> QASlices:
+    """Copy the axial, coronal and sagittal slices through the mesh's median vertex."""
+    verts_zyx = volume.lps_to_index(mesh.vertices)[:, ::-1]
+    slices = {}
+    for view, (axis, _, _, _) in _VIEWS.items():
+        index = int(np.clip(np.rint(np.median(verts_zyx[:, axis])), 0, volume.hu.shape[axis] - 1))
+        slices[view] = (index, np.take(volume.hu, index, axis=axis).copy())
+    return QASlices(slices, volume.affine.copy())
+
+
+def overlay_slice(qa: QASlices, mesh: Mesh, view: str, min_pixels: int = 512, max_pixels: int = 1600) -> np.ndarray:
     """Render one CT slice with the mesh contour, as a BGR uint8 image in mm aspect.
 
     Parameters
     ----------
-    volume : Volume
-        The CT.
+    qa : QASlices
+        The slices (see :func:`cut_slices`).
     mesh : Mesh
         Mesh in the volume's LPS mm frame.
     view : str
         ``"axial"``, ``"coronal"`` or ``"sagittal"``.
-    index : int, optional
-        Slice index along the cut axis; default through the mesh's centre.
     min_pixels, max_pixels : int
         The shorter side is drawn with about ``min_pixels`` pixels, unless that would
         make the longer side exceed ``max_pixels``.
     """
     axis, row_ax, col_ax, flip = _VIEWS[view]
-    verts_zyx = volume.lps_to_index(mesh.vertices)[:, ::-1]
-    if index is None:
-        index = int(np.clip(np.rint(np.median(verts_zyx[:, axis])), 0, volume.hu.shape[axis] - 1))
-    img = np.take(volume.hu, index, axis=axis).astype(np.float32)
+    index, hu = qa.slices[view]
+    inv = np.linalg.inv(qa.affine)
+    verts_zyx = (mesh.vertices @ inv[:3, :3].T + inv[:3, 3])[:, ::-1]
+    img = hu.astype(np.float32)
     if row_ax > col_ax:
         img = img.T
     lo, hi = WINDOW_HU
     gray = np.clip((img - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
-    spacing_zyx = volume.spacing_mm[::-1]
+    spacing_zyx = np.linalg.norm(qa.affine[:3, :3], axis=0)[::-1]
     h_mm, w_mm = gray.shape[0] * spacing_zyx[row_ax], gray.shape[1] * spacing_zyx[col_ax]
     # Output pixels per mm: the shorter side gets min_pixels, the longer at most max_pixels.
     per_mm = min(min_pixels / min(h_mm, w_mm), max_pixels / max(h_mm, w_mm))
@@ -78,13 +103,19 @@ def overlay_slice(volume: Volume, mesh: Mesh, view: str, index: int | None = Non
     return out
 
 
-def write_overlays(volume: Volume, mesh: Mesh, folder: str | os.PathLike) -> dict[str, Path]:
-    """Write ``axial.png``, ``coronal.png`` and ``sagittal.png`` into ``folder``."""
+def write_overlays(qa: QASlices | Volume, mesh: Mesh, folder: str | os.PathLike) -> dict[str, Path]:
+    """Write ``axial.png``, ``coronal.png`` and ``sagittal.png`` into ``folder``.
+
+    ``qa`` is a :class:`QASlices` or a whole :class:`~ctfix.volume.Volume` (then cut
+    through the mesh's median vertex).
+    """
+    if isinstance(qa, Volume):
+        qa = cut_slices(qa, mesh)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     paths = {}
     for view in _VIEWS:
-        image = overlay_slice(volume, mesh, view)
+        image = overlay_slice(qa, mesh, view)
         path = folder / f"{view}.png"
         with atomic_file(path) as tmp:
             if not cv2.imwrite(str(tmp), image):

@@ -14,8 +14,7 @@ import fast_simplification
 import manifold3d
 import numpy as np
 import trimesh
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+from numba import njit
 
 from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
 from ctfix.errors import ProcessingError
@@ -44,6 +43,9 @@ class RepairParams:
         Boundary loops up to this many edges are filled.
     n_samples : int
         Surface samples per side when measuring the deviation.
+    block_faces : int
+        Components above this many faces are decimated in slabs of this size, which
+        bounds the decimator's working memory (see :func:`_simplify`).
     """
 
     target_faces: int | None = None
@@ -52,6 +54,7 @@ class RepairParams:
     min_component_mm3: float = 1.0
     max_hole_edges: int = 64
     n_samples: int = 100_000
+    block_faces: int = 250_000
 
 
 def to_manifold(mesh: Mesh) -> manifold3d.Manifold:
@@ -60,33 +63,93 @@ def to_manifold(mesh: Mesh) -> manifold3d.Manifold:
                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
 
 
+@njit(cache=True)
+def _half_edges_paired(faces, n_vertices):
+    keys = np.empty(3 * faces.shape[0], np.int64)
+    for f in range(faces.shape[0]):
+        for e in range(3):
+            keys[3 * f + e] = faces[f, e] * np.int64(n_vertices) + faces[f, (e + 1) % 3]
+    keys.sort()
+    for k in range(len(keys)):
+        if k > 0 and keys[k] == keys[k - 1]:
+            return False  # an edge walked twice the same way: non-manifold or inconsistent
+        i, j = keys[k] // n_vertices, keys[k] % n_vertices
+        twin = j * np.int64(n_vertices) + i
+        at = np.searchsorted(keys, twin)
+        if at == len(keys) or keys[at] != twin:
+            return False  # an open edge, or one whose neighbour winds the other way
+    return True
+
+
 def is_closed_manifold(mesh: Mesh) -> bool:
     """Every edge in exactly two faces, winding consistent, and manifold3d accepts it.
 
-    manifold3d alone is not enough: it merges coincident vertices before checking, so it
-    passes a mesh whose index topology still has open edges.
+    The index test (each directed edge once, its reverse once) comes first: manifold3d
+    merges coincident vertices before checking, so it passes a mesh whose index topology
+    still has open edges.
     """
-    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False, validate=False)
-    return bool(tm.is_watertight and tm.is_winding_consistent
-                and to_manifold(mesh).status() == manifold3d.Error.NoError)
+    if mesh.n_faces == 0 or not _half_edges_paired(mesh.faces, len(mesh.vertices)):
+        return False
+    return to_manifold(mesh).status() == manifold3d.Error.NoError
+
+
+@njit(cache=True)
+def _components_kernel(faces, n_vertices):
+    parent = np.arange(n_vertices)
+    for f in range(faces.shape[0]):
+        for e in range(1, 3):
+            a, b = faces[f, 0], faces[f, e]
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+    vertex_label = np.full(n_vertices, -1, np.int64)
+    n = 0
+    for v in range(n_vertices):
+        root = v
+        while parent[root] != root:
+            root = parent[root]
+        if root == v:
+            vertex_label[v] = n
+            n += 1
+        else:
+            vertex_label[v] = vertex_label[root]  # roots are the smallest id of their set
+    labels = np.empty(faces.shape[0], np.int64)
+    for f in range(faces.shape[0]):
+        labels[f] = vertex_label[faces[f, 0]]
+    return labels
 
 
 def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
-    """Connected components of a triangle mesh: ``(count, label per face)``."""
+    """Connected components of a triangle mesh: ``(count, label per face)``.
+
+    Labels are ``0 .. count - 1`` over the components that have faces.
+    """
     if len(faces) == 0:
         return 0, np.zeros(0, np.int64)
-    rows = np.repeat(faces[:, 0], 2)
-    cols = faces[:, 1:].ravel()
-    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
-    n, vertex_label = connected_components(graph, directed=False)
-    return n, vertex_label[faces[:, 0]]
+    labels = _components_kernel(np.ascontiguousarray(faces), int(n_vertices))
+    used, labels = np.unique(labels, return_inverse=True)
+    return len(used), labels.ravel()
+
+
+@njit(cache=True)
+def _volumes_kernel(vertices, faces, labels, n):
+    six_v = np.zeros(n)
+    for f in range(faces.shape[0]):
+        a, b, c = vertices[faces[f, 0]], vertices[faces[f, 1]], vertices[faces[f, 2]]
+        six_v[labels[f]] += (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
+                             + a[2] * (b[0] * c[1] - b[1] * c[0]))
+    return six_v / 6.0
 
 
 def signed_volumes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     """Enclosed volume of each of ``n`` labelled components (negative when inward-facing)."""
-    tri = vertices[faces]
-    six_v = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
-    return np.bincount(labels, weights=six_v, minlength=n) / 6.0
+    return _volumes_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces),
+                           np.ascontiguousarray(labels, np.int64), int(n))
 
 
 def _orient_components_outward(mesh: Mesh) -> Mesh:
@@ -121,6 +184,38 @@ def _orient_components_outward(mesh: Mesh) -> Mesh:
     return Mesh(mesh.vertices, faces)
 
 
+@njit(cache=True)
+def _sorted_face_keys(faces, n_vertices):
+    keys = np.empty(faces.shape[0], np.int64)
+    even = np.empty(faces.shape[0], np.bool_)
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        lo, hi = min(a, min(b, c)), max(a, max(b, c))
+        mid = a + b + c - lo - hi
+        keys[f] = (lo * np.int64(n_vertices) + mid) * n_vertices + hi
+        # Winding parity: rotated to start at its smallest vertex, the face is "even"
+        # when the middle vertex comes next.
+        nxt = b if lo == a else (c if lo == b else a)
+        even[f] = nxt == mid
+    return keys, even
+
+
+@njit(cache=True)
+def _keep_unique_faces(keys, even, order):
+    keep = np.zeros(len(keys), np.bool_)
+    start = 0
+    while start < len(order):
+        stop, n_even = start, 0
+        while stop < len(order) and keys[order[stop]] == keys[order[start]]:
+            n_even += even[order[stop]]
+            stop += 1
+        # One of identical faces is kept; a fin (both windings present) goes entirely.
+        if n_even == 0 or n_even == stop - start:
+            keep[order[start]] = True
+        start = stop
+    return keep
+
+
 def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
     """Keep one of each set of identical faces; remove both sides of a zero-volume fin.
 
@@ -128,43 +223,53 @@ def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
     itself (edge collapse leaves them where a thin tube was): keeping one would leave an
     open flap, removing both closes the surface.
     """
-    key = np.sort(faces, axis=1)
-    # One int64 key per sorted triple (exact while vertex ids stay below 2^21), else rows.
-    n = int(faces.max()) + 1 if len(faces) else 1
-    if n < 2 ** 21:
-        _, group, counts = np.unique((key[:, 0] * n + key[:, 1]) * n + key[:, 2], return_inverse=True,
-                                     return_counts=True)
+    if len(faces) == 0:
+        return faces, 0
+    n = int(faces.max()) + 1
+    if n >= 2 ** 21:  # the int64 key of a sorted triple would overflow: compare rows
+        key = np.sort(faces, axis=1)
+        _, keys = np.unique(key, axis=0, return_inverse=True)
+        _, even = _sorted_face_keys(np.ascontiguousarray(faces), n)
+        keys = keys.ravel().astype(np.int64)
     else:
-        _, group, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    group = group.ravel()
-    # Winding: rotate each face to start at its smallest vertex; it is "even" when the
-    # next vertex is the middle one of the sorted key.
-    start = np.argmin(faces, axis=1)
-    rows = np.arange(len(faces))
-    parity = faces[rows, (start + 1) % 3] == key[:, 1]
-    n_groups = len(counts)
-    n_pos = np.bincount(group, weights=parity, minlength=n_groups)
-    n_neg = counts - n_pos
-    fin = (n_pos > 0) & (n_neg > 0)
-    keep = np.zeros(len(faces), bool)
-    order = np.argsort(group, kind="stable")
-    starts = np.searchsorted(group[order], np.arange(n_groups))
-    keep[order[starts]] = True
-    keep &= ~fin[group]
-    return faces[keep], int(len(faces) - keep.sum())
+        keys, even = _sorted_face_keys(np.ascontiguousarray(faces), n)
+    keep = _keep_unique_faces(keys, even, np.argsort(keys, kind="stable"))
+    dropped = int(len(faces) - keep.sum())
+    return (faces[keep] if dropped else faces), dropped
+
+
+@njit(cache=True)
+def _nondegenerate_kernel(vertices, faces):
+    good = np.empty(faces.shape[0], np.bool_)
+    for f in range(faces.shape[0]):
+        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
+        if i == j or j == k or i == k:
+            good[f] = False
+            continue
+        u = vertices[j] - vertices[i]
+        w = vertices[k] - vertices[i]
+        cx, cy, cz = u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]
+        good[f] = cx * cx + cy * cy + cz * cz > 1e-24
+    return good
 
 
 def _drop_degenerate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
-    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    u, w = b - a, c - a
-    area2 = np.sqrt((u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1]) ** 2 + (u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2]) ** 2
-                    + (u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]) ** 2)
-    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-    good = ~repeated & (area2 > 1e-12)
-    return faces[good], int((~good).sum())
+    good = _nondegenerate_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces))
+    bad = int((~good).sum())
+    return (faces[good] if bad else faces), bad
 
 
-def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), oriented: bool = False) -> tuple[Mesh, dict]:
+def _drop_unreferenced(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
+    used = np.zeros(len(vertices), bool)
+    used[faces] = True
+    if used.all():
+        return Mesh(vertices, faces)  # no copy of a mesh that needs none
+    new_index = np.cumsum(used) - 1
+    return Mesh(vertices[used], new_index[faces])
+
+
+def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False
+               ) -> tuple[Mesh, dict]:
     """Remove degenerate and duplicate faces and debris, fill small holes, orient outward.
 
     Parameters
@@ -172,10 +277,11 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), oriented: bool
     mesh : Mesh
     params : RepairParams
         Debris and hole limits.
-    oriented : bool
-        The mesh is known to face outward already (marching cubes from
-        :func:`ctfix.ct.surface.extract_surface`); skip the per-component orientation
-        test, unless hole filling changed the surface.
+    marching_cubes : bool
+        The mesh comes from :func:`ctfix.ct.surface.extract_surface`: its vertices are
+        shared already and its faces point outward, so vertex merging and the
+        per-component orientation test are skipped (unless hole filling changed the
+        surface).
 
     Returns
     -------
@@ -183,27 +289,32 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), oriented: bool
     stats : dict
         Counts of what was removed or filled.
     """
-    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False, validate=False)
-    tm.merge_vertices(merge_tex=True, merge_norm=True)
-    faces, degenerate = _drop_degenerate_faces(tm.vertices, tm.faces)
+    vertices, faces = mesh.vertices, mesh.faces
+    if not marching_cubes:
+        tm = trimesh.Trimesh(vertices, faces, process=False, validate=False)
+        tm.merge_vertices(merge_tex=True, merge_norm=True)
+        vertices, faces = tm.vertices.view(np.ndarray), tm.faces.view(np.ndarray)
+    faces, degenerate = _drop_degenerate_faces(vertices, faces)
     faces, duplicate = _drop_duplicate_faces(faces)
-    n, labels = face_components(faces, len(tm.vertices))
+    n, labels = face_components(faces, len(vertices))
     counts = np.bincount(labels, minlength=n)
-    volumes = np.abs(signed_volumes(tm.vertices, faces, labels, n))
+    volumes = np.abs(signed_volumes(vertices, faces, labels, n))
     keep = (counts >= params.min_component_faces) & (volumes >= params.min_component_mm3)
     if not keep.any():
         raise ProcessingError(None, "no mesh component survives debris removal")
-    faces = faces[keep[labels]]
-    tm = trimesh.Trimesh(tm.vertices, faces, process=False, validate=False)
-    tm.remove_unreferenced_vertices()
+    if not keep.all():
+        faces = faces[keep[labels]]
+    del labels
+    out = _drop_unreferenced(vertices, faces)
     holes = 0
-    if not tm.is_watertight:
+    if not _half_edges_paired(out.faces, len(out.vertices)):
+        tm = trimesh.Trimesh(out.vertices, out.faces, process=False, validate=False)
         before = len(tm.faces)
         trimesh.repair.fill_holes(tm)
         holes = len(tm.faces) - before
-    if oriented and holes == 0:
         out = Mesh(tm.vertices, tm.faces)
-    else:
+    if not marching_cubes or holes:
+        tm = trimesh.Trimesh(out.vertices, out.faces, process=False, validate=False)
         if not tm.is_winding_consistent:
             trimesh.repair.fix_winding(tm)
         out = _orient_components_outward(Mesh(tm.vertices, tm.faces))
@@ -219,11 +330,51 @@ def _tidy_decimated(mesh: Mesh) -> Mesh:
     """
     faces, _ = _drop_degenerate_faces(mesh.vertices, mesh.faces)
     faces, _ = _drop_duplicate_faces(faces)
-    used, local = np.unique(faces, return_inverse=True)
-    return Mesh(mesh.vertices[used], local.reshape(-1, 3))
+    return _drop_unreferenced(mesh.vertices, faces)
 
 
-def _decimate(mesh: Mesh, reduction: float) -> Mesh:
+def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation of one component to about ``target`` faces.
+
+    fast-simplification holds ~300 bytes per face, several times the mesh itself. A
+    component above ``block_faces`` is decimated in slabs of at most that many faces
+    along its longest axis, each with its cut border frozen so neighbouring slabs still
+    meet vertex for vertex; a second pass over slabs shifted by half a slab decimates the
+    strips left along the first cuts.
+    """
+    if len(faces) <= block_faces:
+        return fast_simplification.simplify(vertices, faces, target_count=target)
+    ratio = target / len(faces)
+    for shift in (0.0, 0.5):
+        axis = int(np.argmax(np.ptp(vertices, axis=0)))
+        centre = vertices[faces, axis].mean(axis=1)
+        n_blocks = int(np.ceil(len(faces) / block_faces))
+        cuts = np.quantile(centre, (np.arange(1, n_blocks) - shift) / n_blocks) if n_blocks > 1 else []
+        block = np.searchsorted(np.asarray(cuts), centre)
+        del centre
+        goal = ratio * len(faces) if shift else target
+        keep_ratio = min(1.0, goal / len(faces)) if shift else ratio
+        pieces_v, pieces_f, offset = [], [], 0
+        for b in np.unique(block):
+            sub = faces[block == b]
+            used, local = np.unique(sub, return_inverse=True)
+            sub_v, sub_f = vertices[used], local.reshape(-1, 3)
+            count = int(np.ceil(len(sub_f) * keep_ratio))
+            if count < len(sub_f) and len(sub_f) >= MIN_DECIMATE_FACES:
+                sub_v, sub_f = fast_simplification.simplify(sub_v, sub_f, target_count=max(count, MIN_COMPONENT_FACES),
+                                                            preserve_border=True)
+            pieces_v.append(sub_v)
+            pieces_f.append(np.asarray(sub_f) + offset)
+            offset += len(sub_v)
+        # Frozen border vertices keep their exact coordinates in every slab: merge them.
+        vertices, inverse = np.unique(np.vstack(pieces_v), axis=0, return_inverse=True)
+        faces = inverse.ravel()[np.vstack(pieces_f)]
+        if len(faces) <= goal * 1.02:
+            break
+    return vertices, faces
+
+
+def _decimate(mesh: Mesh, reduction: float, block_faces: int) -> Mesh:
     """Quadric decimation of each component by ``reduction``; small ones are kept whole.
 
     Decimating the whole mesh at once would collapse small components (a styloid, a
@@ -232,6 +383,7 @@ def _decimate(mesh: Mesh, reduction: float) -> Mesh:
     n, labels = face_components(mesh.faces, len(mesh.vertices))
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(n + 1))
+    del labels
     pieces_v, pieces_f, offset = [], [], 0
     for c in range(n):
         faces = mesh.faces[order[bounds[c]:bounds[c + 1]]]
@@ -239,7 +391,7 @@ def _decimate(mesh: Mesh, reduction: float) -> Mesh:
         verts, local = mesh.vertices[used], local.reshape(-1, 3)
         target = int(np.ceil(len(faces) * (1.0 - reduction)))
         if len(faces) >= MIN_DECIMATE_FACES and target < len(faces):
-            verts, local = fast_simplification.simplify(verts, local, target_count=max(target, MIN_COMPONENT_FACES))
+            verts, local = _simplify(verts, local, max(target, MIN_COMPONENT_FACES), block_faces)
         pieces_v.append(verts)
         pieces_f.append(np.asarray(local) + offset)
         offset += len(verts)
@@ -251,19 +403,34 @@ def _manifold_simplify(mesh: Mesh, tolerance_mm: float) -> Mesh:
     return Mesh(np.asarray(simplified.vert_properties[:, :3], np.float64), np.asarray(simplified.tri_verts))
 
 
-def _accept(candidate: Mesh, params: RepairParams, reference: tuple):
+class _Reference:
+    """The raw side of every deviation, built once on first use.
+
+    Built lazily, after the first decimation has returned, so fast-simplification's
+    working memory and the distance structure over the raw mesh are never held together.
+    """
+
+    def __init__(self, mesh: Mesh, n_samples: int):
+        self.mesh, self.n_samples = mesh, n_samples
+        self.field: DistanceField | None = None
+        self.samples: np.ndarray | None = None
+
+    def deviation(self, candidate: Mesh) -> dict:
+        if self.field is None:
+            self.field = DistanceField(self.mesh)
+            self.samples = reference_points(self.mesh, self.n_samples)
+        return surface_deviation(candidate, self.mesh, self.n_samples, reference_field=self.field,
+                                 reference_samples=self.samples)
+
+
+def _accept(candidate: Mesh, reference: _Reference):
     cleaned = _tidy_decimated(candidate)
     if not is_closed_manifold(cleaned):
         return None, None
-    return cleaned, _deviation(cleaned, params, reference)
+    return cleaned, reference.deviation(cleaned)
 
 
-def _deviation(mesh: Mesh, params: RepairParams, reference: tuple) -> dict:
-    raw, field, samples = reference
-    return surface_deviation(mesh, raw, params.n_samples, reference_field=field, reference_samples=samples)
-
-
-def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), oriented: bool = False
+def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False
                         ) -> tuple[Mesh, dict]:
     """Decimate ``raw`` and return a verified closed 2-manifold with measured error.
 
@@ -279,8 +446,8 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), orient
     raw : Mesh
         The surface straight from marching cubes (or any mesh).
     params : RepairParams
-    oriented : bool
-        ``raw`` already faces outward (see :func:`clean_mesh`).
+    marching_cubes : bool
+        ``raw`` comes from :func:`ctfix.ct.surface.extract_surface` (see :func:`clean_mesh`).
 
     Returns
     -------
@@ -295,22 +462,21 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), orient
     ProcessingError
         If no watertight 2-manifold can be produced.
     """
-    raw_clean, repair_stats = clean_mesh(raw, params, oriented)
-    # The raw side of every deviation is the same: build its field and points once.
-    reference = (raw_clean, DistanceField(raw_clean), reference_points(raw_clean, params.n_samples))
+    raw_clean, repair_stats = clean_mesh(raw, params, marching_cubes)
+    reference = _Reference(raw_clean, params.n_samples)
     n_raw = raw_clean.n_faces
     warnings: list[str] = []
     best, best_dev, method = None, None, "fast-simplification"
     if params.target_faces is not None:
         reduction = max(0.0, 1.0 - params.target_faces / n_raw)
-        best, best_dev = _accept(_decimate(raw_clean, reduction), params, reference)
+        best, best_dev = _accept(_decimate(raw_clean, reduction, params.block_faces), reference)
         if best is not None and best_dev["hausdorff_mm"] > params.max_error_mm:
             warnings.append(f"decimation to {params.target_faces} faces deviates "
                             f"{best_dev['hausdorff_mm']:.3f} mm from the raw surface "
                             f"(bound {params.max_error_mm} mm)")
     else:
         within = lambda cand, dev: cand is not None and dev["hausdorff_mm"] <= params.max_error_mm
-        cand, dev = _accept(_decimate(raw_clean, MIN_REDUCTION), params, reference)
+        cand, dev = _accept(_decimate(raw_clean, MIN_REDUCTION, params.block_faces), reference)
         if within(cand, dev):
             best, best_dev = cand, dev
             # Keep reducing from the accepted mesh (cheap; the error is always measured
@@ -319,7 +485,7 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), orient
             while best.n_faces > 2 * MIN_DECIMATE_FACES:
                 steps = (0.75, 0.5) if best_dev["hausdorff_mm"] < 0.5 * params.max_error_mm else (0.5,)
                 for step in steps:
-                    cand, dev = _accept(_decimate(best, step), params, reference)
+                    cand, dev = _accept(_decimate(best, step, params.block_faces), reference)
                     if within(cand, dev) and cand.n_faces < best.n_faces:
                         break
                 else:
@@ -329,7 +495,7 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), orient
             lo, hi = 0.0, MIN_REDUCTION
             for _ in range(4):
                 mid = 0.5 * (lo + hi)
-                cand, dev = _accept(_decimate(raw_clean, mid), params, reference)
+                cand, dev = _accept(_decimate(raw_clean, mid, params.block_faces), reference)
                 if within(cand, dev):
                     best, best_dev, lo = cand, dev, mid
                 else:
@@ -337,12 +503,12 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), orient
             # manifold3d collapses only edges whose removal keeps the surface within its
             # tolerance: slower to reduce, but it may go further where quadrics stop.
             cand = _manifold_simplify(raw_clean, params.max_error_mm)
-            dev = _deviation(cand, params, reference)
+            dev = reference.deviation(cand)
             if within(cand, dev) and (best is None or cand.n_faces < best.n_faces):
                 best, best_dev, method = cand, dev, "manifold3d.simplify"
     if best is None:
         best = raw_clean
-        best_dev = _deviation(best, params, reference)
+        best_dev = reference.deviation(best)
         method = "none"
         warnings.append("no decimation stayed a closed 2-manifold; the undecimated surface is kept")
     if best_dev["hausdorff_mm"] > params.max_error_mm and params.target_faces is None:

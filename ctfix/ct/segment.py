@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from ctfix.ct.runs import label_runs, paint_components
 from ctfix.errors import ProcessingError
 from ctfix.volume import Mask, Volume
 
@@ -73,6 +74,15 @@ def roi_mask(volume: Volume, roi_lps_mm) -> np.ndarray:
     return inside
 
 
+def _threshold(hu: np.ndarray, lo: float, hi: float, planes: int = 16) -> np.ndarray:
+    """``lo <= hu <= hi`` as bool, a few planes at a time so no temporary is volume-sized."""
+    out = np.empty(hu.shape, dtype=bool)
+    for z in range(0, hu.shape[0], planes):
+        np.greater_equal(hu[z:z + planes], lo, out=out[z:z + planes])
+        out[z:z + planes] &= hu[z:z + planes] <= hi
+    return out
+
+
 def _bbox_slices(mask: np.ndarray, pad: int) -> tuple[slice, ...]:
     idx = [np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
     return tuple(slice(max(int(i[0]) - pad, 0), min(int(i[-1]) + pad + 1, n)) for i, n in zip(idx, mask.shape))
@@ -104,7 +114,7 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
     source = volume.meta.get("source")
     if params.hu_min > params.hu_max:
         raise ProcessingError(source, f"empty HU window {params.hu_min:g}..{params.hu_max:g}")
-    mask = (volume.hu >= params.hu_min) & (volume.hu <= params.hu_max)
+    mask = _threshold(volume.hu, params.hu_min, params.hu_max)
     if params.roi_lps_mm is not None:
         mask &= roi_mask(volume, params.roi_lps_mm)
     if not mask.any():
@@ -112,31 +122,24 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
                                       f"(volume spans {int(volume.hu.min())}..{int(volume.hu.max())} HU)")
     spacing_zyx = volume.spacing_mm[::-1]
     voxel_mm3 = float(np.prod(spacing_zyx))
-    # Morphology on the padded bounding box only: the rest of the volume is empty.
+    # Morphology on the padded bounding box only: the rest of the volume is empty. The
+    # box is a view, cleaned in place; components are labelled on runs (see ctfix.ct.runs).
     pad = 2 + int(np.ceil(params.closing_mm / spacing_zyx.min()))
     box = _bbox_slices(mask, pad)
     sub = mask[box]
     if params.closing_mm > 0:
-        sub = ndimage.binary_closing(np.pad(sub, pad), structure=_ball(params.closing_mm, spacing_zyx))[
+        sub[...] = ndimage.binary_closing(np.pad(sub, pad), structure=_ball(params.closing_mm, spacing_zyx))[
             pad:-pad, pad:-pad, pad:-pad]
     # Small enclosed pockets of background: fill. A pocket touching the box border is outside.
-    background, n_bg = ndimage.label(~sub)
-    holes_filled = 0
-    if n_bg > 1:
-        sizes = np.bincount(background.ravel())
-        border = np.unique(np.concatenate([background[[0, -1]].ravel(), background[:, [0, -1]].ravel(),
-                                           background[:, :, [0, -1]].ravel()]))
-        small = sizes * voxel_mm3 < params.max_hole_mm3
-        small[0] = False
-        small[border] = False
-        holes_filled = int(small.sum())
-        if holes_filled:
-            sub = sub | small[background]
-    del background  # a volume-sized int32 image: free it before the next one
-    labels, n = ndimage.label(sub)
-    sizes = np.bincount(labels.ravel())[1:]
+    background = label_runs(sub, False)
+    small = (background.sizes * voxel_mm3 < params.max_hole_mm3) & ~background.touches_border
+    holes_filled = int(small.sum())
+    paint_components(sub, background, small, True)
+    del background
+    islands = label_runs(sub, True)
+    sizes = islands.sizes
     if params.islands == "largest":
-        keep = np.zeros(n, dtype=bool)
+        keep = np.zeros(islands.n, dtype=bool)
         keep[np.argmax(sizes)] = True
     elif params.islands == "min_volume":
         keep = sizes * voxel_mm3 >= params.min_island_mm3
@@ -145,15 +148,13 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
     if not keep.any():
         raise ProcessingError(source, f"no bone component of at least {params.min_island_mm3:g} mm^3 "
                                       f"(largest is {sizes.max() * voxel_mm3:.1f} mm^3)")
-    sub = np.concatenate([[False], keep])[labels]
-    del labels
-    out = np.zeros_like(mask)
-    out[box] = sub
+    paint_components(sub, islands, ~keep, False)
+    voxels = int(np.count_nonzero(mask))
     stats = {
-        "voxels": int(out.sum()),
-        "volume_mm3": float(out.sum() * voxel_mm3),
+        "voxels": voxels,
+        "volume_mm3": voxels * voxel_mm3,
         "components_kept": int(keep.sum()),
         "components_removed": int((~keep).sum()),
         "holes_filled": holes_filled,
     }
-    return Mask(out, volume.affine.copy()), stats
+    return Mask(mask, volume.affine.copy()), stats

@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
+from numba import njit
 from skimage.measure import marching_cubes
 
 from ctfix.errors import ProcessingError
@@ -27,7 +27,7 @@ from ctfix.mesh import Mesh
 from ctfix.volume import Mask, Volume
 
 PAD_VOXELS = 2
-SLAB_PLANES = 24  # marching cubes runs on slabs this thick: a float copy of a slab, not the volume
+SLAB_PLANES = 12  # marching cubes runs on slabs this thick: a float copy of a slab, not the volume
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ class SurfaceParams:
         ``"taubin"`` (default; volume-preserving lambda/mu smoothing, which removes the
         noise that would otherwise cap decimation) or ``"none"``.
     smoothing_iterations : int
-        Taubin iterations.
+        Taubin lambda/mu pairs.
     """
 
     iso_hu: float | str = "half_max"
@@ -55,15 +55,86 @@ class SurfaceParams:
 MAX_SHIFT_VOXELS = 0.45
 
 
-def _iso_crossing(h0: np.ndarray, h1: np.ndarray, iso: float) -> np.ndarray:
+@njit(cache=True)
+def _hu_along(hu, z, y, x, axis, k, outside):
+    """HU at the voxel ``k`` steps from (z, y, x) along ``axis``; ``outside`` off the grid."""
+    if axis == 0:
+        z += k
+    elif axis == 1:
+        y += k
+    else:
+        x += k
+    if 0 <= z < hu.shape[0] and 0 <= y < hu.shape[1] and 0 <= x < hu.shape[2]:
+        return float(hu[z, y, x])
+    return outside
+
+
+@njit(cache=True)
+def _crossing(h0, h1, iso):
     """Fraction of the way from h0 to h1 where the linear profile crosses ``iso``."""
     den = h0 - h1
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(np.abs(den) > 1e-6, (h0 - iso) / den, 0.5)
+    return (h0 - iso) / den if abs(den) > 1e-6 else 0.5
+
+
+@njit(cache=True)
+def _refine_kernel(verts_zyx, hu, mask, offset_zyx, fixed_iso, floor_hu, outside_hu, out, levels):
+    nz, ny, nx = mask.shape
+    for n in range(verts_zyx.shape[0]):
+        axis = 0
+        for c in range(3):
+            if abs(verts_zyx[n, c] - np.rint(verts_zyx[n, c])) > 0.25:
+                axis = c
+        z = int(np.rint(verts_zyx[n, 0])) + offset_zyx[0]
+        y = int(np.rint(verts_zyx[n, 1])) + offset_zyx[1]
+        x = int(np.rint(verts_zyx[n, 2])) + offset_zyx[2]
+        low = int(np.floor(verts_zyx[n, axis])) + offset_zyx[axis]
+        if axis == 0:
+            z = low
+        elif axis == 1:
+            y = low
+        else:
+            x = low
+        # a is the edge's bone voxel, d the step from it to the tissue voxel b.
+        inside = 0 <= z < nz and 0 <= y < ny and 0 <= x < nx and mask[z, y, x]
+        d = 1
+        if not inside:
+            d = -1
+            if axis == 0:
+                z += 1
+            elif axis == 1:
+                y += 1
+            else:
+                x += 1
+        h_in2 = _hu_along(hu, z, y, x, axis, -2 * d, outside_hu)
+        h_in = _hu_along(hu, z, y, x, axis, -d, outside_hu)
+        ha = _hu_along(hu, z, y, x, axis, 0, outside_hu)
+        hb = _hu_along(hu, z, y, x, axis, d, outside_hu)
+        h_out = _hu_along(hu, z, y, x, axis, 2 * d, outside_hu)
+        if np.isnan(fixed_iso):
+            iso = max(0.5 * (max(max(ha, h_in), h_in2) + min(hb, h_out)), floor_hu)
+        else:
+            iso = fixed_iso
+        if ha >= iso and hb < iso:
+            t = _crossing(ha, hb, iso)
+        elif ha < iso and h_in >= iso:
+            t = -1.0 + _crossing(h_in, ha, iso)
+        elif ha >= iso and hb >= iso and h_out < iso:
+            t = 1.0 + _crossing(hb, h_out, iso)
+        elif ha < iso:
+            t = -MAX_SHIFT_VOXELS
+        else:
+            t = 1.0 + MAX_SHIFT_VOXELS
+        t = min(max(t, -MAX_SHIFT_VOXELS), 1.0 + MAX_SHIFT_VOXELS)
+        out[n, 0] = z - offset_zyx[0]
+        out[n, 1] = y - offset_zyx[1]
+        out[n, 2] = x - offset_zyx[2]
+        out[n, axis] += t * d
+        levels[n] = iso
 
 
 def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso: float | None,
-                    floor_hu: float = -np.inf) -> tuple[np.ndarray, np.ndarray]:
+                    floor_hu: float = -np.inf, offset_zyx=(0, 0, 0), outside_hu: float | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Move binary marching-cubes vertices to the HU iso-crossing along their grid edge.
 
     Parameters
@@ -74,13 +145,17 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso
     hu : numpy.ndarray
         HU on the same grid as ``mask``.
     mask : numpy.ndarray
-        bool grid with at least one False voxel of padding around the bone.
+        bool grid; voxels off the grid count as outside.
     iso : float or None
         Iso-level in HU; ``None`` for the local half maximum: halfway between the
         brighter of the two bone-side samples and the darker of the two tissue-side
         samples of each vertex's edge line.
     floor_hu : float
         Lowest level the local half maximum may take (the segmentation threshold).
+    offset_zyx : sequence of int
+        Grid index of the vertices' coordinate origin (a cropped, padded box's corner).
+    outside_hu : float, optional
+        HU read off the grid; default the grid's minimum.
 
     Returns
     -------
@@ -91,70 +166,146 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso
     levels : numpy.ndarray
         (N,) iso-level used at each vertex.
     """
-    n = len(verts_zyx)
-    rows = np.arange(n)
-    axis = np.argmax(np.abs(verts_zyx - np.rint(verts_zyx)) > 0.25, axis=1)
-    low = np.rint(verts_zyx).astype(np.int64)
-    low[rows, axis] = np.floor(verts_zyx[rows, axis]).astype(np.int64)
-    step = np.zeros((n, 3), np.int64)
-    step[rows, axis] = 1
-    high = low + step
-    low_inside = mask[tuple(low.T)]
-    a = np.where(low_inside[:, None], low, high)
-    d = np.where(low_inside[:, None], step, -step)
-    b = a + d
-    shape = np.array(hu.shape) - 1
-    h = lambda idx: hu[tuple(np.clip(idx, 0, shape).T)].astype(np.float64)
-    ha, hb, h_in, h_out = h(a), h(b), h(a - d), h(b + d)
-    if iso is None:
-        bone = np.maximum(np.maximum(ha, h_in), h(a - 2 * d))
-        iso = np.maximum(0.5 * (bone + np.minimum(hb, h_out)), floor_hu)
-    else:
-        iso = np.full(n, float(iso))
-    t = np.where(ha < iso, -MAX_SHIFT_VOXELS, 1.0 + MAX_SHIFT_VOXELS)
-    on_edge = (ha >= iso) & (hb < iso)
-    t[on_edge] = _iso_crossing(ha[on_edge], hb[on_edge], iso[on_edge])
-    inward = (ha < iso) & (h_in >= iso)
-    t[inward] = -1.0 + _iso_crossing(h_in[inward], ha[inward], iso[inward])
-    outward = (ha >= iso) & (hb >= iso) & (h_out < iso)
-    t[outward] = 1.0 + _iso_crossing(hb[outward], h_out[outward], iso[outward])
-    t = np.clip(t, -MAX_SHIFT_VOXELS, 1.0 + MAX_SHIFT_VOXELS)
-    return a + t[:, None] * d, iso
+    verts_zyx = np.ascontiguousarray(verts_zyx, dtype=np.float64)
+    out = np.empty_like(verts_zyx)
+    levels = np.empty(len(verts_zyx))
+    outside = float(hu.min()) if outside_hu is None else float(outside_hu)
+    _refine_kernel(verts_zyx, hu, mask, np.asarray(offset_zyx, np.int64), np.nan if iso is None else float(iso),
+                   float(floor_hu), outside, out, levels)
+    return out, levels
 
 
-def marching_cubes_binary(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def marching_cubes_binary(mask: np.ndarray, pad: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of a bool ``[z, y, x]`` array at 0.5, slab by slab.
 
     Consecutive slabs share one plane; the vertices on it lie on grid-edge midpoints, so
     both slabs produce them at identical coordinates and they are merged exactly. Only a
-    slab at a time is converted to float32.
+    slab at a time is converted to float32 (and padded), so no copy of the whole mask is made.
+
+    Parameters
+    ----------
+    mask : numpy.ndarray
+        bool ``[z, y, x]``, may be a strided view (a crop of a larger mask).
+    pad : int
+        Planes of background added on every side, so the surface closes at the array border.
 
     Returns
     -------
     vertices : numpy.ndarray
-        (N, 3) in voxel ``(z, y, x)`` coordinates.
+        (N, 3) in voxel ``(z, y, x)`` coordinates of the padded array.
     faces : numpy.ndarray
-        (M, 3), oriented with the mask's inside on the back side.
+        (M, 3) int32 (int64 past 2^31 vertices), oriented with the mask's inside on the
+        back side.
     """
-    nz, ny, nx = mask.shape
+    nz, ny, nx = (n + 2 * pad for n in mask.shape)
     verts, faces, offset = [], [], 0
     for z0 in range(0, nz - 1, SLAB_PLANES):
-        slab = mask[z0:min(z0 + SLAB_PLANES, nz - 1) + 1]
-        if not slab.any() or slab.all():
+        z1 = min(z0 + SLAB_PLANES, nz - 1) + 1
+        src = mask[max(z0 - pad, 0):max(z1 - pad, 0)]
+        if not src.any():
             continue
-        v, f, _, _ = marching_cubes(slab.astype(np.float32), level=0.5, allow_degenerate=False)
+        slab = np.zeros((z1 - z0, ny, nx), np.float32)
+        dst0 = max(pad - z0, 0)
+        slab[dst0:dst0 + len(src), pad:pad + mask.shape[1], pad:pad + mask.shape[2]] = src
+        if slab.all():
+            continue
+        v, f, _, _ = marching_cubes(slab, level=0.5, allow_degenerate=False)
         v[:, 0] += z0
         verts.append(v)
-        faces.append(f + offset)
+        faces.append((f + offset).astype(np.int32 if offset + len(v) < 2 ** 31 else np.int64))
         offset += len(v)
     if not verts:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    verts, faces = np.vstack(verts).astype(np.float64), np.vstack(faces).astype(np.int64)
+    # One concatenation at a time, each list freed before the next: this is the stage's peak.
+    verts = np.concatenate(verts)
+    _, first, inverse = np.unique(_half_voxel_keys(verts, ny, nx), return_index=True, return_inverse=True)
+    verts = verts[first].astype(np.float64)
+    del first
+    faces = np.concatenate(faces)
+    return verts, np.take(inverse.ravel().astype(faces.dtype), faces)
+
+
+@njit(cache=True)
+def _half_voxel_keys(verts, ny, nx):
     # Vertices sit at half-voxel multiples: an exact integer key per position.
-    twice = np.rint(2.0 * verts).astype(np.int64)
-    key = (twice[:, 0] * (2 * ny + 1) + twice[:, 1]) * (2 * nx + 1) + twice[:, 2]
-    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    return verts[first], inverse.ravel()[faces]
+    keys = np.empty(verts.shape[0], np.int64)
+    for n in range(verts.shape[0]):
+        z = np.int64(np.rint(2.0 * verts[n, 0]))
+        y = np.int64(np.rint(2.0 * verts[n, 1]))
+        x = np.int64(np.rint(2.0 * verts[n, 2]))
+        keys[n] = (z * (2 * ny + 1) + y) * (2 * nx + 1) + x
+    return keys
+
+
+@njit(cache=True)
+def _umbrella_step(vertices, faces, valence, factor, acc):
+    acc[:] = 0.0
+    for f in range(faces.shape[0]):
+        for e in range(3):
+            i, j = faces[f, e], faces[f, (e + 1) % 3]
+            for c in range(3):
+                acc[i, c] += vertices[j, c]
+    for i in range(vertices.shape[0]):
+        if valence[i] > 0:
+            for c in range(3):
+                vertices[i, c] += factor * (acc[i, c] / valence[i] - vertices[i, c])
+
+
+@njit(cache=True)
+def _taubin_kernel(vertices, faces, lamb, mu, iterations):
+    valence = np.zeros(vertices.shape[0])
+    for f in range(faces.shape[0]):
+        for e in range(3):
+            valence[faces[f, e]] += 1.0
+    acc = np.empty_like(vertices)
+    for _ in range(iterations):
+        _umbrella_step(vertices, faces, valence, lamb, acc)
+        _umbrella_step(vertices, faces, valence, mu, acc)
+
+
+def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5, lamb: float = 0.5,
+                  mu: float = -0.53) -> np.ndarray:
+    """Taubin's lambda/mu smoothing with the uniform (umbrella) Laplacian.
+
+    Each iteration is a shrinking step ``v += lamb L(v)`` and an inflating step
+    ``v += mu L(v)`` with ``mu < -lamb``: noise is removed, the enclosed volume is kept.
+    The Laplacian averages each vertex's half-edge neighbours, which on a closed mesh are
+    its one-ring, each once.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        (N, 3) float64, any unit.
+    faces : numpy.ndarray
+        (M, 3) vertex indices of a closed mesh.
+    iterations : int
+        Lambda/mu pairs.
+    lamb, mu : float
+        Step factors, ``0 < lamb < -mu``.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N, 3) smoothed vertices (a new array).
+    """
+    out = np.array(vertices, dtype=np.float64, order="C")
+    _taubin_kernel(out, np.ascontiguousarray(faces), float(lamb), float(mu), int(iterations))
+    return out
+
+
+@njit(cache=True)
+def _signed_volume_kernel(vertices, faces):
+    six_v = 0.0
+    for f in range(faces.shape[0]):
+        a, b, c = vertices[faces[f, 0]], vertices[faces[f, 1]], vertices[faces[f, 2]]
+        six_v += (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
+                  + a[2] * (b[0] * c[1] - b[1] * c[0]))
+    return six_v / 6.0
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume of a closed mesh (negative when its faces point inward), in unit^3."""
+    return float(_signed_volume_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces)))
 
 
 def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceParams(),
@@ -190,26 +341,26 @@ def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceP
         raise ProcessingError(volume.meta.get("source"), "mask is empty")
     idx = [np.flatnonzero(mask.data.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
     box = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in idx)
-    sub_mask = np.pad(mask.data[box], PAD_VOXELS, constant_values=False)
-    # Padding with the volume's minimum keeps the surface closed where bone meets the grid edge.
-    sub_hu = np.pad(volume.hu[box], PAD_VOXELS, mode="constant", constant_values=int(volume.hu.min()))
-    stats: dict = {}
-    verts_zyx, faces = marching_cubes_binary(sub_mask)
+    # Marching cubes on the box (padded slab by slab, so the surface closes where bone
+    # meets the grid edge); refinement reads the whole grid, off-grid voxels at the minimum HU.
+    verts_zyx, faces = marching_cubes_binary(mask.data[box], PAD_VOXELS)
+    offset_zyx = np.array([s.start for s in box]) - PAD_VOXELS
     iso = None
     if params.iso_hu != "mask":
         fixed = None if params.iso_hu == "half_max" else float(params.iso_hu)
-        verts_zyx, levels = refine_vertices(verts_zyx, sub_hu, sub_mask, fixed, hu_floor)
+        verts_zyx, levels = refine_vertices(verts_zyx, volume.hu, mask.data, fixed, hu_floor, offset_zyx)
         iso = float(np.median(levels))
-    offset_ijk = np.array([box[2].start, box[1].start, box[0].start]) - PAD_VOXELS
-    verts_lps = volume.index_to_lps(verts_zyx[:, ::-1] + offset_ijk)
+        del levels
     # No vertex merging: marching cubes already shares vertices, and refined ones never meet.
-    tm = trimesh.Trimesh(verts_lps, faces, process=False)
-    if tm.volume < 0:
-        tm.invert()
+    verts_lps = volume.index_to_lps(verts_zyx[:, ::-1] + offset_zyx[::-1])
+    del verts_zyx
+    faces = faces.astype(np.int32) if len(verts_lps) < 2 ** 31 else faces
+    if signed_volume(verts_lps, faces) < 0:
+        faces = np.ascontiguousarray(faces[:, ::-1])
     if params.smoothing == "taubin":
-        trimesh.smoothing.filter_taubin(tm, lamb=0.5, nu=-0.53, iterations=params.smoothing_iterations)
+        verts_lps = taubin_smooth(verts_lps, faces, params.smoothing_iterations)
     elif params.smoothing != "none":
         raise ValueError(f"smoothing must be 'none' or 'taubin', not {params.smoothing!r}")
-    stats.update(iso_hu=None if iso is None else float(iso), faces=int(len(tm.faces)), vertices=int(len(tm.vertices)),
-                 box_ijk=[[s.start for s in box[::-1]], [s.stop for s in box[::-1]]])
-    return Mesh(tm.vertices, tm.faces), stats
+    stats = {"iso_hu": iso, "faces": int(len(faces)), "vertices": int(len(verts_lps)),
+             "box_ijk": [[s.start for s in box[::-1]], [s.stop for s in box[::-1]]]}
+    return Mesh(verts_lps, faces), stats

@@ -97,6 +97,7 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
     w = np.ones(len(points))
     costs: list[float] = []
     recent: deque = deque(maxlen=4)
+    damping = 1.0
     for it in range(1, params.max_iterations + 1):
         x = apply(T, points)
         c, n, r = signed_residuals(tree, x, warm)
@@ -104,13 +105,17 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
         if w.sum() < 3:
             break
         cost = float(w @ r ** 2)
-        if it > params.point_to_point_iterations + 2 and (
-                abs(costs[-1] - cost) <= 1e-9 * max(cost, 1e-12)
-                or (abs(costs[-2] - cost) <= 1e-7 * max(cost, 1e-12) and moved < CYCLE_MM)):
-            # A fixed point, or a two-step cycle of a point trading faces across an edge:
-            # the pose moves by less than CYCLE_MM between the two, so either will do.
-            converged = True
-            break
+        if it > params.point_to_point_iterations + 2:
+            if abs(costs[-1] - cost) <= 1e-9 * max(cost, 1e-12):
+                converged = True  # a fixed point
+                break
+            if abs(costs[-2] - cost) <= 1e-7 * max(cost, 1e-12):
+                # A two-step cycle of points trading faces across edges: within CYCLE_MM
+                # either pose will do; otherwise the Gauss-Newton step overshoots, so halve it.
+                if moved < CYCLE_MM:
+                    converged = True
+                    break
+                damping *= 0.5
         costs.append(cost)
         if it <= params.point_to_point_iterations:
             step = paired_point(c, x, w)
@@ -121,7 +126,7 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
             A = np.hstack([np.cross(x - m, n), n])
             Aw = A * w[:, None]
             H = A.T @ Aw + 1e-9 * np.eye(6)
-            delta = np.linalg.solve(H, -Aw.T @ r)
+            delta = damping * np.linalg.solve(H, -Aw.T @ r)
             angle = float(np.linalg.norm(delta[:3]))
             R = rotation_about(delta[:3], angle) if angle > 0 else np.eye(3)
             step = from_rt(R, m + delta[3:] - R @ m)

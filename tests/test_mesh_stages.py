@@ -1,0 +1,148 @@
+"""The CT chain's memory-lean building blocks, each against an independent implementation.
+
+Run-length components against scipy.ndimage.label, the half-edge closed-manifold test and
+face components against trimesh and scipy's graph components, Taubin smoothing against
+trimesh's filter, slab-wise decimation against the bound it must keep.
+"""
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ctfix.ct.deviation import surface_deviation
+from ctfix.ct.repair import (RepairParams, _decimate, _drop_duplicate_faces, _half_edges_paired, _tidy_decimated,
+                             face_components, is_closed_manifold)
+from ctfix.ct.runs import label_runs, paint_components
+from ctfix.ct.surface import marching_cubes_binary, refine_vertices, signed_volume, taubin_smooth
+from ctfix.mesh import Mesh
+
+grids = st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)).flatmap(
+    lambda shape: arrays(np.bool_, shape))
+
+
+@settings(max_examples=200, deadline=None)
+@given(grid=grids, value=st.booleans(), step=st.integers(1, 2))
+def test_run_components_equal_scipy_labels(grid, value, step):
+    view = grid[:, ::step]  # strided views are labelled as they are
+    runs = label_runs(view, value)
+    labels, n = ndimage.label(view == value)
+    assert runs.n == n
+    # Same numbering (raster order of the first voxel), so sizes match one to one.
+    np.testing.assert_array_equal(runs.sizes, np.bincount(labels.ravel(), minlength=n + 1)[1:])
+    border = np.zeros(n + 1, bool)
+    for axis in range(3):
+        for end in (0, -1):
+            border[np.take(labels, end, axis=axis).ravel()] = True
+    np.testing.assert_array_equal(runs.touches_border, border[1:])
+    selected = np.arange(n) % 2 == 0
+    painted = view.copy()
+    paint_components(painted, runs, selected, not value)
+    expected = view.copy()
+    expected[np.isin(labels, np.flatnonzero(selected) + 1)] = not value
+    np.testing.assert_array_equal(painted, expected)
+
+
+def _box_mesh(n=1):
+    boxes = [trimesh.creation.box(extents=(1 + i, 2, 3)) for i in range(n)]
+    for i, b in enumerate(boxes):
+        b.apply_translation((10 * i, 0, 0))
+    tm = trimesh.util.concatenate(boxes)
+    return Mesh(tm.vertices, tm.faces)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), n_drop=st.integers(0, 3), n_flip=st.integers(0, 2))
+def test_half_edge_test_matches_trimesh(seed, n_drop, n_flip):
+    rng = np.random.default_rng(seed)
+    tm = trimesh.creation.icosphere(subdivisions=1)
+    faces = tm.faces.copy()
+    faces = np.delete(faces, rng.choice(len(faces), n_drop, replace=False), axis=0)
+    flip = rng.choice(len(faces), n_flip, replace=False)
+    faces[flip] = faces[flip][:, ::-1]
+    ref = trimesh.Trimesh(tm.vertices, faces, process=False)
+    assert _half_edges_paired(faces, len(tm.vertices)) == (ref.is_watertight and ref.is_winding_consistent)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), n_faces=st.integers(1, 60), n_vertices=st.integers(3, 40))
+def test_face_components_match_scipy(seed, n_faces, n_vertices):
+    faces = np.random.default_rng(seed).integers(0, n_vertices, size=(n_faces, 3))
+    n, labels = face_components(faces, n_vertices)
+    rows, cols = np.repeat(faces[:, 0], 2), faces[:, 1:].ravel()
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
+    _, vertex_label = connected_components(graph, directed=False)
+    ref = vertex_label[faces[:, 0]]
+    assert n == len(np.unique(ref))
+    # Same partition of the faces, whatever the numbering.
+    pairs = np.unique(np.stack([labels, ref], axis=1), axis=0)
+    assert len(pairs) == n
+
+
+def test_duplicates_and_fins():
+    faces = np.array([[0, 1, 2], [1, 2, 0], [0, 2, 3], [3, 2, 0], [1, 3, 2]])
+    kept, dropped = _drop_duplicate_faces(faces)
+    # [0, 1, 2] twice (same winding): one kept; [0, 2, 3] and [3, 2, 0] form a fin: both go.
+    np.testing.assert_array_equal(kept, [[0, 1, 2], [1, 3, 2]])
+    assert dropped == 3
+
+
+def test_taubin_matches_trimesh_and_keeps_volume():
+    tm = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    rng = np.random.default_rng(0)
+    noisy = tm.vertices + rng.normal(scale=0.2, size=tm.vertices.shape)
+    ours = taubin_smooth(noisy, tm.faces, iterations=5, lamb=0.5, mu=-0.53)
+    # trimesh's filter alternates v += lamb L and v -= nu L, one step per iteration.
+    ref = trimesh.Trimesh(noisy.copy(), tm.faces, process=False)
+    trimesh.smoothing.filter_taubin(ref, lamb=0.5, nu=0.53, iterations=10)
+    np.testing.assert_allclose(ours, ref.vertices, atol=1e-9)
+    before, after = signed_volume(noisy, tm.faces), signed_volume(ours, tm.faces)
+    assert abs(after / before - 1) < 0.01
+    radius = np.linalg.norm(ours, axis=1)
+    assert radius.std() < 0.5 * np.linalg.norm(noisy, axis=1).std()
+
+
+def test_signed_volume_matches_trimesh():
+    tm = trimesh.creation.icosphere(subdivisions=3, radius=5.0)
+    assert signed_volume(tm.vertices, tm.faces) == pytest.approx(tm.volume, rel=1e-12)
+    assert signed_volume(tm.vertices, tm.faces[:, ::-1]) == pytest.approx(-tm.volume, rel=1e-12)
+
+
+def test_refined_vertices_sit_on_the_iso_crossing():
+    # A blurred step along x: bone (1000 HU) up to x = 9, 800 HU at x = 10, tissue (0 HU)
+    # from x = 11. The fixed-level crossing of 500 HU lies at x = 10 + 300 / 800.
+    hu = np.zeros((8, 8, 20), np.int16)
+    x = np.arange(20)
+    profile = np.clip(10.8 - x, 0.0, 1.0) * 1000
+    hu[:] = np.rint(profile).astype(np.int16)
+    mask = hu >= 500
+    mask[[0, -1]] = mask[:, [0, -1]] = False
+    verts, _ = marching_cubes_binary(mask, pad=1)
+    on_x = (np.abs(verts[:, 2] - np.rint(verts[:, 2])) > 0.25) & (verts[:, 2] > 5)
+    refined, levels = refine_vertices(verts, hu, mask, 500.0, offset_zyx=(-1, -1, -1))
+    assert on_x.sum() > 10
+    np.testing.assert_allclose(refined[on_x, 2] - 1, 10.375, atol=1e-9)
+    assert np.all(levels == 500.0)
+    # Padding off the grid reads as the lowest HU, and no vertex moves more than 0.45 voxel
+    # beyond its grid edge.
+    assert np.all(np.abs(refined - verts) <= 0.95 + 1e-12)
+
+
+def test_slab_decimation_keeps_a_closed_manifold_within_bound():
+    tm = trimesh.creation.icosphere(subdivisions=6, radius=30.0)  # 82k faces
+    rng = np.random.default_rng(1)
+    bumps = 1 + 0.05 * np.sin(3 * tm.vertices[:, 0] / 30) * np.cos(2 * tm.vertices[:, 1] / 30)
+    raw = Mesh(tm.vertices * bumps[:, None] + rng.normal(scale=0.01, size=tm.vertices.shape), tm.faces)
+    whole = _tidy_decimated(_decimate(raw, 0.9, block_faces=10 ** 9))
+    slabs = _tidy_decimated(_decimate(raw, 0.9, block_faces=15_000))
+    assert is_closed_manifold(slabs)
+    assert 0.09 * raw.n_faces <= slabs.n_faces <= 0.12 * raw.n_faces
+    dev_whole = surface_deviation(whole, raw, 50_000)["hausdorff_mm"]
+    dev_slabs = surface_deviation(slabs, raw, 50_000)["hausdorff_mm"]
+    assert dev_slabs <= max(2.0 * dev_whole, 0.05), (dev_slabs, dev_whole)
+    assert RepairParams().block_faces >= 100_000
