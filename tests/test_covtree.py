@@ -159,6 +159,38 @@ def test_box_query_is_linf_selection():
         assert want <= got
 
 
+@pytest.mark.parametrize("query", ["ball", "box"])
+def test_large_queries_scan_whole_subtrees_exactly(query):
+    # Balls and boxes much larger than the leaves: whole subtrees lie inside and are
+    # scanned without descending. The result must still be the brute-force set, each
+    # feature once, with the face that found it holding it.
+    s = trimesh.creation.icosphere(subdivisions=4, radius=30)
+    mesh = Mesh(s.vertices, s.faces)
+    tree = CovarianceTree.build(mesh)
+    eidx = edge_index_of(tree.topology.edges)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        p = rng.uniform(-35, 35, 3)
+        points, d, kind, local = closest_per_triangle(p, mesh.vertices, mesh.faces)
+        if query == "ball":
+            r = rng.uniform(5.0, 40.0)
+            found = tree.features_within(p, r)
+            near, clear = d <= r + 1e-9, d <= r - 1e-9
+        else:
+            h = rng.uniform(5.0, 40.0, 3)
+            found = tree.features_in_box(p, h)
+            near = np.all(np.abs(points - p) <= h + 1e-9, axis=1)
+            clear = np.all(np.abs(points - p) <= h - 1e-9, axis=1)
+        got = list(zip(found.kind.tolist(), found.feature_id.tolist()))
+        assert len(got) == len(set(got))
+        want_all = {feature_key(mesh.faces, eidx, f, kind[f], local[f]) for f in np.flatnonzero(near)}
+        want = {feature_key(mesh.faces, eidx, f, kind[f], local[f]) for f in np.flatnonzero(clear)}
+        assert want <= set(got) <= want_all
+        for k, fid, face in zip(found.kind, found.feature_id, found.face):
+            key = feature_key(mesh.faces, eidx, face, kind[face], local[face])
+            assert key == (k, fid)
+
+
 def test_warm_start_never_changes_the_answer():
     s = trimesh.creation.icosphere(subdivisions=4, radius=30)
     mesh = Mesh(s.vertices, s.faces)

@@ -24,20 +24,21 @@ def _segment(px, py, pz, ax, ay, az, bx, by, bz):
 
 
 @njit(cache=True)
-def _degenerate_triangle(px, py, pz, t):
+def _degenerate_triangle(px, py, pz, t, s):
     # A zero-area triangle is three segments; its closest point is on one of them.
     best = np.inf
     cx = cy = cz = 0.0
     region = REGION_V0
     for k in range(3):
         a, b = k, (k + 1) % 3
-        s, x, y, z = _segment(px, py, pz, t[3 * a], t[3 * a + 1], t[3 * a + 2], t[3 * b], t[3 * b + 1], t[3 * b + 2])
+        u, x, y, z = _segment(px, py, pz, t[s, 3 * a], t[s, 3 * a + 1], t[s, 3 * a + 2], t[s, 3 * b], t[s, 3 * b + 1],
+                              t[s, 3 * b + 2])
         d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
         if d2 < best:
             best, cx, cy, cz = d2, x, y, z
-            if s <= 0.0:
+            if u <= 0.0:
                 region = REGION_V0 + a
-            elif s >= 1.0:
+            elif u >= 1.0:
                 region = REGION_V0 + b
             else:
                 region = REGION_E01 + k
@@ -45,44 +46,46 @@ def _degenerate_triangle(px, py, pz, t):
 
 
 @njit(cache=True)
-def closest_on_triangle(px, py, pz, t):
-    """Closest point on triangle ``t`` (9 floats: a, b, c) to p, and its region code.
+def closest_on_triangle(px, py, pz, t, s):
+    """Closest point on triangle ``t[s]`` (9 floats: a, b, c) to p, and its region code.
 
     Ericson, Real-Time Collision Detection, 5.1.5: Voronoi regions of the vertices,
-    then the edges, then the face. Zero-area triangles are handled as their edges.
+    then the edges, then the face. Zero-area triangles are handled as their edges. The
+    triangle array and row are passed, not a row view: a view costs a reference-count
+    round trip per triangle, a third of the test's time in the tree's scans.
 
     Returns
     -------
     tuple
         ``(cx, cy, cz, region)`` with region one of the ``REGION_*`` codes.
     """
-    ax, ay, az = t[0], t[1], t[2]
-    abx, aby, abz = t[3] - ax, t[4] - ay, t[5] - az
-    acx, acy, acz = t[6] - ax, t[7] - ay, t[8] - az
+    ax, ay, az = t[s, 0], t[s, 1], t[s, 2]
+    abx, aby, abz = t[s, 3] - ax, t[s, 4] - ay, t[s, 5] - az
+    acx, acy, acz = t[s, 6] - ax, t[s, 7] - ay, t[s, 8] - az
     nx = aby * acz - abz * acy
     ny = abz * acx - abx * acz
     nz = abx * acy - aby * acx
     if nx * nx + ny * ny + nz * nz <= 1e-24:
-        return _degenerate_triangle(px, py, pz, t)
+        return _degenerate_triangle(px, py, pz, t, s)
     apx, apy, apz = px - ax, py - ay, pz - az
     d1 = abx * apx + aby * apy + abz * apz
     d2 = acx * apx + acy * apy + acz * apz
     if d1 <= 0.0 and d2 <= 0.0:
         return ax, ay, az, REGION_V0
-    bpx, bpy, bpz = px - t[3], py - t[4], pz - t[5]
+    bpx, bpy, bpz = px - t[s, 3], py - t[s, 4], pz - t[s, 5]
     d3 = abx * bpx + aby * bpy + abz * bpz
     d4 = acx * bpx + acy * bpy + acz * bpz
     if d3 >= 0.0 and d4 <= d3:
-        return t[3], t[4], t[5], REGION_V1
+        return t[s, 3], t[s, 4], t[s, 5], REGION_V1
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
         v = d1 / (d1 - d3)
         return ax + v * abx, ay + v * aby, az + v * abz, REGION_E01
-    cpx, cpy, cpz = px - t[6], py - t[7], pz - t[8]
+    cpx, cpy, cpz = px - t[s, 6], py - t[s, 7], pz - t[s, 8]
     d5 = abx * cpx + aby * cpy + abz * cpz
     d6 = acx * cpx + acy * cpy + acz * cpz
     if d6 >= 0.0 and d5 <= d6:
-        return t[6], t[7], t[8], REGION_V2
+        return t[s, 6], t[s, 7], t[s, 8], REGION_V2
     vb = d5 * d2 - d1 * d6
     if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
         w = d2 / (d2 - d6)
@@ -90,8 +93,8 @@ def closest_on_triangle(px, py, pz, t):
     va = d3 * d6 - d5 * d4
     if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
         w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        bx, by, bz = t[3], t[4], t[5]
-        return bx + w * (t[6] - bx), by + w * (t[7] - by), bz + w * (t[8] - bz), REGION_E12
+        bx, by, bz = t[s, 3], t[s, 4], t[s, 5]
+        return bx + w * (t[s, 6] - bx), by + w * (t[s, 7] - by), bz + w * (t[s, 8] - bz), REGION_E12
     denom = 1.0 / (va + vb + vc)
     v = vb * denom
     w = vc * denom

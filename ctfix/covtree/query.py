@@ -52,7 +52,7 @@ def closest_point_kernel(px, py, pz, warm, nodes_f, nodes_i, tri, tri_feat, feat
     slot, region = -1, 0
     cx = cy = cz = 0.0
     if 0 <= warm < tri.shape[0]:
-        x, y, z, reg = closest_on_triangle(px, py, pz, tri[warm])
+        x, y, z, reg = closest_on_triangle(px, py, pz, tri, warm)
         best = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
         slot, region, cx, cy, cz = warm, reg, x, y, z
     stack[0, 0] = 0.0
@@ -66,7 +66,7 @@ def closest_point_kernel(px, py, pz, warm, nodes_f, nodes_i, tri, tri_feat, feat
         left = nodes_i[node, 2]
         if left < 0:
             for s in range(nodes_i[node, 0], nodes_i[node, 1]):
-                x, y, z, reg = closest_on_triangle(px, py, pz, tri[s])
+                x, y, z, reg = closest_on_triangle(px, py, pz, tri, s)
                 d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
                 if d2 < best:
                     best, slot, region, cx, cy, cz = d2, s, reg, x, y, z
@@ -112,24 +112,56 @@ def closest_points_kernel(points, warm, nodes_f, nodes_i, tri, tri_feat, feat_no
         previous = slot
 
 
+@njit(cache=True, inline="always")
+def _box_contained(nodes_f, node, px, py, pz, use_ball, limit, hx, hy, hz):
+    """Whether the node's box lies wholly within the query ball or travel box."""
+    if use_ball:
+        far2 = 0.0
+        for r in range(3):
+            q = nodes_f[node, 3 * r] * px + nodes_f[node, 3 * r + 1] * py + nodes_f[node, 3 * r + 2] * pz
+            far = max(q - nodes_f[node, 9 + r], nodes_f[node, 12 + r] - q)
+            far2 += far * far
+        return far2 <= limit
+    # The box's world-axis extent: centre and half-widths of its rotated frame.
+    h = (hx, hy, hz)
+    pw = (px, py, pz)
+    for i in range(3):
+        centre = 0.0
+        half = 0.0
+        for r in range(3):
+            axis = nodes_f[node, 3 * r + i]
+            centre += axis * 0.5 * (nodes_f[node, 9 + r] + nodes_f[node, 12 + r])
+            half += abs(axis) * 0.5 * (nodes_f[node, 12 + r] - nodes_f[node, 9 + r])
+        if abs(centre - pw[i]) + half > h[i]:
+            return False
+    return True
+
+
 @njit(cache=True)
 def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_feat, feat_normals,
-                    stamp, stack, out_f, out_i):
+                    offsets, perm, stamp, stack, out_f, out_i):
     """Every feature whose closest point to p lies within a ball or an axis-aligned box.
 
     Each triangle near p contributes the feature holding its closest point to p; a
     feature found through several triangles is reported once (``stamp`` holds, per
     feature, the id of the last query that reported it; ``stamp[-1]`` is the counter).
+    A node whose box lies wholly inside the ball (or box) has all its triangles scanned
+    without visiting its children: a subtree's triangles are one contiguous slot range.
 
     Parameters
     ----------
     radius : float
         Ball radius in mm, or a negative value to use the box ``|c - p| <= (hx, hy, hz)``.
+    offsets : numpy.ndarray
+        (3,) first global feature id of faces, edges and vertices.
+    perm : numpy.ndarray
+        Face id of each slot.
     out_f : numpy.ndarray
         (cap, 7): closest point (3), distance, constraint normal (3): the face normal for
         a face interior, else (p - c) / |p - c|, or the pseudonormal when p is on it.
     out_i : numpy.ndarray
-        (cap, 2): feature id, slot of the triangle that found it.
+        (cap, 4): global feature id, feature kind, feature id within its kind, face of
+        the triangle that found it.
 
     Returns
     -------
@@ -150,13 +182,13 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
         if _box_d2(nodes_f, node, px, py, pz) > limit:
             continue
         left = nodes_i[node, 2]
-        if left >= 0:
+        if left >= 0 and not _box_contained(nodes_f, node, px, py, pz, use_ball, limit, hx, hy, hz):
             stack[top, 0] = left
             stack[top + 1, 0] = nodes_i[node, 3]
             top += 2
             continue
         for s in range(nodes_i[node, 0], nodes_i[node, 1]):
-            x, y, z, reg = closest_on_triangle(px, py, pz, tri[s])
+            x, y, z, reg = closest_on_triangle(px, py, pz, tri, s)
             dx, dy, dz = px - x, py - y, pz - z
             d2 = dx * dx + dy * dy + dz * dz
             if use_ball:
@@ -177,6 +209,8 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
                     out_f[count, 6] = feat_normals[feature, 2]
                 else:
                     out_f[count, 4], out_f[count, 5], out_f[count, 6] = dx / d, dy / d, dz / d
-                out_i[count, 0], out_i[count, 1] = feature, s
+                kind = 2 if feature >= offsets[2] else (1 if feature >= offsets[1] else 0)
+                out_i[count, 0], out_i[count, 1] = feature, kind
+                out_i[count, 2], out_i[count, 3] = feature - offsets[kind], perm[s]
             count += 1
     return count

@@ -103,12 +103,12 @@ class CovarianceTree:
         m, e = topology.n_faces, topology.n_edges
         self._tri_feat = slot_features(mesh.faces, topology.face_edges, perm, m, e)
         self._feat_normals = topology.feature_normals
-        self._offsets = np.array([0, m, m + e])
+        self._offsets = np.array([0, m, m + e], np.int64)
         self._stack = np.zeros((self.depth + 3, 2))
         self._out = np.zeros(8)
         self._stamp = np.zeros(m + e + topology.n_vertices + 1, np.int64)
         self._feat_f = np.zeros((256, 7))
-        self._feat_i = np.zeros((256, 2), np.int64)
+        self._feat_i = np.zeros((256, 4), np.int64)
         self._warm = -1
         self._watertight = topology.watertight
 
@@ -215,16 +215,16 @@ class CovarianceTree:
         x, y, z = float(p[0]), float(p[1]), float(p[2])
         while True:
             n = features_kernel(x, y, z, radius, half[0], half[1], half[2], self.nodes_f, self.nodes_i,
-                                self._tri, self._tri_feat, self._feat_normals, self._stamp, self._stack,
-                                self._feat_f, self._feat_i)
+                                self._tri, self._tri_feat, self._feat_normals, self._offsets, self.perm,
+                                self._stamp, self._stack, self._feat_f, self._feat_i)
             if n <= len(self._feat_f):
                 break
             self._feat_f = np.zeros((2 * n, 7))
-            self._feat_i = np.zeros((2 * n, 2), np.int64)
-        f, i = self._feat_f[:n], self._feat_i[:n]
-        kind = np.searchsorted(self._offsets, i[:, 0], side="right") - 1
-        return Features(kind=kind, feature_id=i[:, 0] - self._offsets[kind], face=self.perm[i[:, 1]],
-                        point=f[:, :3].copy(), distance=f[:, 3].copy(), normal=f[:, 4:7].copy())
+            self._feat_i = np.zeros((2 * n, 4), np.int64)
+        # One copy of each buffer; the fields are views of the copies.
+        f, i = self._feat_f[:n].copy(), self._feat_i[:n].copy()
+        return Features(kind=i[:, 1], feature_id=i[:, 2], face=i[:, 3], point=f[:, :3], distance=f[:, 3],
+                        normal=f[:, 4:7])
 
     def features_within(self, p, radius: float) -> Features:
         """Every feature whose closest point to ``p`` is within ``radius`` mm."""

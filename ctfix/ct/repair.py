@@ -136,13 +136,18 @@ def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray
     return len(used), labels.ravel()
 
 
+@njit(cache=True, inline="always")
+def _triple_product(v, a, b, c):
+    """a . (b x c) of three vertex rows, without row views (each would cost a refcount)."""
+    return (v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1]) + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
+            + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0]))
+
+
 @njit(cache=True)
 def _volumes_kernel(vertices, faces, labels, n):
     six_v = np.zeros(n)
     for f in range(faces.shape[0]):
-        a, b, c = vertices[faces[f, 0]], vertices[faces[f, 1]], vertices[faces[f, 2]]
-        six_v[labels[f]] += (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
-                             + a[2] * (b[0] * c[1] - b[1] * c[0]))
+        six_v[labels[f]] += _triple_product(vertices, faces[f, 0], faces[f, 1], faces[f, 2])
     return six_v / 6.0
 
 
@@ -246,9 +251,9 @@ def _nondegenerate_kernel(vertices, faces):
         if i == j or j == k or i == k:
             good[f] = False
             continue
-        u = vertices[j] - vertices[i]
-        w = vertices[k] - vertices[i]
-        cx, cy, cz = u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]
+        ux, uy, uz = vertices[j, 0] - vertices[i, 0], vertices[j, 1] - vertices[i, 1], vertices[j, 2] - vertices[i, 2]
+        wx, wy, wz = vertices[k, 0] - vertices[i, 0], vertices[k, 1] - vertices[i, 1], vertices[k, 2] - vertices[i, 2]
+        cx, cy, cz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
         good[f] = cx * cx + cy * cy + cz * cz > 1e-24
     return good
 

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 from skimage.measure import marching_cubes
 
+from ctfix.ct.repair import signed_volumes
 from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh
 from ctfix.volume import Mask, Volume
@@ -293,19 +294,10 @@ def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5, 
     return out
 
 
-@njit(cache=True)
-def _signed_volume_kernel(vertices, faces):
-    six_v = 0.0
-    for f in range(faces.shape[0]):
-        a, b, c = vertices[faces[f, 0]], vertices[faces[f, 1]], vertices[faces[f, 2]]
-        six_v += (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
-                  + a[2] * (b[0] * c[1] - b[1] * c[0]))
-    return six_v / 6.0
-
-
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Enclosed volume of a closed mesh (negative when its faces point inward), in unit^3."""
-    return float(_signed_volume_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces)))
+    faces = np.ascontiguousarray(faces)
+    return float(signed_volumes(vertices, faces, np.zeros(len(faces), np.int64), 1)[0])
 
 
 def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceParams(),
