@@ -146,3 +146,21 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
     dev_slabs = surface_deviation(slabs, raw, 50_000)["hausdorff_mm"]
     assert dev_slabs <= max(2.0 * dev_whole, 0.05), (dev_slabs, dev_whole)
     assert RepairParams().block_faces >= 100_000
+
+
+def test_voxels_exactly_at_the_iso_level_give_no_zero_area_faces():
+    # Bone at exactly the threshold puts each edge's crossing on the bone voxel's centre:
+    # without care the vertices of several edges of one voxel coincide.
+    from ctfix.ct.repair import decimate_and_repair, nondegenerate_faces
+    from ctfix.ct.surface import SurfaceParams, extract_surface
+    from ctfix.volume import Mask, Volume
+
+    hu = np.full((20, 22, 24), -1000, np.int16)
+    hu[4:15, 5:17, 6:19] = 226
+    hu[8:11, 9:12, 10:13] = -1000  # an enclosed cavity too
+    affine = np.diag([0.5, 0.6, 0.8, 1.0])
+    volume = Volume(hu, affine)
+    raw, _ = extract_surface(volume, Mask(hu >= 226, affine), SurfaceParams(smoothing="none"), hu_floor=226.0)
+    assert nondegenerate_faces(raw.vertices, raw.faces).all()
+    mesh, report = decimate_and_repair(raw, marching_cubes=True)
+    assert is_closed_manifold(mesh) and report["repair"]["degenerate_faces_removed"] == 0

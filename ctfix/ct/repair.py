@@ -258,8 +258,13 @@ def _nondegenerate_kernel(vertices, faces):
     return good
 
 
+def nondegenerate_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M,) bool: the face has three distinct vertex ids and |ab x ac| > 1e-12 (unit^2)."""
+    return _nondegenerate_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces))
+
+
 def _drop_degenerate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
-    good = _nondegenerate_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces))
+    good = nondegenerate_faces(vertices, faces)
     bad = int((~good).sum())
     return (faces[good] if bad else faces), bad
 
@@ -429,8 +434,12 @@ class _Reference:
 
 
 def _accept(candidate: Mesh, reference: _Reference):
+    """The tidied candidate and its deviation, or ``(None, None)`` unless a closed 2-manifold.
+
+    manifold3d returns an empty mesh when it refuses its input; that is refused here too.
+    """
     cleaned = _tidy_decimated(candidate)
-    if not is_closed_manifold(cleaned):
+    if cleaned.n_faces == 0 or not is_closed_manifold(cleaned):
         return None, None
     return cleaned, reference.deviation(cleaned)
 
@@ -507,8 +516,7 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
                     hi = mid
             # manifold3d collapses only edges whose removal keeps the surface within its
             # tolerance: slower to reduce, but it may go further where quadrics stop.
-            cand = _manifold_simplify(raw_clean, params.max_error_mm)
-            dev = reference.deviation(cand)
+            cand, dev = _accept(_manifold_simplify(raw_clean, params.max_error_mm), reference)
             if within(cand, dev) and (best is None or cand.n_faces < best.n_faces):
                 best, best_dev, method = cand, dev, "manifold3d.simplify"
     if best is None:

@@ -9,8 +9,10 @@ local half maximum, halfway between the bone and the soft tissue on that line, w
 blurred edge crosses its true position (a dim trabecular edge gets a low level, a bright
 cortex a high one, never below the threshold); a fixed 226 HU threshold sits on the tissue side of the edge and
 inflates the bone by a large fraction of the point-spread width. Vertices move at most
-0.45 voxel beyond their edge, so no two of them meet and the mesh stays a 2-manifold
-with the mask's topology: thin bone that is dimmer than the iso-level is kept, not
+0.45 voxel beyond their edge; where two of them would still meet (a voxel exactly at
+the iso-level puts several crossings on its centre; vertices of two edges on one grid
+line can reach each other across a one-voxel gap), the vertices of the collapsed faces
+go back to their edge midpoints, so the mesh stays a 2-manifold with the mask's topology: thin bone that is dimmer than the iso-level is kept, not
 perforated.
 """
 
@@ -22,7 +24,7 @@ import numpy as np
 from numba import njit
 from skimage.measure import marching_cubes
 
-from ctfix.ct.repair import signed_volumes
+from ctfix.ct.repair import nondegenerate_faces, signed_volumes
 from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh
 from ctfix.volume import Mask, Volume
@@ -174,6 +176,18 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso
     _refine_kernel(verts_zyx, hu, mask, np.asarray(offset_zyx, np.int64), np.nan if iso is None else float(iso),
                    float(floor_hu), outside, out, levels)
     return out, levels
+
+
+def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, passes: int = 3) -> np.ndarray:
+    """Send the vertices of faces that refinement collapsed to zero area back to their
+    grid-edge midpoints (where marching cubes put them: distinct, a valid surface)."""
+    for _ in range(passes):
+        good = nondegenerate_faces(refined, faces)
+        if good.all():
+            break
+        moved = np.unique(faces[~good])
+        refined[moved] = midpoints[moved]
+    return refined
 
 
 def marching_cubes_binary(mask: np.ndarray, pad: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -340,9 +354,10 @@ def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceP
     iso = None
     if params.iso_hu != "mask":
         fixed = None if params.iso_hu == "half_max" else float(params.iso_hu)
-        verts_zyx, levels = refine_vertices(verts_zyx, volume.hu, mask.data, fixed, hu_floor, offset_zyx)
+        refined, levels = refine_vertices(verts_zyx, volume.hu, mask.data, fixed, hu_floor, offset_zyx)
         iso = float(np.median(levels))
         del levels
+        verts_zyx = _uncollapse(refined, verts_zyx, faces)
     # No vertex merging: marching cubes already shares vertices, and refined ones never meet.
     verts_lps = volume.index_to_lps(verts_zyx[:, ::-1] + offset_zyx[::-1])
     del verts_zyx
