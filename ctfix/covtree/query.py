@@ -17,17 +17,27 @@ ON_SURFACE_MM = 1e-12
 
 
 @njit(cache=True, inline="always")
-def _box_d2(nodes_f, node, px, py, pz):
-    d2 = 0.0
+def _box_near_far(nodes_f, node, px, py, pz):
+    """Squared distances from p to the nearest and the farthest point of the node's box."""
+    near2 = 0.0
+    far2 = 0.0
     for r in range(3):
         q = nodes_f[node, 3 * r] * px + nodes_f[node, 3 * r + 1] * py + nodes_f[node, 3 * r + 2] * pz
         lo = nodes_f[node, 9 + r]
         hi = nodes_f[node, 12 + r]
         if q < lo:
-            d2 += (lo - q) * (lo - q)
+            near2 += (lo - q) * (lo - q)
         elif q > hi:
-            d2 += (q - hi) * (q - hi)
-    return d2
+            near2 += (q - hi) * (q - hi)
+        far = max(q - lo, hi - q)
+        far2 += far * far
+    return near2, far2
+
+
+@njit(cache=True, inline="always")
+def _box_d2(nodes_f, node, px, py, pz):
+    """Squared distance from p to the node's box (inlined: the unused far term is dropped)."""
+    return _box_near_far(nodes_f, node, px, py, pz)[0]
 
 
 @njit(cache=True)
@@ -113,19 +123,12 @@ def closest_points_kernel(points, warm, nodes_f, nodes_i, tri, tri_feat, feat_no
 
 
 @njit(cache=True, inline="always")
-def _box_contained(nodes_f, node, px, py, pz, use_ball, limit, hx, hy, hz):
-    """Whether the node's box lies wholly within the query ball or travel box."""
-    if use_ball:
-        far2 = 0.0
-        for r in range(3):
-            q = nodes_f[node, 3 * r] * px + nodes_f[node, 3 * r + 1] * py + nodes_f[node, 3 * r + 2] * pz
-            far = max(q - nodes_f[node, 9 + r], nodes_f[node, 12 + r] - q)
-            far2 += far * far
-        return far2 <= limit
-    # The box's world-axis extent: centre and half-widths of its rotated frame.
+def _box_in_travel_box(nodes_f, node, px, py, pz, hx, hy, hz):
+    """Whether the node's box lies wholly within the axis-aligned box ``p +- h``."""
     h = (hx, hy, hz)
     pw = (px, py, pz)
     for i in range(3):
+        # The box's extent along world axis i: centre and half-width of its rotated frame.
         centre = 0.0
         half = 0.0
         for r in range(3):
@@ -179,10 +182,12 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
     while top > 0:
         top -= 1
         node = int(stack[top, 0])
-        if _box_d2(nodes_f, node, px, py, pz) > limit:
+        near2, far2 = _box_near_far(nodes_f, node, px, py, pz)
+        if near2 > limit:
             continue
         left = nodes_i[node, 2]
-        if left >= 0 and not _box_contained(nodes_f, node, px, py, pz, use_ball, limit, hx, hy, hz):
+        inside = far2 <= limit if use_ball else _box_in_travel_box(nodes_f, node, px, py, pz, hx, hy, hz)
+        if left >= 0 and not inside:
             stack[top, 0] = left
             stack[top + 1, 0] = nodes_i[node, 3]
             top += 2

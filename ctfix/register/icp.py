@@ -20,6 +20,9 @@ from ctfix.register.transform import apply, from_rt, rotation_about
 
 CYCLE_MM = 0.05
 SETTLED_MM = 0.1
+# Point-to-point steps converge linearly: once one moves no point by more than this, the
+# pose is close enough for Gauss-Newton's quadratic convergence.
+HANDOVER_MM = 1.0
 
 
 @dataclass(frozen=True)
@@ -30,7 +33,8 @@ class ICPParams:
     ----------
     max_iterations : int
     point_to_point_iterations : int
-        Leading closed-form point-to-point steps (robust to large rotations).
+        At most this many leading closed-form point-to-point steps (robust to large
+        rotations); they stop early once a step moves no point more than 1 mm.
     tol_mm, tol_deg : float
         Stop when a step moves no point more than ``tol_mm`` and turns less than
         ``tol_deg``.
@@ -98,6 +102,8 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
     costs: list[float] = []
     recent: deque = deque(maxlen=4)
     damping = 1.0
+    gauss_newton = 0  # Gauss-Newton steps taken; point-to-point steps come first
+    small_steps = 0
     for it in range(1, params.max_iterations + 1):
         x = apply(T, points)
         c, n, r = signed_residuals(tree, x, warm)
@@ -105,7 +111,7 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
         if w.sum() < 3:
             break
         cost = float(w @ r ** 2)
-        if it > params.point_to_point_iterations + 2:
+        if gauss_newton > 2:
             if abs(costs[-1] - cost) <= 1e-9 * max(cost, 1e-12):
                 converged = True  # a fixed point
                 break
@@ -117,9 +123,10 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
                     break
                 damping *= 0.5
         costs.append(cost)
-        if it <= params.point_to_point_iterations:
+        if not gauss_newton and it <= params.point_to_point_iterations and moved >= HANDOVER_MM:
             step = paired_point(c, x, w)
         else:
+            gauss_newton += 1
             # Gauss-Newton on sum w (n . (dtheta x (x - m) + dt) + r)^2, linearised about
             # the weighted centroid m so rotation and translation are well conditioned.
             m = (w @ x) / w.sum()
@@ -134,7 +141,13 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
         recent.append(T)
         moved = float(np.linalg.norm(apply(step, x) - x, axis=1).max())
         turned = float(np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1))))
-        if it > params.point_to_point_iterations and moved < params.tol_mm and turned < params.tol_deg:
+        if gauss_newton and moved < params.tol_mm and turned < params.tol_deg:
+            converged = True
+            break
+        # Points trading faces across edges make the cost jitter without a clean cycle:
+        # three Gauss-Newton steps in a row that each move no point by CYCLE_MM settle it.
+        small_steps = small_steps + 1 if gauss_newton and moved < CYCLE_MM else 0
+        if small_steps >= 3:
             converged = True
             break
     if not converged and len(recent) == recent.maxlen:
