@@ -121,6 +121,41 @@ class Mask:
         return np.linalg.norm(self.affine[:3, :3], axis=0)
 
 
+@dataclass
+class PackedMask:
+    """A :class:`Mask` stored as bits (``numpy.packbits`` of its C-order data): 1/8 of the
+    bytes, so a CT-sized mask can stay at hand while the volume-sized stages run.
+
+    Attributes
+    ----------
+    bits : numpy.ndarray
+        uint8, ``ceil(nz * ny * nx / 8)`` bytes, most significant bit first.
+    shape : tuple of int
+        ``(nz, ny, nx)``.
+    affine : numpy.ndarray
+        4x4 voxel (i, j, k) to LPS mm.
+    """
+
+    bits: np.ndarray
+    shape: tuple
+    affine: np.ndarray
+
+    @classmethod
+    def pack(cls, mask: Mask) -> "PackedMask":
+        return cls(np.packbits(mask.data), tuple(int(n) for n in mask.data.shape), mask.affine)
+
+    def planes(self, z0: int, z1: int) -> np.ndarray:
+        """bool ``[z1 - z0, ny, nx]``: planes ``z0 .. z1 - 1`` unpacked."""
+        plane = self.shape[1] * self.shape[2]
+        first, count = z0 * plane, (z1 - z0) * plane
+        lo = first // 8
+        raw = np.unpackbits(self.bits[lo:(first + count + 7) // 8])
+        return raw[first - 8 * lo:first - 8 * lo + count].view(bool).reshape(z1 - z0, *self.shape[1:])
+
+    def unpack(self) -> Mask:
+        return Mask(self.planes(0, self.shape[0]), self.affine)
+
+
 def to_itk(array: np.ndarray, affine: np.ndarray) -> sitk.Image:
     """Wrap a ``[z, y, x]`` array and its affine as a SimpleITK image."""
     image = sitk.GetImageFromArray(array)

@@ -164,3 +164,30 @@ def test_voxels_exactly_at_the_iso_level_give_no_zero_area_faces():
     assert nondegenerate_faces(raw.vertices, raw.faces).all()
     mesh, report = decimate_and_repair(raw, marching_cubes=True)
     assert is_closed_manifold(mesh) and report["repair"]["degenerate_faces_removed"] == 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(grid=grids, data=st.data())
+def test_packed_mask_planes_round_trip(grid, data):
+    from ctfix.volume import Mask, PackedMask
+
+    packed = PackedMask.pack(Mask(grid, np.eye(4)))
+    np.testing.assert_array_equal(packed.unpack().data, grid)
+    z0 = data.draw(st.integers(0, grid.shape[0] - 1))
+    z1 = data.draw(st.integers(z0 + 1, grid.shape[0]))
+    np.testing.assert_array_equal(packed.planes(z0, z1), grid[z0:z1])
+
+
+def test_surface_from_packed_mask_equals_surface_from_mask(phantom_path):
+    from ctfix.ct.ingest import read_volume
+    from ctfix.ct.segment import segment_bone
+    from ctfix.ct.surface import extract_surface
+    from ctfix.volume import PackedMask
+
+    volume = read_volume(phantom_path)
+    mask, _ = segment_bone(volume)
+    a, stats_a = extract_surface(volume, mask)
+    b, stats_b = extract_surface(volume, PackedMask.pack(mask))
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    assert stats_a == stats_b

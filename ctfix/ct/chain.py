@@ -21,7 +21,7 @@ from ctfix.ct.segment import SegmentParams, segment_bone
 from ctfix.ct.surface import SurfaceParams, extract_surface
 from ctfix.manifest import Manifest
 from ctfix.mesh import Mesh, save_mesh
-from ctfix.volume import write_image
+from ctfix.volume import PackedMask, write_image
 
 Progress = Callable[[str], None]
 
@@ -92,15 +92,16 @@ def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: 
     with manifest.timer("segment"):
         mask, seg_stats = segment_bone(volume, config.segment)
     manifest.metrics["segment"] = seg_stats
+    # From here on the mask is kept as bits (1/8 of its bytes): marching cubes unpacks a
+    # slab at a time, and after it the CT goes too (the QA slices are cut first), so the
+    # mesh stages run beside no volume-sized array.
+    mask = PackedMask.pack(mask)
     notify("surface")
     with manifest.timer("surface"):
         raw, surf_stats = extract_surface(volume, mask, config.surface, hu_floor=config.segment.hu_min)
         qa = cut_slices(volume, raw)
     manifest.metrics["surface"] = surf_stats
-    # Mesh repair needs neither the CT nor the mask: keep the QA slices and the mask's
-    # bits (1/8 of its bytes), so the mesh stages run beside no volume-sized array.
-    mask_shape, mask_affine, mask_bits = mask.data.shape, mask.affine, np.packbits(mask.data)
-    del volume, mask
+    del volume
     notify("repair")
     with manifest.timer("repair"):
         mesh, report = decimate_and_repair(raw, config.repair, marching_cubes=True)
@@ -118,8 +119,7 @@ def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: 
         with manifest.timer("write"):
             save_mesh(mesh, tmp / "bone.stl")
             save_mesh(mesh, tmp / "bone.ply")
-            mask_data = np.unpackbits(mask_bits, count=int(np.prod(mask_shape))).reshape(mask_shape).view(bool)
-            write_image(mask_data, mask_affine, tmp / "mask.nii.gz")
+            write_image(mask.unpack().data, mask.affine, tmp / "mask.nii.gz")
         manifest.outputs = {"mesh_stl": "bone.stl", "mesh_ply": "bone.ply", "mask": "mask.nii.gz",
                             "qa": ["qa/axial.png", "qa/coronal.png", "qa/sagittal.png"],
                             "mesh_sha256": mesh.sha256()}

@@ -382,7 +382,8 @@ def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None, 
 
 
 def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Volume:
-    """Read a NIfTI, NRRD or MHA/MHD file with SimpleITK (geometry in LPS).
+    """Read a NIfTI, NRRD or MHA/MHD file (geometry in LPS from SimpleITK's header reader;
+    NIfTI voxels with nibabel, the others with SimpleITK).
 
     Raises
     ------

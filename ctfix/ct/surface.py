@@ -27,7 +27,7 @@ from skimage.measure import marching_cubes
 from ctfix.ct.repair import nondegenerate_faces, signed_volumes
 from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh
-from ctfix.volume import Mask, Volume
+from ctfix.volume import Mask, PackedMask, Volume
 
 PAD_VOXELS = 2
 SLAB_PLANES = 12  # marching cubes runs on slabs this thick: a float copy of a slab, not the volume
@@ -79,9 +79,18 @@ def _crossing(h0, h1, iso):
     return (h0 - iso) / den if abs(den) > 1e-6 else 0.5
 
 
+@njit(cache=True, inline="always")
+def _mask_bit(bits, nz, ny, nx, z, y, x):
+    """Voxel (z, y, x) of a packbits-packed [z, y, x] mask; False off the grid."""
+    if not (0 <= z < nz and 0 <= y < ny and 0 <= x < nx):
+        return False
+    k = (z * ny + y) * nx + x
+    return (bits[k >> 3] >> (7 - (k & 7))) & 1 == 1
+
+
 @njit(cache=True)
-def _refine_kernel(verts_zyx, hu, mask, offset_zyx, fixed_iso, floor_hu, outside_hu, out, levels):
-    nz, ny, nx = mask.shape
+def _refine_kernel(verts_zyx, hu, bits, offset_zyx, fixed_iso, floor_hu, outside_hu, out, levels):
+    nz, ny, nx = hu.shape
     for n in range(verts_zyx.shape[0]):
         axis = 0
         for c in range(3):
@@ -98,7 +107,7 @@ def _refine_kernel(verts_zyx, hu, mask, offset_zyx, fixed_iso, floor_hu, outside
         else:
             x = low
         # a is the edge's bone voxel, d the step from it to the tissue voxel b.
-        inside = 0 <= z < nz and 0 <= y < ny and 0 <= x < nx and mask[z, y, x]
+        inside = _mask_bit(bits, nz, ny, nx, z, y, x)
         d = 1
         if not inside:
             d = -1
@@ -135,7 +144,7 @@ def _refine_kernel(verts_zyx, hu, mask, offset_zyx, fixed_iso, floor_hu, outside
         levels[n] = iso
 
 
-def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso: float | None,
+def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray | PackedMask, iso: float | None,
                     floor_hu: float = -np.inf, offset_zyx=(0, 0, 0), outside_hu: float | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Move binary marching-cubes vertices to the HU iso-crossing along their grid edge.
@@ -147,8 +156,8 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso
         along a grid edge between an inside voxel ``a`` and an outside voxel ``b``.
     hu : numpy.ndarray
         HU on the same grid as ``mask``.
-    mask : numpy.ndarray
-        bool grid; voxels off the grid count as outside.
+    mask : numpy.ndarray or PackedMask
+        bool grid (or its bits); voxels off the grid count as outside.
     iso : float or None
         Iso-level in HU; ``None`` for the local half maximum: halfway between the
         brighter of the two bone-side samples and the darker of the two tissue-side
@@ -173,7 +182,8 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray, iso
     out = np.empty_like(verts_zyx)
     levels = np.empty(len(verts_zyx))
     outside = float(hu.min()) if outside_hu is None else float(outside_hu)
-    _refine_kernel(verts_zyx, hu, mask, np.asarray(offset_zyx, np.int64), np.nan if iso is None else float(iso),
+    bits = mask.bits if isinstance(mask, PackedMask) else np.packbits(mask)
+    _refine_kernel(verts_zyx, hu, bits, np.asarray(offset_zyx, np.int64), np.nan if iso is None else float(iso),
                    float(floor_hu), outside, out, levels)
     return out, levels
 
@@ -190,7 +200,16 @@ def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, p
     return refined
 
 
-def marching_cubes_binary(mask: np.ndarray, pad: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def _box_planes(mask: np.ndarray | PackedMask, box: tuple, z0: int, z1: int) -> np.ndarray:
+    """bool planes ``z0 .. z1 - 1`` of the mask cropped to ``box``."""
+    zs = slice(box[0].start + z0, box[0].start + min(z1, box[0].stop - box[0].start))
+    if isinstance(mask, PackedMask):
+        return mask.planes(zs.start, zs.stop)[:, box[1], box[2]]
+    return mask[zs, box[1], box[2]]
+
+
+def marching_cubes_binary(mask: np.ndarray | PackedMask, pad: int = 0, box: tuple | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of a bool ``[z, y, x]`` array at 0.5, slab by slab.
 
     Consecutive slabs share one plane; the vertices on it lie on grid-edge midpoints, so
@@ -199,10 +218,12 @@ def marching_cubes_binary(mask: np.ndarray, pad: int = 0) -> tuple[np.ndarray, n
 
     Parameters
     ----------
-    mask : numpy.ndarray
-        bool ``[z, y, x]``, may be a strided view (a crop of a larger mask).
+    mask : numpy.ndarray or PackedMask
+        bool ``[z, y, x]`` (or its bits: then only a slab at a time is unpacked).
     pad : int
-        Planes of background added on every side, so the surface closes at the array border.
+        Planes of background added on every side, so the surface closes at the border.
+    box : tuple of slice, optional
+        Crop of ``mask`` to run on (default: all of it); coordinates are the crop's.
 
     Returns
     -------
@@ -212,16 +233,22 @@ def marching_cubes_binary(mask: np.ndarray, pad: int = 0) -> tuple[np.ndarray, n
         (M, 3) int32 (int64 past 2^31 vertices), oriented with the mask's inside on the
         back side.
     """
-    nz, ny, nx = (n + 2 * pad for n in mask.shape)
+    shape = mask.shape
+    box = box or tuple(slice(0, n) for n in shape)
+    box_shape = [s.stop - s.start for s in box]
+    nz, ny, nx = (n + 2 * pad for n in box_shape)
     verts, faces, offset = [], [], 0
     for z0 in range(0, nz - 1, SLAB_PLANES):
         z1 = min(z0 + SLAB_PLANES, nz - 1) + 1
-        src = mask[max(z0 - pad, 0):max(z1 - pad, 0)]
+        lo, hi = max(z0 - pad, 0), min(max(z1 - pad, 0), box_shape[0])
+        if hi <= lo:
+            continue
+        src = _box_planes(mask, box, lo, hi)
         if not src.any():
             continue
         slab = np.zeros((z1 - z0, ny, nx), np.float32)
         dst0 = max(pad - z0, 0)
-        slab[dst0:dst0 + len(src), pad:pad + mask.shape[1], pad:pad + mask.shape[2]] = src
+        slab[dst0:dst0 + len(src), pad:pad + box_shape[1], pad:pad + box_shape[2]] = src
         if slab.all():
             continue
         v, f, _, _ = marching_cubes(slab, level=0.5, allow_degenerate=False)
@@ -314,7 +341,21 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(signed_volumes(vertices, faces, np.zeros(len(faces), np.int64), 1)[0])
 
 
-def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceParams(),
+def _bounding_box(mask: PackedMask, planes: int = 32) -> tuple[slice, ...] | None:
+    """Tight [z, y, x] slices around the mask's True voxels, or None when it has none."""
+    nz, ny, nx = mask.shape
+    any_z, any_y, any_x = np.zeros(nz, bool), np.zeros(ny, bool), np.zeros(nx, bool)
+    for z0 in range(0, nz, planes):
+        block = mask.planes(z0, min(z0 + planes, nz))
+        any_z[z0:z0 + len(block)] = block.any(axis=(1, 2))
+        any_y |= block.any(axis=(0, 2))
+        any_x |= block.any(axis=(0, 1))
+    if not any_z.any():
+        return None
+    return tuple(slice(int(i[0]), int(i[-1]) + 1) for i in map(np.flatnonzero, (any_z, any_y, any_x)))
+
+
+def extract_surface(volume: Volume, mask: Mask | PackedMask, params: SurfaceParams = SurfaceParams(),
                     hu_floor: float = 226.0) -> tuple[Mesh, dict]:
     """Marching cubes over the mask's padded bounding box, vertices in LPS mm.
 
@@ -322,8 +363,8 @@ def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceP
     ----------
     volume : Volume
         The CT the mask came from (same grid).
-    mask : Mask
-        Bone mask.
+    mask : Mask or PackedMask
+        Bone mask (packed, it is never unpacked whole).
     params : SurfaceParams
         Iso-level and smoothing.
     hu_floor : float
@@ -341,27 +382,26 @@ def extract_surface(volume: Volume, mask: Mask, params: SurfaceParams = SurfaceP
     ProcessingError
         Empty mask, or a grid mismatch between volume and mask.
     """
-    if mask.data.shape != volume.hu.shape or not np.allclose(mask.affine, volume.affine, atol=1e-6):
+    packed = mask if isinstance(mask, PackedMask) else PackedMask.pack(mask)
+    if packed.shape != volume.hu.shape or not np.allclose(packed.affine, volume.affine, atol=1e-6):
         raise ProcessingError(volume.meta.get("source"), "mask grid differs from the volume grid")
-    if not mask.data.any():
+    box = _bounding_box(packed)
+    if box is None:
         raise ProcessingError(volume.meta.get("source"), "mask is empty")
-    idx = [np.flatnonzero(mask.data.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
-    box = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in idx)
     # Marching cubes on the box (padded slab by slab, so the surface closes where bone
     # meets the grid edge); refinement reads the whole grid, off-grid voxels at the minimum HU.
-    verts_zyx, faces = marching_cubes_binary(mask.data[box], PAD_VOXELS)
+    verts_zyx, faces = marching_cubes_binary(packed, PAD_VOXELS, box)
     offset_zyx = np.array([s.start for s in box]) - PAD_VOXELS
     iso = None
     if params.iso_hu != "mask":
         fixed = None if params.iso_hu == "half_max" else float(params.iso_hu)
-        refined, levels = refine_vertices(verts_zyx, volume.hu, mask.data, fixed, hu_floor, offset_zyx)
+        refined, levels = refine_vertices(verts_zyx, volume.hu, packed, fixed, hu_floor, offset_zyx)
         iso = float(np.median(levels))
         del levels
         verts_zyx = _uncollapse(refined, verts_zyx, faces)
-    # No vertex merging: marching cubes already shares vertices, and refined ones never meet.
+    # No vertex merging: marching cubes already shares vertices, and refinement keeps them apart.
     verts_lps = volume.index_to_lps(verts_zyx[:, ::-1] + offset_zyx[::-1])
     del verts_zyx
-    faces = faces.astype(np.int32) if len(verts_lps) < 2 ** 31 else faces
     if signed_volume(verts_lps, faces) < 0:
         faces = np.ascontiguousarray(faces[:, ::-1])
     if params.smoothing == "taubin":
