@@ -33,9 +33,12 @@ def closest_per_triangle(p, vertices, faces):
     d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
     d20, d21 = np.einsum("ij,ij->i", v2, v0), np.einsum("ij,ij->i", v2, v1)
     den = np.where(ok, d00 * d11 - d01 * d01, 1)
-    bv = (d11 * d20 - d01 * d21) / den
-    bw = (d00 * d21 - d01 * d20) / den
-    bu = 1 - bv - bw
+    # A sliver can pass the area test yet round its Gram determinant to 0: its NaN
+    # barycentrics then fail the inside test, and its edges decide, as they should.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bv = (d11 * d20 - d01 * d21) / den
+        bw = (d00 * d21 - d01 * d20) / den
+        bu = 1 - bv - bw
     inside = ok & (bu > 0) & (bv > 0) & (bw > 0)
     best = np.full(len(faces), np.inf)
     point = np.zeros((len(faces), 3))
