@@ -187,8 +187,25 @@ def write_image(array: np.ndarray, affine: np.ndarray, path: str | os.PathLike) 
     if array.dtype == bool:
         array = array.view(np.uint8)  # same bytes: no copy of a volume-sized mask
     with atomic_file(path) as tmp:
-        sitk.WriteImage(to_itk(array, affine), str(tmp), useCompression=True)
+        if tmp.name.lower().endswith((".nii", ".nii.gz")):
+            _write_nifti(array, affine, tmp)
+        else:
+            sitk.WriteImage(to_itk(array, affine), str(tmp), useCompression=True)
     return path
+
+
+def _write_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:
+    # nibabel writes the voxels slab by slab from the array itself; ITK would first copy
+    # the whole array into an image. NIfTI's frame is RAS: flip the L and P axes.
+    import nibabel
+
+    itk_geometry(affine)  # refuses a sheared grid, as ITK would
+    ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ np.asarray(affine, np.float64)
+    image = nibabel.Nifti1Image(array.T, ras)  # [x, y, z]: a view, no copy
+    image.set_qform(ras, code=1)
+    image.set_sform(ras, code=1)
+    image.header.set_xyzt_units("mm")
+    nibabel.save(image, str(path))
 
 
 def read_mask(path: str | os.PathLike) -> Mask:

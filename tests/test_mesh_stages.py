@@ -146,6 +146,11 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
     dev_slabs = surface_deviation(slabs, raw, 50_000)["hausdorff_mm"]
     assert dev_slabs <= max(2.0 * dev_whole, 0.05), (dev_slabs, dev_whole)
     assert RepairParams().block_faces >= 100_000
+    # At 98 % the strips left along the first cuts are many times the target: the second,
+    # shifted pass must take the whole mesh to the target, not below it.
+    deep = _tidy_decimated(_decimate(raw, 0.98, block_faces=15_000))
+    assert is_closed_manifold(deep)
+    assert 0.018 * raw.n_faces <= deep.n_faces <= 0.025 * raw.n_faces
 
 
 def test_voxels_exactly_at_the_iso_level_give_no_zero_area_faces():

@@ -48,8 +48,10 @@ class DistanceField:
         # Open3D works in float32: measure relative to a centre to keep precision.
         self.center = np.mean(np.vstack([m.vertices for m in meshes]), axis=0)
         for m in meshes:
-            self.scene.add_triangles(o3d.core.Tensor((m.vertices - self.center).astype(np.float32)),
-                                     o3d.core.Tensor(m.faces.astype(np.uint32)))
+            # from_numpy shares the arrays (add_triangles copies them into Embree), so a
+            # CT-sized mesh is not held three times while the scene is built.
+            self.scene.add_triangles(o3d.core.Tensor.from_numpy((m.vertices - self.center).astype(np.float32)),
+                                     o3d.core.Tensor.from_numpy(np.ascontiguousarray(m.faces, np.uint32)))
 
     def _query(self, points_lps_mm: np.ndarray) -> o3d.core.Tensor:
         return o3d.core.Tensor((np.asarray(points_lps_mm) - self.center).astype(np.float32))

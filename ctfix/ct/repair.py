@@ -354,7 +354,6 @@ def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces:
     """
     if len(faces) <= block_faces:
         return fast_simplification.simplify(vertices, faces, target_count=target)
-    ratio = target / len(faces)
     for shift in (0.0, 0.5):
         axis = int(np.argmax(np.ptp(vertices, axis=0)))
         centre = vertices[faces, axis].mean(axis=1)
@@ -362,8 +361,7 @@ def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces:
         cuts = np.quantile(centre, (np.arange(1, n_blocks) - shift) / n_blocks) if n_blocks > 1 else []
         block = np.searchsorted(np.asarray(cuts), centre)
         del centre
-        goal = ratio * len(faces) if shift else target
-        keep_ratio = min(1.0, goal / len(faces)) if shift else ratio
+        keep_ratio = min(1.0, target / len(faces))
         pieces_v, pieces_f, offset = [], [], 0
         for b in np.unique(block):
             sub = faces[block == b]
@@ -379,8 +377,8 @@ def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces:
         # Frozen border vertices keep their exact coordinates in every slab: merge them.
         vertices, inverse = np.unique(np.vstack(pieces_v), axis=0, return_inverse=True)
         faces = inverse.ravel()[np.vstack(pieces_f)]
-        if len(faces) <= goal * 1.02:
-            break
+        if len(faces) <= 1.02 * target:
+            break  # the strips along the cuts are negligible already
     return vertices, faces
 
 
