@@ -17,6 +17,7 @@ import trimesh
 from numba import njit
 
 from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
+from ctfix.ct.runs import find_root
 from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh
 
@@ -98,21 +99,13 @@ def _components_kernel(faces, n_vertices):
     parent = np.arange(n_vertices)
     for f in range(faces.shape[0]):
         for e in range(1, 3):
-            a, b = faces[f, 0], faces[f, e]
-            while parent[a] != a:
-                parent[a] = parent[parent[a]]
-                a = parent[a]
-            while parent[b] != b:
-                parent[b] = parent[parent[b]]
-                b = parent[b]
+            a, b = find_root(parent, faces[f, 0]), find_root(parent, faces[f, e])
             if a != b:
                 parent[max(a, b)] = min(a, b)
     vertex_label = np.full(n_vertices, -1, np.int64)
     n = 0
     for v in range(n_vertices):
-        root = v
-        while parent[root] != root:
-            root = parent[root]
+        root = find_root(parent, v)
         if root == v:
             vertex_label[v] = n
             n += 1

@@ -80,7 +80,8 @@ def _encode(grid, value):
 
 
 @njit(cache=True)
-def _find(parent, i):
+def find_root(parent, i):
+    """Root of ``i`` in a union-find forest, halving the path on the way (numba)."""
     while parent[i] != i:
         parent[i] = parent[parent[i]]
         i = parent[i]
@@ -93,7 +94,7 @@ def _union_rows(parent, starts, ends, a0, a1, b0, b1):
     i, j = a0, b0
     while i < a1 and j < b1:
         if starts[i] < ends[j] and starts[j] < ends[i]:
-            ri, rj = _find(parent, i), _find(parent, j)
+            ri, rj = find_root(parent, i), find_root(parent, j)
             if ri != rj:
                 if ri < rj:
                     parent[rj] = ri
@@ -120,7 +121,7 @@ def _label(row_start, starts, ends, nz, ny, nx):
     labels = np.empty(n_runs, np.int64)
     n = 0
     for i in range(n_runs):
-        root = _find(parent, i)
+        root = find_root(parent, i)
         if root == i:
             labels[i] = n
             n += 1

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ctfix.ct.deviation import sample_faces
 from ctfix.mesh import Mesh
 from ctfix.register.transform import apply, from_rt, rotation_about
 
@@ -48,12 +49,9 @@ def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
 
 
 def _sample(mesh: Mesh, weights: np.ndarray, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
-    face = rng.choice(len(weights), size=n, p=weights / weights.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    flip = r1 + r2 > 1
-    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    """Points drawn on the weighted faces and their faces' unit normals."""
+    p, face = sample_faces(mesh, weights, n, rng)
     t = mesh.vertices[mesh.faces[face]]
-    p = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
     nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
     return p, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 
