@@ -17,7 +17,7 @@ import trimesh
 from numba import njit
 
 from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
-from ctfix.ct.runs import find_root
+from ctfix.ct.runs import root_labels, union
 from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh
 
@@ -99,18 +99,8 @@ def _components_kernel(faces, n_vertices):
     parent = np.arange(n_vertices)
     for f in range(faces.shape[0]):
         for e in range(1, 3):
-            a, b = find_root(parent, faces[f, 0]), find_root(parent, faces[f, e])
-            if a != b:
-                parent[max(a, b)] = min(a, b)
-    vertex_label = np.full(n_vertices, -1, np.int64)
-    n = 0
-    for v in range(n_vertices):
-        root = find_root(parent, v)
-        if root == v:
-            vertex_label[v] = n
-            n += 1
-        else:
-            vertex_label[v] = vertex_label[root]  # roots are the smallest id of their set
+            union(parent, faces[f, 0], faces[f, e])
+    vertex_label, _ = root_labels(parent)
     labels = np.empty(faces.shape[0], np.int64)
     for f in range(faces.shape[0]):
         labels[f] = vertex_label[faces[f, 0]]

@@ -89,17 +89,41 @@ def find_root(parent, i):
 
 
 @njit(cache=True)
+def union(parent, a, b):
+    """Join the sets of ``a`` and ``b``; the smaller root becomes the root of both (numba)."""
+    ra, rb = find_root(parent, a), find_root(parent, b)
+    if ra < rb:
+        parent[rb] = ra
+    elif rb < ra:
+        parent[ra] = rb
+
+
+@njit(cache=True)
+def root_labels(parent):
+    """Number the sets ``0 .. n - 1`` in order of their smallest member: ``(labels, n)``.
+
+    Relies on :func:`union`'s invariant that a root is the smallest member of its set,
+    so a root is always labelled before its members.
+    """
+    labels = np.empty(len(parent), np.int64)
+    n = 0
+    for i in range(len(parent)):
+        root = find_root(parent, i)
+        if root == i:
+            labels[i] = n
+            n += 1
+        else:
+            labels[i] = labels[root]
+    return labels, n
+
+
+@njit(cache=True)
 def _union_rows(parent, starts, ends, a0, a1, b0, b1):
     # Runs of two adjacent rows overlap (share a face) when their x ranges intersect.
     i, j = a0, b0
     while i < a1 and j < b1:
         if starts[i] < ends[j] and starts[j] < ends[i]:
-            ri, rj = find_root(parent, i), find_root(parent, j)
-            if ri != rj:
-                if ri < rj:
-                    parent[rj] = ri
-                else:
-                    parent[ri] = rj
+            union(parent, i, j)
         if ends[i] < ends[j]:
             i += 1
         else:
@@ -118,15 +142,7 @@ def _label(row_start, starts, ends, nz, ny, nx):
             if z > 0:
                 _union_rows(parent, starts, ends, row_start[r], row_start[r + 1], row_start[r - ny],
                             row_start[r - ny + 1])
-    labels = np.empty(n_runs, np.int64)
-    n = 0
-    for i in range(n_runs):
-        root = find_root(parent, i)
-        if root == i:
-            labels[i] = n
-            n += 1
-        else:
-            labels[i] = labels[root]  # a root always precedes its members
+    labels, n = root_labels(parent)
     sizes = np.zeros(n, np.int64)
     border = np.zeros(n, np.bool_)
     for z in range(nz):
