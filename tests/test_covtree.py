@@ -110,6 +110,51 @@ def test_features_within_match_brute_force_on_soups(mesh, p, radius):
     check_features(tree, mesh, p, radius)
 
 
+@settings(max_examples=80, deadline=None)
+@given(mesh=soups(), p=point3, start=st.integers(0, 7))
+def test_simd_triangle_test_matches_oracle(mesh, p, start):
+    # The branch-free run test against the oracle, triangle by triangle, from an
+    # unaligned start; zero-area triangles are marked -1 (the scalar test takes them).
+    from ctfix.covtree.geometry import RUN, closest_on_triangle, closest_on_triangles
+
+    tri = np.ascontiguousarray(mesh.vertices[mesh.faces].reshape(-1, 9).T)
+    start = min(start, tri.shape[1] - 1)
+    out = np.empty(8 * RUN)
+    closest_on_triangles(*p, tri, start, tri.shape[1], out)
+    points, d, kind, local = closest_per_triangle(p, mesh.vertices, mesh.faces)
+    for k, s in enumerate(range(start, tri.shape[1])):
+        region = int(out[7 * RUN + k])
+        if region < 0:
+            assert np.linalg.norm(np.cross(*(tri[3:6, s] - tri[:3, s], tri[6:, s] - tri[:3, s]))) ** 2 <= 1e-24
+            continue
+        c = out[[k, RUN + k, 2 * RUN + k]]
+        assert abs(out[3 * RUN + k] - d[s]) <= TOL
+        assert abs(np.linalg.norm(p - c) - out[3 * RUN + k]) <= TOL
+        # Same region as the scalar test, or a neighbour holding the same point.
+        *c_ref, region_ref = closest_on_triangle(*p, tri, s)
+        assert region == region_ref or np.linalg.norm(c - c_ref) <= 1e-7
+
+
+def test_features_overflowing_the_buffers_are_all_returned():
+    # A result larger than the output buffers is queried again with room for it; the
+    # per-feature flags are then all clear, so later queries are not affected.
+    from ctfix.covtree.query import feature_workspace
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=30)
+    mesh = Mesh(s.vertices, s.faces)
+    tree, fresh = CovarianceTree.build(mesh), CovarianceTree.build(mesh)
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        _, _, tree._feat_f, tree._feat_i = feature_workspace(0, 1)
+        p, r = rng.uniform(-35, 35, 3), rng.uniform(10.0, 40.0)
+        got, want = tree.features_within(p, r), fresh.features_within(p, r)
+        assert len(got) > 1
+        assert sorted(zip(got.kind, got.feature_id)) == sorted(zip(want.kind, want.feature_id))
+        assert not tree._seen.any()
+        q = rng.uniform(-35, 35, 3)
+        check_features(tree, mesh, q, 8.0)
+
+
 @pytest.mark.parametrize("make", [cube_mesh, notch_mesh])
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(p=st.tuples(st.floats(-25, 40), st.floats(-25, 40), st.floats(-25, 30)).map(np.array),

@@ -98,7 +98,7 @@ def _swap(i, j, proj, perm, cent, tri):
     for a in range(3):
         cent[i, a], cent[j, a] = cent[j, a], cent[i, a]
     for a in range(9):
-        tri[i, a], tri[j, a] = tri[j, a], tri[i, a]
+        tri[a, i], tri[a, j] = tri[a, j], tri[a, i]
 
 
 @njit(cache=True)
@@ -108,20 +108,20 @@ def build_tree(vertices, faces, leaf_size):
     Returns
     -------
     tuple
-        ``(nodes_f, nodes_i, perm, depth, tri_slots)``; ``tri_slots`` is ``tri`` in slot
-        order, which the queries read.
+        ``(nodes_f, nodes_i, perm, depth, tri_slots)``; ``tri_slots`` (9, M) holds the
+        triangles' vertices column by column in slot order, which the queries read.
     """
     m = faces.shape[0]
     # Triangles and centroids are kept in slot order and swapped along with ``perm``,
     # so every pass over a node reads memory sequentially.
-    tri = np.empty((m, 9))
+    tri = np.empty((9, m))
     cent = np.empty((m, 3))
     for f in range(m):
         for v in range(3):
             for a in range(3):
-                tri[f, 3 * v + a] = vertices[faces[f, v], a]
+                tri[3 * v + a, f] = vertices[faces[f, v], a]
         for a in range(3):
-            cent[f, a] = (tri[f, a] + tri[f, 3 + a] + tri[f, 6 + a]) / 3.0
+            cent[f, a] = (tri[a, f] + tri[3 + a, f] + tri[6 + a, f]) / 3.0
     perm = np.arange(m)
     # Untouched capacity costs no memory; only the rows written are ever resident.
     cap = max(2 * m - 1, 1)
@@ -145,7 +145,7 @@ def build_tree(vertices, faces, leaf_size):
             lo[r], hi[r] = np.inf, -np.inf
         for s in range(start, end):
             for v in range(3):
-                x, y, z = tri[s, 3 * v], tri[s, 3 * v + 1], tri[s, 3 * v + 2]
+                x, y, z = tri[3 * v, s], tri[3 * v + 1, s], tri[3 * v + 2, s]
                 for r in range(3):
                     q = frame[r, 0] * x + frame[r, 1] * y + frame[r, 2] * z
                     lo[r] = min(lo[r], q)
@@ -175,7 +175,7 @@ def build_tree(vertices, faces, leaf_size):
             order = start + np.argsort(proj[start:end])
             perm[start:end] = perm[order]
             cent[start:end] = cent[order]
-            tri[start:end] = tri[order]
+            tri[:, start:end] = tri[:, order]
             mid = start + count // 2
         left, right = n_nodes, n_nodes + 1
         n_nodes += 2

@@ -1,9 +1,17 @@
-"""Exact closest point on a triangle, with the feature it lies on (numba, float64)."""
+"""Exact closest point on a triangle, with the feature it lies on (numba, float64).
+
+Triangles are stored column-wise: ``t`` is (9, M), rows ``ax ay az bx by bz cx cy cz``,
+so that :func:`closest_on_triangles` can test a run of consecutive triangles with SIMD
+loads; :func:`closest_on_triangle` tests one.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+# Triangles per call of closest_on_triangles; its output rows are this far apart.
+RUN = 64
 
 # Region codes: which feature of the triangle holds the closest point.
 REGION_FACE = 0
@@ -31,8 +39,8 @@ def _degenerate_triangle(px, py, pz, t, s):
     region = REGION_V0
     for k in range(3):
         a, b = k, (k + 1) % 3
-        u, x, y, z = _segment(px, py, pz, t[s, 3 * a], t[s, 3 * a + 1], t[s, 3 * a + 2], t[s, 3 * b], t[s, 3 * b + 1],
-                              t[s, 3 * b + 2])
+        u, x, y, z = _segment(px, py, pz, t[3 * a, s], t[3 * a + 1, s], t[3 * a + 2, s], t[3 * b, s], t[3 * b + 1, s],
+                              t[3 * b + 2, s])
         d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
         if d2 < best:
             best, cx, cy, cz = d2, x, y, z
@@ -47,21 +55,21 @@ def _degenerate_triangle(px, py, pz, t, s):
 
 @njit(cache=True)
 def closest_on_triangle(px, py, pz, t, s):
-    """Closest point on triangle ``t[s]`` (9 floats: a, b, c) to p, and its region code.
+    """Closest point on triangle ``t[:, s]`` (a, b, c) to p, and its region code.
 
     Ericson, Real-Time Collision Detection, 5.1.5: Voronoi regions of the vertices,
     then the edges, then the face. Zero-area triangles are handled as their edges. The
-    triangle array and row are passed, not a row view: a view costs a reference-count
-    round trip per triangle, a third of the test's time in the tree's scans.
+    triangle array and column are passed, not a view: a view costs a reference-count
+    round trip per triangle.
 
     Returns
     -------
     tuple
         ``(cx, cy, cz, region)`` with region one of the ``REGION_*`` codes.
     """
-    ax, ay, az = t[s, 0], t[s, 1], t[s, 2]
-    abx, aby, abz = t[s, 3] - ax, t[s, 4] - ay, t[s, 5] - az
-    acx, acy, acz = t[s, 6] - ax, t[s, 7] - ay, t[s, 8] - az
+    ax, ay, az = t[0, s], t[1, s], t[2, s]
+    abx, aby, abz = t[3, s] - ax, t[4, s] - ay, t[5, s] - az
+    acx, acy, acz = t[6, s] - ax, t[7, s] - ay, t[8, s] - az
     nx = aby * acz - abz * acy
     ny = abz * acx - abx * acz
     nz = abx * acy - aby * acx
@@ -72,20 +80,20 @@ def closest_on_triangle(px, py, pz, t, s):
     d2 = acx * apx + acy * apy + acz * apz
     if d1 <= 0.0 and d2 <= 0.0:
         return ax, ay, az, REGION_V0
-    bpx, bpy, bpz = px - t[s, 3], py - t[s, 4], pz - t[s, 5]
+    bpx, bpy, bpz = px - t[3, s], py - t[4, s], pz - t[5, s]
     d3 = abx * bpx + aby * bpy + abz * bpz
     d4 = acx * bpx + acy * bpy + acz * bpz
     if d3 >= 0.0 and d4 <= d3:
-        return t[s, 3], t[s, 4], t[s, 5], REGION_V1
+        return t[3, s], t[4, s], t[5, s], REGION_V1
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
         v = d1 / (d1 - d3)
         return ax + v * abx, ay + v * aby, az + v * abz, REGION_E01
-    cpx, cpy, cpz = px - t[s, 6], py - t[s, 7], pz - t[s, 8]
+    cpx, cpy, cpz = px - t[6, s], py - t[7, s], pz - t[8, s]
     d5 = abx * cpx + aby * cpy + abz * cpz
     d6 = acx * cpx + acy * cpy + acz * cpz
     if d6 >= 0.0 and d5 <= d6:
-        return t[s, 6], t[s, 7], t[s, 8], REGION_V2
+        return t[6, s], t[7, s], t[8, s], REGION_V2
     vb = d5 * d2 - d1 * d6
     if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
         w = d2 / (d2 - d6)
@@ -93,9 +101,104 @@ def closest_on_triangle(px, py, pz, t, s):
     va = d3 * d6 - d5 * d4
     if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
         w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        bx, by, bz = t[s, 3], t[s, 4], t[s, 5]
-        return bx + w * (t[s, 6] - bx), by + w * (t[s, 7] - by), bz + w * (t[s, 8] - bz), REGION_E12
+        bx, by, bz = t[3, s], t[4, s], t[5, s]
+        return bx + w * (t[6, s] - bx), by + w * (t[7, s] - by), bz + w * (t[8, s] - bz), REGION_E12
     denom = 1.0 / (va + vb + vc)
     v = vb * denom
     w = vc * denom
     return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, REGION_FACE
+
+
+@njit(cache=True, error_model="numpy")
+def closest_on_triangles(px, py, pz, t, s0, s1, out):
+    """Closest points on the triangles in slots ``[s0, s1)`` (at most :data:`RUN`) to p.
+
+    Ericson's region tests (as in :func:`closest_on_triangle`, in the same order, so
+    ties go the same way) written as selects, not branches, so the loop compiles to SIMD
+    code: the regions of neighbouring triangles are unpredictable and a mispredicted
+    branch cost more than the whole test. ``d3..d6`` come from ``d1, d2`` and the
+    triangle's Gram matrix, which rounds differently from Ericson's direct dot products:
+    a point on a region boundary may be given the neighbouring region, at the same
+    closest point. Divisions by zero in unselected lanes are harmless
+    (``error_model="numpy"``).
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        (9, M) triangle vertices, mm.
+    out : numpy.ndarray
+        (8 * RUN,) flat, so that its rows are compile-time offsets (numba then vectorises
+        the eight stores): for the k-th triangle, row r at ``r * RUN + k``: closest point
+        (rows 0-2), distance (3), ``(p - c) / |p - c|`` (4-6; not finite when p is on the
+        triangle) and the region code as a float (7), or -1 for a zero-area triangle,
+        left to :func:`closest_on_triangle`.
+    """
+    for s in range(s0, s1):
+        ax, ay, az = t[0, s], t[1, s], t[2, s]
+        abx, aby, abz = t[3, s] - ax, t[4, s] - ay, t[5, s] - az
+        acx, acy, acz = t[6, s] - ax, t[7, s] - ay, t[8, s] - az
+        nx = aby * acz - abz * acy
+        ny = abz * acx - abx * acz
+        nz = abx * acy - aby * acx
+        d00 = abx * abx + aby * aby + abz * abz
+        d01 = abx * acx + aby * acy + abz * acz
+        d11 = acx * acx + acy * acy + acz * acz
+        apx, apy, apz = px - ax, py - ay, pz - az
+        d1 = abx * apx + aby * apy + abz * apz
+        d2 = acx * apx + acy * apy + acz * apz
+        d3, d4 = d1 - d00, d2 - d01
+        d5, d6 = d1 - d01, d2 - d11
+        vc = d1 * d4 - d3 * d2
+        vb = d5 * d2 - d1 * d6
+        va = d3 * d6 - d5 * d4
+        # The point is a + (nv ab + nw ac) / den. Ericson's tests are applied last to
+        # first, so the first that holds decides.
+        nv, nw, den, region = vb, vc, va + vb + vc, REGION_FACE
+        e12 = (va <= 0.0) & (d4 >= d3) & (d5 >= d6)
+        nv = (d5 - d6) if e12 else nv
+        nw = (d4 - d3) if e12 else nw
+        den = ((d4 - d3) + (d5 - d6)) if e12 else den
+        region = REGION_E12 if e12 else region
+        e20 = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)
+        nv = 0.0 if e20 else nv
+        nw = d2 if e20 else nw
+        den = (d2 - d6) if e20 else den
+        region = REGION_E20 if e20 else region
+        v2 = (d6 >= 0.0) & (d5 <= d6)
+        nv = 0.0 if v2 else nv
+        nw = 1.0 if v2 else nw
+        den = 1.0 if v2 else den
+        region = REGION_V2 if v2 else region
+        e01 = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)
+        nv = d1 if e01 else nv
+        nw = 0.0 if e01 else nw
+        den = (d1 - d3) if e01 else den
+        region = REGION_E01 if e01 else region
+        v1 = (d3 >= 0.0) & (d4 <= d3)
+        nv = 1.0 if v1 else nv
+        nw = 0.0 if v1 else nw
+        den = 1.0 if v1 else den
+        region = REGION_V1 if v1 else region
+        v0 = (d1 <= 0.0) & (d2 <= 0.0)
+        nv = 0.0 if v0 else nv
+        nw = 0.0 if v0 else nw
+        den = 1.0 if v0 else den
+        region = REGION_V0 if v0 else region
+        region = -1 if nx * nx + ny * ny + nz * nz <= 1e-24 else region
+        inv = 1.0 / den
+        v = nv * inv
+        w = nw * inv
+        x = ax + abx * v + acx * w
+        y = ay + aby * v + acy * w
+        z = az + abz * v + acz * w
+        dx, dy, dz = px - x, py - y, pz - z
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        k = s - s0
+        out[k] = x
+        out[RUN + k] = y
+        out[2 * RUN + k] = z
+        out[3 * RUN + k] = d
+        out[4 * RUN + k] = dx / d
+        out[5 * RUN + k] = dy / d
+        out[6 * RUN + k] = dz / d
+        out[7 * RUN + k] = region

@@ -1,9 +1,10 @@
 """Query kernels (numba, float64, no allocation): closest point and features near p.
 
-Per-slot triangle data is stored in slot order for locality: ``tri`` (M, 9) vertex
-coordinates and ``tri_feat`` (M, 7) global feature ids ``[face, v0, v1, v2, e01, e12,
-e20]``, so a region code from :func:`closest_on_triangle` indexes ``tri_feat`` directly.
-``stack`` is a caller-owned (depth + 2, 2) float64 scratch array of (node, box d^2).
+Per-slot triangle data is stored in slot order for locality: ``tri`` (9, M) vertex
+coordinates (see :mod:`ctfix.covtree.geometry`) and ``tri_feat`` (M, 7) global feature
+ids ``[face, v0, v1, v2, e01, e12, e20]``, so a region code indexes ``tri_feat``
+directly. ``stack`` is a caller-owned (depth + 2, 2) float64 scratch array of (node,
+box d^2).
 """
 
 from __future__ import annotations
@@ -11,9 +12,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ctfix.covtree.geometry import REGION_FACE, closest_on_triangle
+from ctfix.covtree.geometry import REGION_FACE, RUN, closest_on_triangle, closest_on_triangles
 
 ON_SURFACE_MM = 1e-12
+# The features query tests every triangle of a subtree this small rather than
+# descending: the SIMD test of a run costs less than the node visits it saves.
+SCAN_SLOTS = 32
+# Runs are widened to multiples of this many slots so the SIMD loop has no scalar tail;
+# the extra triangles are tested like any other (their features are real, if near).
+ALIGN_SLOTS = 8
 
 
 @njit(cache=True, inline="always")
@@ -61,7 +68,7 @@ def closest_point_kernel(px, py, pz, warm, nodes_f, nodes_i, tri, tri_feat, feat
     best = np.inf
     slot, region = -1, 0
     cx = cy = cz = 0.0
-    if 0 <= warm < tri.shape[0]:
+    if 0 <= warm < tri.shape[1]:
         x, y, z, reg = closest_on_triangle(px, py, pz, tri, warm)
         best = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
         slot, region, cx, cy, cz = warm, reg, x, y, z
@@ -140,16 +147,74 @@ def _box_in_travel_box(nodes_f, node, px, py, pz, hx, hy, hz):
     return True
 
 
+def feature_workspace(n_features: int, capacity: int = 256) -> tuple:
+    """Buffers for :func:`features_kernel`: ``(seen, scratch, out_f, out_i)``.
+
+    ``capacity`` features fit; the outputs hold one more row, which absorbs writes past
+    the capacity. ``n_features`` is the mesh's faces + edges + vertices.
+    """
+    return (np.zeros(n_features, np.bool_), np.empty(8 * RUN), np.zeros((capacity + 1, 7)),
+            np.zeros((capacity + 1, 4), np.int64))
+
+
+@njit(cache=True, error_model="numpy")
+def _scan_run(px, py, pz, radius, hx, hy, hz, start, end, tri, tri_feat, feat_normals, offsets, perm, seen,
+              scratch, out_f, out_i, count):
+    """Report the features of the triangles in slots ``[start, end)``; returns the count.
+
+    Branch-free: each triangle's row is written at ``count`` and ``count`` advances only
+    when the feature is near and new, since whether it is cannot be predicted.
+    """
+    cap = out_f.shape[0] - 1
+    start -= start % ALIGN_SLOTS
+    end = min(end + (-end) % ALIGN_SLOTS, tri.shape[1])
+    for s0 in range(start, end, RUN):
+        s1 = min(s0 + RUN, end)
+        closest_on_triangles(px, py, pz, tri, s0, s1, scratch)
+        for k in range(s1 - s0):
+            s = s0 + k
+            region = int(scratch[7 * RUN + k])
+            if region < 0:  # zero-area triangle: its edges decide
+                x, y, z, region = closest_on_triangle(px, py, pz, tri, s)
+                dx, dy, dz = px - x, py - y, pz - z
+                d = np.sqrt(dx * dx + dy * dy + dz * dz)
+                scratch[k], scratch[RUN + k], scratch[2 * RUN + k], scratch[3 * RUN + k] = x, y, z, d
+                scratch[4 * RUN + k], scratch[5 * RUN + k], scratch[6 * RUN + k] = dx / d, dy / d, dz / d
+            d = scratch[3 * RUN + k]
+            if radius >= 0.0:
+                near = d <= radius
+            else:
+                near = ((abs(px - scratch[k]) <= hx) & (abs(py - scratch[RUN + k]) <= hy)
+                        & (abs(pz - scratch[2 * RUN + k]) <= hz))
+            if not near:
+                continue
+            feature = tri_feat[s, region]
+            was = seen[feature]
+            seen[feature] = True
+            row = min(count, cap)
+            for j in range(7):
+                out_f[row, j] = scratch[j * RUN + k]
+            if region == REGION_FACE or d <= ON_SURFACE_MM:
+                out_f[row, 4] = feat_normals[feature, 0]
+                out_f[row, 5] = feat_normals[feature, 1]
+                out_f[row, 6] = feat_normals[feature, 2]
+            kind = 2 * (region >= 1) - (region >= 4)  # face 0, vertex 1-3 -> 2, edge 4-6 -> 1
+            out_i[row, 0], out_i[row, 1] = feature, kind
+            out_i[row, 2], out_i[row, 3] = feature - offsets[kind], perm[s]
+            count += not was
+    return count
+
+
 @njit(cache=True)
 def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_feat, feat_normals,
-                    offsets, perm, stamp, stack, out_f, out_i):
+                    offsets, perm, stack, seen, scratch, out_f, out_i):
     """Every feature whose closest point to p lies within a ball or an axis-aligned box.
 
     Each triangle near p contributes the feature holding its closest point to p; a
-    feature found through several triangles is reported once (``stamp`` holds, per
-    feature, the id of the last query that reported it; ``stamp[-1]`` is the counter).
-    A node whose box lies wholly inside the ball (or box) has all its triangles scanned
-    without visiting its children: a subtree's triangles are one contiguous slot range.
+    feature found through several triangles is reported once. A node whose box lies
+    wholly inside the ball (or box), or that holds at most :data:`SCAN_SLOTS`
+    triangles, has all its triangles tested without visiting its children (a subtree's
+    triangles are one contiguous slot range); adjacent ranges are tested as one run.
 
     Parameters
     ----------
@@ -159,24 +224,21 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
         (3,) first global feature id of faces, edges and vertices.
     perm : numpy.ndarray
         Face id of each slot.
-    out_f : numpy.ndarray
-        (cap, 7): closest point (3), distance, constraint normal (3): the face normal for
-        a face interior, else (p - c) / |p - c|, or the pseudonormal when p is on it.
-    out_i : numpy.ndarray
-        (cap, 4): global feature id, feature kind, feature id within its kind, face of
-        the triangle that found it.
+    seen, scratch, out_f, out_i : numpy.ndarray
+        From :func:`feature_workspace`. ``seen`` (one flag per feature) is all False
+        between calls. ``out_f`` (cap + 1, 7): closest point (3), distance, constraint
+        normal (3): the face normal for a face interior, else (p - c) / |p - c|, or the
+        pseudonormal when p is on it. ``out_i`` (cap + 1, 4): global feature id, feature
+        kind, feature id within its kind, face of the triangle that found it.
 
     Returns
     -------
     int
         Number of features; when it exceeds ``cap`` only the first ``cap`` are written.
     """
-    use_ball = radius >= 0.0
-    limit = radius * radius if use_ball else hx * hx + hy * hy + hz * hz
-    stamp[-1] += 1
-    query = stamp[-1]
+    limit = radius * radius if radius >= 0.0 else hx * hx + hy * hy + hz * hz
     count = 0
-    cap = out_f.shape[0]
+    run_start = run_end = 0
     stack[0, 0] = 0.0
     top = 1
     while top > 0:
@@ -185,37 +247,27 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
         near2, far2 = _box_near_far(nodes_f, node, px, py, pz)
         if near2 > limit:
             continue
-        left = nodes_i[node, 2]
-        inside = far2 <= limit if use_ball else _box_in_travel_box(nodes_f, node, px, py, pz, hx, hy, hz)
-        if left >= 0 and not inside:
-            stack[top, 0] = left
-            stack[top + 1, 0] = nodes_i[node, 3]
-            top += 2
-            continue
-        for s in range(nodes_i[node, 0], nodes_i[node, 1]):
-            x, y, z, reg = closest_on_triangle(px, py, pz, tri, s)
-            dx, dy, dz = px - x, py - y, pz - z
-            d2 = dx * dx + dy * dy + dz * dz
-            if use_ball:
-                if d2 > limit:
-                    continue
-            elif abs(dx) > hx or abs(dy) > hy or abs(dz) > hz:
+        start, end = nodes_i[node, 0], nodes_i[node, 1]
+        if nodes_i[node, 2] >= 0 and end - start > SCAN_SLOTS:
+            inside = far2 <= limit if radius >= 0.0 else _box_in_travel_box(nodes_f, node, px, py, pz, hx, hy, hz)
+            if not inside:
+                stack[top, 0] = nodes_i[node, 2]
+                stack[top + 1, 0] = nodes_i[node, 3]
+                top += 2
                 continue
-            feature = tri_feat[s, reg]
-            if stamp[feature] == query:
-                continue
-            stamp[feature] = query
-            if count < cap:
-                d = np.sqrt(d2)
-                out_f[count, 0], out_f[count, 1], out_f[count, 2], out_f[count, 3] = x, y, z, d
-                if reg == REGION_FACE or d <= ON_SURFACE_MM:
-                    out_f[count, 4] = feat_normals[feature, 0]
-                    out_f[count, 5] = feat_normals[feature, 1]
-                    out_f[count, 6] = feat_normals[feature, 2]
-                else:
-                    out_f[count, 4], out_f[count, 5], out_f[count, 6] = dx / d, dy / d, dz / d
-                kind = 2 if feature >= offsets[2] else (1 if feature >= offsets[1] else 0)
-                out_i[count, 0], out_i[count, 1] = feature, kind
-                out_i[count, 2], out_i[count, 3] = feature - offsets[kind], perm[s]
-            count += 1
+        if end == run_start:
+            run_start = start
+        elif start == run_end:
+            run_end = end
+        else:
+            count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, feat_normals,
+                              offsets, perm, seen, scratch, out_f, out_i, count)
+            run_start, run_end = start, end
+    count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, feat_normals, offsets,
+                      perm, seen, scratch, out_f, out_i, count)
+    if count < out_f.shape[0]:
+        for k in range(count):
+            seen[out_i[k, 0]] = False
+    else:
+        seen[:] = False  # features past the capacity were not kept: clear them all
     return count

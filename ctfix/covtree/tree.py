@@ -12,7 +12,7 @@ import numpy as np
 
 from ctfix.atomic import atomic_file
 from ctfix.covtree.build import build_tree, slot_features
-from ctfix.covtree.query import closest_point_kernel, closest_points_kernel, features_kernel
+from ctfix.covtree.query import closest_point_kernel, closest_points_kernel, feature_workspace, features_kernel
 from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
 from ctfix.errors import InputError
 from ctfix.mesh import Mesh, validate_mesh
@@ -98,7 +98,7 @@ class CovarianceTree:
         self.params = params
         self.mesh_sha256 = mesh_sha256
         if tri_slots is None:
-            tri_slots = mesh.vertices[mesh.faces[perm]].reshape(-1, 9)
+            tri_slots = mesh.vertices[mesh.faces[perm]].reshape(-1, 9).T
         self._tri = np.ascontiguousarray(tri_slots)
         m, e = topology.n_faces, topology.n_edges
         self._tri_feat = slot_features(mesh.faces, topology.face_edges, perm, m, e)
@@ -106,9 +106,7 @@ class CovarianceTree:
         self._offsets = np.array([0, m, m + e], np.int64)
         self._stack = np.zeros((self.depth + 3, 2))
         self._out = np.zeros(8)
-        self._stamp = np.zeros(m + e + topology.n_vertices + 1, np.int64)
-        self._feat_f = np.zeros((256, 7))
-        self._feat_i = np.zeros((256, 4), np.int64)
+        self._seen, self._scratch, self._feat_f, self._feat_i = feature_workspace(m + e + topology.n_vertices)
         self._warm = -1
         self._watertight = topology.watertight
 
@@ -216,15 +214,18 @@ class CovarianceTree:
         while True:
             n = features_kernel(x, y, z, radius, half[0], half[1], half[2], self.nodes_f, self.nodes_i,
                                 self._tri, self._tri_feat, self._feat_normals, self._offsets, self.perm,
-                                self._stamp, self._stack, self._feat_f, self._feat_i)
-            if n <= len(self._feat_f):
+                                self._stack, self._seen, self._scratch, self._feat_f, self._feat_i)
+            if n < len(self._feat_f):
                 break
-            self._feat_f = np.zeros((2 * n, 7))
-            self._feat_i = np.zeros((2 * n, 4), np.int64)
+            self._grow_feature_buffers(n)
         # One copy of each buffer; the fields are views of the copies.
         f, i = self._feat_f[:n].copy(), self._feat_i[:n].copy()
         return Features(kind=i[:, 1], feature_id=i[:, 2], face=i[:, 3], point=f[:, :3], distance=f[:, 3],
                         normal=f[:, 4:7])
+
+    def _grow_feature_buffers(self, n: int) -> None:
+        """Make room for at least ``n`` features per query (the queries call it)."""
+        _, _, self._feat_f, self._feat_i = feature_workspace(0, 2 * n)
 
     def features_within(self, p, radius: float) -> Features:
         """Every feature whose closest point to ``p`` is within ``radius`` mm."""
