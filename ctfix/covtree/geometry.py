@@ -53,6 +53,18 @@ def _degenerate_triangle(px, py, pz, t, s):
     return cx, cy, cz, region
 
 
+@njit(cache=True, inline="always")
+def _corner_and_edges(t, s):
+    """Vertex a, edges ab and ac of triangle s, and whether its area is zero."""
+    ax, ay, az = t[0, s], t[1, s], t[2, s]
+    abx, aby, abz = t[3, s] - ax, t[4, s] - ay, t[5, s] - az
+    acx, acy, acz = t[6, s] - ax, t[7, s] - ay, t[8, s] - az
+    nx = aby * acz - abz * acy
+    ny = abz * acx - abx * acz
+    nz = abx * acy - aby * acx
+    return ax, ay, az, abx, aby, abz, acx, acy, acz, nx * nx + ny * ny + nz * nz <= 1e-24
+
+
 @njit(cache=True)
 def closest_on_triangle(px, py, pz, t, s):
     """Closest point on triangle ``t[:, s]`` (a, b, c) to p, and its region code.
@@ -67,13 +79,8 @@ def closest_on_triangle(px, py, pz, t, s):
     tuple
         ``(cx, cy, cz, region)`` with region one of the ``REGION_*`` codes.
     """
-    ax, ay, az = t[0, s], t[1, s], t[2, s]
-    abx, aby, abz = t[3, s] - ax, t[4, s] - ay, t[5, s] - az
-    acx, acy, acz = t[6, s] - ax, t[7, s] - ay, t[8, s] - az
-    nx = aby * acz - abz * acy
-    ny = abz * acx - abx * acz
-    nz = abx * acy - aby * acx
-    if nx * nx + ny * ny + nz * nz <= 1e-24:
+    ax, ay, az, abx, aby, abz, acx, acy, acz, zero_area = _corner_and_edges(t, s)
+    if zero_area:
         return _degenerate_triangle(px, py, pz, t, s)
     apx, apy, apz = px - ax, py - ay, pz - az
     d1 = abx * apx + aby * apy + abz * apz
@@ -109,6 +116,13 @@ def closest_on_triangle(px, py, pz, t, s):
     return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, REGION_FACE
 
 
+@njit(cache=True, inline="always")
+def _take(holds, nv, nw, den, region, state):
+    """``(nv, nw, den, region)`` if ``holds``, else ``state``: a select, not a branch."""
+    return ((nv if holds else state[0]), (nw if holds else state[1]), (den if holds else state[2]),
+            (region if holds else state[3]))
+
+
 @njit(cache=True, error_model="numpy")
 def closest_on_triangles(px, py, pz, t, s0, s1, out):
     """Closest points on the triangles in slots ``[s0, s1)`` (at most :data:`RUN`) to p.
@@ -134,12 +148,7 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
         left to :func:`closest_on_triangle`.
     """
     for s in range(s0, s1):
-        ax, ay, az = t[0, s], t[1, s], t[2, s]
-        abx, aby, abz = t[3, s] - ax, t[4, s] - ay, t[5, s] - az
-        acx, acy, acz = t[6, s] - ax, t[7, s] - ay, t[8, s] - az
-        nx = aby * acz - abz * acy
-        ny = abz * acx - abx * acz
-        nz = abx * acy - aby * acx
+        ax, ay, az, abx, aby, abz, acx, acy, acz, zero_area = _corner_and_edges(t, s)
         d00 = abx * abx + aby * aby + abz * abz
         d01 = abx * acx + aby * acy + abz * acz
         d11 = acx * acx + acy * acy + acz * acz
@@ -153,38 +162,15 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
         va = d3 * d6 - d5 * d4
         # The point is a + (nv ab + nw ac) / den. Ericson's tests are applied last to
         # first, so the first that holds decides.
-        nv, nw, den, region = vb, vc, va + vb + vc, REGION_FACE
-        e12 = (va <= 0.0) & (d4 >= d3) & (d5 >= d6)
-        nv = (d5 - d6) if e12 else nv
-        nw = (d4 - d3) if e12 else nw
-        den = ((d4 - d3) + (d5 - d6)) if e12 else den
-        region = REGION_E12 if e12 else region
-        e20 = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)
-        nv = 0.0 if e20 else nv
-        nw = d2 if e20 else nw
-        den = (d2 - d6) if e20 else den
-        region = REGION_E20 if e20 else region
-        v2 = (d6 >= 0.0) & (d5 <= d6)
-        nv = 0.0 if v2 else nv
-        nw = 1.0 if v2 else nw
-        den = 1.0 if v2 else den
-        region = REGION_V2 if v2 else region
-        e01 = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)
-        nv = d1 if e01 else nv
-        nw = 0.0 if e01 else nw
-        den = (d1 - d3) if e01 else den
-        region = REGION_E01 if e01 else region
-        v1 = (d3 >= 0.0) & (d4 <= d3)
-        nv = 1.0 if v1 else nv
-        nw = 0.0 if v1 else nw
-        den = 1.0 if v1 else den
-        region = REGION_V1 if v1 else region
-        v0 = (d1 <= 0.0) & (d2 <= 0.0)
-        nv = 0.0 if v0 else nv
-        nw = 0.0 if v0 else nw
-        den = 1.0 if v0 else den
-        region = REGION_V0 if v0 else region
-        region = -1 if nx * nx + ny * ny + nz * nz <= 1e-24 else region
+        state = (vb, vc, va + vb + vc, REGION_FACE)
+        state = _take((va <= 0.0) & (d4 >= d3) & (d5 >= d6), d5 - d6, d4 - d3, (d4 - d3) + (d5 - d6), REGION_E12,
+                      state)
+        state = _take((vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0), 0.0, d2, d2 - d6, REGION_E20, state)
+        state = _take((d6 >= 0.0) & (d5 <= d6), 0.0, 1.0, 1.0, REGION_V2, state)
+        state = _take((vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0), d1, 0.0, d1 - d3, REGION_E01, state)
+        state = _take((d3 >= 0.0) & (d4 <= d3), 1.0, 0.0, 1.0, REGION_V1, state)
+        nv, nw, den, region = _take((d1 <= 0.0) & (d2 <= 0.0), 0.0, 0.0, 1.0, REGION_V0, state)
+        region = -1 if zero_area else region
         inv = 1.0 / den
         v = nv * inv
         w = nw * inv
