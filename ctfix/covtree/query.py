@@ -162,8 +162,9 @@ def _scan_run(px, py, pz, radius, hx, hy, hz, start, end, tri, tri_feat, feat_no
               scratch, out_f, out_i, count):
     """Report the features of the triangles in slots ``[start, end)``; returns the count.
 
-    Branch-free: each triangle's row is written at ``count`` and ``count`` advances only
-    when the feature is near and new, since whether it is cannot be predicted.
+    A near triangle's row is written at ``count``, which advances only when its feature
+    is new: that is not a branch, since it cannot be predicted. Far triangles are
+    skipped with one, which predicts well (they come in runs of neighbouring slots).
     """
     cap = out_f.shape[0] - 1
     start -= start % ALIGN_SLOTS
