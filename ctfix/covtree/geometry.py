@@ -147,7 +147,7 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
         triangle) and the region code as a float (7), or -1 for a zero-area triangle,
         left to :func:`closest_on_triangle`.
     """
-    for s in range(s0, s1):
+    for s in range(s0, min(s1, s0 + RUN)):  # never past ``out``: numba does not check
         ax, ay, az, abx, aby, abz, acx, acy, acz, zero_area = _corner_and_edges(t, s)
         d00 = abx * abx + aby * aby + abz * abz
         d01 = abx * acx + aby * acy + abz * acz
