@@ -86,7 +86,8 @@ def soups(draw):
     faces = np.arange(3 * n).reshape(n, 3)
     kind = draw(st.sampled_from(["random", "sliver", "degenerate", "shared"]))
     if kind == "sliver" and n:
-        verts[2] = verts[0] + draw(st.floats(0.01, 0.99)) * (verts[1] - verts[0]) + 1e-6
+        offset = draw(st.sampled_from([1e-6, 1e-4, 1e-2]))
+        verts[2] = verts[0] + draw(st.floats(0.01, 0.99)) * (verts[1] - verts[0]) + offset
     elif kind == "degenerate":
         verts[2] = verts[0] + 0.5 * (verts[1] - verts[0])  # collinear
         if n > 1:
@@ -115,17 +116,18 @@ def test_features_within_match_brute_force_on_soups(mesh, p, radius):
 def test_simd_triangle_test_matches_oracle(mesh, p, start):
     # The branch-free run test against the oracle, triangle by triangle, from an
     # unaligned start; zero-area triangles are marked -1 (the scalar test takes them).
-    from ctfix.covtree.geometry import RUN, closest_on_triangle, closest_on_triangles
+    from ctfix.covtree.geometry import RUN, RUN_ROWS, closest_on_triangle, closest_on_triangles
 
     tri = np.ascontiguousarray(mesh.vertices[mesh.faces].reshape(-1, 9).T)
     start = min(start, tri.shape[1] - 1)
-    out = np.empty(8 * RUN)
+    out = np.empty(RUN_ROWS * RUN)
     closest_on_triangles(*p, tri, start, tri.shape[1], out)
     points, d, kind, local = closest_per_triangle(p, mesh.vertices, mesh.faces)
     for k, s in enumerate(range(start, tri.shape[1])):
-        region = int(out[7 * RUN + k])
-        if region < 0:
-            assert np.linalg.norm(np.cross(*(tri[3:6, s] - tri[:3, s], tri[6:, s] - tri[:3, s]))) ** 2 <= 1e-24
+        region = int(out[4 * RUN + k])
+        if region < 0:  # left to the scalar test: zero-area or a sliver
+            ab, ac = tri[3:6, s] - tri[:3, s], tri[6:, s] - tri[:3, s]
+            assert np.linalg.norm(np.cross(ab, ac)) ** 2 <= 1e-11 * np.dot(ab, ab) * np.dot(ac, ac) + 1e-24
             continue
         c = out[[k, RUN + k, 2 * RUN + k]]
         assert abs(out[3 * RUN + k] - d[s]) <= TOL
@@ -138,14 +140,12 @@ def test_simd_triangle_test_matches_oracle(mesh, p, start):
 def test_features_overflowing_the_buffers_are_all_returned():
     # A result larger than the output buffers is queried again with room for it; the
     # per-feature flags are then all clear, so later queries are not affected.
-    from ctfix.covtree.query import feature_workspace
-
     s = trimesh.creation.icosphere(subdivisions=4, radius=30)
     mesh = Mesh(s.vertices, s.faces)
     tree, fresh = CovarianceTree.build(mesh), CovarianceTree.build(mesh)
     rng = np.random.default_rng(11)
     for _ in range(5):
-        _, _, tree._feat_f, tree._feat_i = feature_workspace(0, 1)
+        tree._set_feature_capacity(1)
         p, r = rng.uniform(-35, 35, 3), rng.uniform(10.0, 40.0)
         got, want = tree.features_within(p, r), fresh.features_within(p, r)
         assert len(got) > 1

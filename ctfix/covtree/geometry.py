@@ -12,6 +12,8 @@ from numba import njit
 
 # Triangles per call of closest_on_triangles; its output rows are this far apart.
 RUN = 64
+# Rows of its output: closest point (x, y, z), distance, region code.
+RUN_ROWS = 5
 
 # Region codes: which feature of the triangle holds the closest point.
 REGION_FACE = 0
@@ -123,7 +125,7 @@ def _take(holds, nv, nw, den, region, state):
             (region if holds else state[3]))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
 def closest_on_triangles(px, py, pz, t, s0, s1, out):
     """Closest points on the triangles in slots ``[s0, s1)`` (at most :data:`RUN`) to p.
 
@@ -131,27 +133,33 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
     ties go the same way) written as selects, not branches, so the loop compiles to SIMD
     code: the regions of neighbouring triangles are unpredictable and a mispredicted
     branch cost more than the whole test. ``d3..d6`` come from ``d1, d2`` and the
-    triangle's Gram matrix, which rounds differently from Ericson's direct dot products:
-    a point on a region boundary may be given the neighbouring region, at the same
-    closest point. Divisions by zero in unselected lanes are harmless
-    (``error_model="numpy"``).
+    triangle's Gram matrix, and products may be fused (``contract``), which rounds
+    differently from Ericson's direct dot products: a point on a region boundary may be
+    given the neighbouring region, at the same closest point. Divisions by zero in
+    unselected lanes are harmless (``error_model="numpy"``).
 
     Parameters
     ----------
     t : numpy.ndarray
         (9, M) triangle vertices, mm.
     out : numpy.ndarray
-        (8 * RUN,) flat, so that its rows are compile-time offsets (numba then vectorises
-        the eight stores): for the k-th triangle, row r at ``r * RUN + k``: closest point
-        (rows 0-2), distance (3), ``(p - c) / |p - c|`` (4-6; not finite when p is on the
-        triangle) and the region code as a float (7), or -1 for a zero-area triangle,
-        left to :func:`closest_on_triangle`.
+        (RUN_ROWS * RUN,) flat, so that its rows are compile-time offsets (numba then
+        vectorises the stores): for the k-th triangle, row r at ``r * RUN + k``: closest
+        point (rows 0-2), distance (3) and the region code as a float (4), or -1 for a
+        zero-area triangle, left to :func:`closest_on_triangle`.
     """
-    for s in range(s0, min(s1, s0 + RUN)):  # never past ``out``: numba does not check
-        ax, ay, az, abx, aby, abz, acx, acy, acz, zero_area = _corner_and_edges(t, s)
+    for k in range(min(s1 - s0, RUN)):  # never past ``out``: numba does not check
+        # An unsigned index has no negative-index wraparound, so the loads are affine
+        # in k and LLVM emits vector loads rather than gathers (1.3x faster here).
+        s = np.uint64(s0 + k)
+        ax, ay, az, abx, aby, abz, acx, acy, acz, _ = _corner_and_edges(t, s)
         d00 = abx * abx + aby * aby + abz * abz
         d01 = abx * acx + aby * acy + abz * acz
         d11 = acx * acx + acy * acy + acz * acz
+        # |ab x ac|^2 from the Gram matrix (Lagrange's identity), cheaper than the cross
+        # product; its rounding error is ~1e-16 d00 d11, so this flags every triangle
+        # the scalar test calls zero-area, and slivers too (which it handles exactly).
+        zero_area = d00 * d11 - d01 * d01 <= 1e-12 * (d00 * d11) + 1e-24
         apx, apy, apz = px - ax, py - ay, pz - az
         d1 = abx * apx + aby * apy + abz * apz
         d2 = acx * apx + acy * apy + acz * apz
@@ -178,13 +186,8 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
         y = ay + aby * v + acy * w
         z = az + abz * v + acz * w
         dx, dy, dz = px - x, py - y, pz - z
-        d = np.sqrt(dx * dx + dy * dy + dz * dz)
-        k = s - s0
         out[k] = x
         out[RUN + k] = y
         out[2 * RUN + k] = z
-        out[3 * RUN + k] = d
-        out[4 * RUN + k] = dx / d
-        out[5 * RUN + k] = dy / d
-        out[6 * RUN + k] = dz / d
-        out[7 * RUN + k] = region
+        out[3 * RUN + k] = np.sqrt(dx * dx + dy * dy + dz * dz)
+        out[4 * RUN + k] = region

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ctfix.covtree.geometry import REGION_FACE, RUN, closest_on_triangle, closest_on_triangles
+from ctfix.covtree.geometry import REGION_FACE, RUN, RUN_ROWS, closest_on_triangle, closest_on_triangles
 
 ON_SURFACE_MM = 1e-12
 # The features query tests every triangle of a subtree this small rather than
@@ -153,18 +153,18 @@ def feature_workspace(n_features: int, capacity: int = 256) -> tuple:
     ``capacity`` features fit; the outputs hold one more row, which absorbs writes past
     the capacity. ``n_features`` is the mesh's faces + edges + vertices.
     """
-    return (np.zeros(n_features, np.bool_), np.empty(8 * RUN), np.zeros((capacity + 1, 7)),
+    return (np.zeros(n_features, np.bool_), np.empty(RUN_ROWS * RUN), np.zeros((capacity + 1, 7)),
             np.zeros((capacity + 1, 4), np.int64))
 
 
 @njit(cache=True, error_model="numpy")
-def _scan_run(px, py, pz, radius, hx, hy, hz, start, end, tri, tri_feat, feat_normals, offsets, perm, seen,
-              scratch, out_f, out_i, count):
-    """Report the features of the triangles in slots ``[start, end)``; returns the count.
+def _scan_run(px, py, pz, radius, hx, hy, hz, start, end, tri, tri_feat, seen, scratch, out_f, out_i, count):
+    """Record the features of the triangles in slots ``[start, end)``; returns the count.
 
-    A near triangle's row is written at ``count``, which advances only when its feature
-    is new: that is not a branch, since it cannot be predicted. Far triangles are
-    skipped with one, which predicts well (they come in runs of neighbouring slots).
+    A near triangle's row (closest point, distance; feature, slot, region) is written at
+    ``count``, which advances only when its feature is new: that is not a branch, since
+    it cannot be predicted. Far triangles are skipped with one, which predicts well
+    (they come in runs of neighbouring slots). :func:`_finish_rows` completes the rows.
     """
     cap = out_f.shape[0] - 1
     start -= start % ALIGN_SLOTS
@@ -173,37 +173,55 @@ def _scan_run(px, py, pz, radius, hx, hy, hz, start, end, tri, tri_feat, feat_no
         s1 = min(s0 + RUN, end)
         closest_on_triangles(px, py, pz, tri, s0, s1, scratch)
         for k in range(s1 - s0):
-            s = s0 + k
-            region = int(scratch[7 * RUN + k])
+            s = np.uint64(s0 + k)
+            region = int(scratch[4 * RUN + k])
             if region < 0:  # zero-area triangle: its edges decide
                 x, y, z, region = closest_on_triangle(px, py, pz, tri, s)
-                dx, dy, dz = px - x, py - y, pz - z
-                d = np.sqrt(dx * dx + dy * dy + dz * dz)
-                scratch[k], scratch[RUN + k], scratch[2 * RUN + k], scratch[3 * RUN + k] = x, y, z, d
-                scratch[4 * RUN + k], scratch[5 * RUN + k], scratch[6 * RUN + k] = dx / d, dy / d, dz / d
-            d = scratch[3 * RUN + k]
+                scratch[k], scratch[RUN + k], scratch[2 * RUN + k] = x, y, z
+                scratch[3 * RUN + k] = np.sqrt((px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2)
             if radius >= 0.0:
-                near = d <= radius
+                near = scratch[3 * RUN + k] <= radius
             else:
                 near = ((abs(px - scratch[k]) <= hx) & (abs(py - scratch[RUN + k]) <= hy)
                         & (abs(pz - scratch[2 * RUN + k]) <= hz))
             if not near:
                 continue
-            feature = tri_feat[s, region]
+            feature = np.uint64(tri_feat[s, np.uint64(region)])
             was = seen[feature]
             seen[feature] = True
-            row = min(count, cap)
-            for j in range(7):
+            row = np.uint64(min(count, cap))
+            for j in range(4):
                 out_f[row, j] = scratch[j * RUN + k]
-            if region == REGION_FACE or d <= ON_SURFACE_MM:
-                out_f[row, 4] = feat_normals[feature, 0]
-                out_f[row, 5] = feat_normals[feature, 1]
-                out_f[row, 6] = feat_normals[feature, 2]
-            kind = 2 * (region >= 1) - (region >= 4)  # face 0, vertex 1-3 -> 2, edge 4-6 -> 1
-            out_i[row, 0], out_i[row, 1] = feature, kind
-            out_i[row, 2], out_i[row, 3] = feature - offsets[kind], perm[s]
+            out_i[row, 0], out_i[row, 1], out_i[row, 2] = feature, s, region
             count += not was
     return count
+
+
+@njit(cache=True)
+def _finish_rows(px, py, pz, count, feat_normals, offsets, perm, seen, out_f, out_i):
+    """Complete the rows :func:`_scan_run` recorded and clear their ``seen`` flags.
+
+    Each row gets its constraint normal and ``(feature, kind, id within kind, face)``,
+    once per feature rather than once per triangle that found it.
+    """
+    for row in range(min(count, out_f.shape[0] - 1)):
+        feature, region = out_i[row, 0], out_i[row, 2]
+        f = np.uint64(feature)
+        seen[f] = False
+        d = out_f[row, 3]
+        if region == REGION_FACE or d <= ON_SURFACE_MM:
+            out_f[row, 4] = feat_normals[f, 0]
+            out_f[row, 5] = feat_normals[f, 1]
+            out_f[row, 6] = feat_normals[f, 2]
+        else:
+            inv = 1.0 / d  # one division, not three
+            out_f[row, 4] = (px - out_f[row, 0]) * inv
+            out_f[row, 5] = (py - out_f[row, 1]) * inv
+            out_f[row, 6] = (pz - out_f[row, 2]) * inv
+        kind = 2 * (region >= 1) - (region >= 4)  # face 0, vertex 1-3 -> 2, edge 4-6 -> 1
+        out_i[row, 1], out_i[row, 2], out_i[row, 3] = kind, feature - offsets[kind], perm[np.uint64(out_i[row, 1])]
+    if count >= out_f.shape[0]:
+        seen[:] = False  # features past the capacity were not kept: clear them all
 
 
 @njit(cache=True)
@@ -244,7 +262,7 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
     top = 1
     while top > 0:
         top -= 1
-        node = int(stack[top, 0])
+        node = np.uint64(stack[top, 0])
         near2, far2 = _box_near_far(nodes_f, node, px, py, pz)
         if near2 > limit:
             continue
@@ -261,14 +279,10 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
         elif start == run_end:
             run_end = end
         else:
-            count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, feat_normals,
-                              offsets, perm, seen, scratch, out_f, out_i, count)
+            count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, seen, scratch,
+                              out_f, out_i, count)
             run_start, run_end = start, end
-    count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, feat_normals, offsets,
-                      perm, seen, scratch, out_f, out_i, count)
-    if count < out_f.shape[0]:
-        for k in range(count):
-            seen[out_i[k, 0]] = False
-    else:
-        seen[:] = False  # features past the capacity were not kept: clear them all
+    count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, seen, scratch, out_f, out_i,
+                      count)
+    _finish_rows(px, py, pz, count, feat_normals, offsets, perm, seen, out_f, out_i)
     return count

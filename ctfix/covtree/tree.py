@@ -107,6 +107,7 @@ class CovarianceTree:
         self._stack = np.zeros((self.depth + 3, 2))
         self._out = np.zeros(8)
         self._seen, self._scratch, self._feat_f, self._feat_i = feature_workspace(m + e + topology.n_vertices)
+        self._set_feature_capacity(len(self._feat_f) - 1)
         self._warm = -1
         self._watertight = topology.watertight
 
@@ -209,29 +210,34 @@ class CovarianceTree:
                 "face": self.perm[out_i[:, 0]], "kind": kind, "feature_id": feature - self._offsets[kind],
                 "normal": out_f[:, 5:8]}
 
-    def _features(self, p, radius: float, half: tuple[float, float, float]) -> Features:
+    def _features(self, p, radius: float, hx: float, hy: float, hz: float) -> Features:
+        # A control loop calls this every tick: the kernel's array arguments are one
+        # prepared tuple, and the fields are views of one copy of each output buffer.
         x, y, z = float(p[0]), float(p[1]), float(p[2])
-        while True:
-            n = features_kernel(x, y, z, radius, half[0], half[1], half[2], self.nodes_f, self.nodes_i,
-                                self._tri, self._tri_feat, self._feat_normals, self._offsets, self.perm,
-                                self._stack, self._seen, self._scratch, self._feat_f, self._feat_i)
-            if n < len(self._feat_f):
-                break
+        n = features_kernel(x, y, z, radius, hx, hy, hz, *self._feature_args)
+        while n >= len(self._feat_f):
             self._grow_feature_buffers(n)
-        # One copy of each buffer; the fields are views of the copies.
+            n = features_kernel(x, y, z, radius, hx, hy, hz, *self._feature_args)
         f, i = self._feat_f[:n].copy(), self._feat_i[:n].copy()
         return Features(kind=i[:, 1], feature_id=i[:, 2], face=i[:, 3], point=f[:, :3], distance=f[:, 3],
                         normal=f[:, 4:7])
 
+    def _set_feature_capacity(self, capacity: int) -> None:
+        """Output buffers for ``capacity`` features per query, and the kernel's arguments."""
+        _, _, self._feat_f, self._feat_i = feature_workspace(0, capacity)
+        self._feature_args = (self.nodes_f, self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
+                              self._offsets, self.perm, self._stack, self._seen, self._scratch, self._feat_f,
+                              self._feat_i)
+
     def _grow_feature_buffers(self, n: int) -> None:
         """Make room for at least ``n`` features per query (the queries call it)."""
-        _, _, self._feat_f, self._feat_i = feature_workspace(0, 2 * n)
+        self._set_feature_capacity(2 * n)
 
     def features_within(self, p, radius: float) -> Features:
         """Every feature whose closest point to ``p`` is within ``radius`` mm."""
         if not radius >= 0:
             raise ValueError(f"radius must be >= 0, not {radius}")
-        return self._features(p, float(radius), (0.0, 0.0, 0.0))
+        return self._features(p, float(radius), 0.0, 0.0, 0.0)
 
     def features_in_box(self, p, half_extent) -> Features:
         """Every feature whose closest point ``c`` to ``p`` has ``|c - p| <= half_extent``
@@ -239,7 +245,7 @@ class CovarianceTree:
         h = np.broadcast_to(np.asarray(half_extent, np.float64), (3,))
         if not (h >= 0).all():
             raise ValueError(f"half extents must be >= 0, not {h}")
-        return self._features(p, -1.0, (float(h[0]), float(h[1]), float(h[2])))
+        return self._features(p, -1.0, float(h[0]), float(h[1]), float(h[2]))
 
     # -- persistence -----------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
