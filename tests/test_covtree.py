@@ -145,7 +145,7 @@ def test_features_overflowing_the_buffers_are_all_returned():
     tree, fresh = CovarianceTree.build(mesh), CovarianceTree.build(mesh)
     rng = np.random.default_rng(11)
     for _ in range(5):
-        tree._set_feature_capacity(1)
+        tree._feature_capacity = 1
         p, r = rng.uniform(-35, 35, 3), rng.uniform(10.0, 40.0)
         got, want = tree.features_within(p, r), fresh.features_within(p, r)
         assert len(got) > 1

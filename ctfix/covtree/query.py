@@ -147,14 +147,22 @@ def _box_in_travel_box(nodes_f, node, px, py, pz, hx, hy, hz):
     return True
 
 
-def feature_workspace(n_features: int, capacity: int = 256) -> tuple:
-    """Buffers for :func:`features_kernel`: ``(seen, scratch, out_f, out_i)``.
+def feature_workspace(n_features: int) -> tuple:
+    """Scratch for :func:`features_kernel`: ``(seen, scratch)``.
 
-    ``capacity`` features fit; the outputs hold one more row, which absorbs writes past
-    the capacity. ``n_features`` is the mesh's faces + edges + vertices.
+    ``n_features`` is the mesh's faces + edges + vertices; ``seen`` is all False between
+    calls, so one workspace serves every caller of a tree (one at a time).
     """
-    return (np.zeros(n_features, np.bool_), np.empty(RUN_ROWS * RUN), np.zeros((capacity + 1, 7)),
-            np.zeros((capacity + 1, 4), np.int64))
+    return np.zeros(n_features, np.bool_), np.empty(RUN_ROWS * RUN)
+
+
+def feature_outputs(capacity: int) -> tuple:
+    """Output buffers for :func:`features_kernel`: ``(out_f, out_i)``.
+
+    ``capacity`` features fit; each buffer holds one more row, which absorbs writes past
+    the capacity.
+    """
+    return np.empty((capacity + 1, 7)), np.empty((capacity + 1, 4), np.int64)
 
 
 @njit(cache=True, error_model="numpy")
@@ -244,7 +252,7 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
     perm : numpy.ndarray
         Face id of each slot.
     seen, scratch, out_f, out_i : numpy.ndarray
-        From :func:`feature_workspace`. ``seen`` (one flag per feature) is all False
+        From :func:`feature_workspace` and :func:`feature_outputs`. ``seen`` (one flag per feature) is all False
         between calls. ``out_f`` (cap + 1, 7): closest point (3), distance, constraint
         normal (3): the face normal for a face interior, else (p - c) / |p - c|, or the
         pseudonormal when p is on it. ``out_i`` (cap + 1, 4): global feature id, feature

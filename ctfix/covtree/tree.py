@@ -12,7 +12,8 @@ import numpy as np
 
 from ctfix.atomic import atomic_file
 from ctfix.covtree.build import build_tree, slot_features
-from ctfix.covtree.query import closest_point_kernel, closest_points_kernel, feature_workspace, features_kernel
+from ctfix.covtree.query import (closest_point_kernel, closest_points_kernel, feature_outputs, feature_workspace,
+                                 features_kernel)
 from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
 from ctfix.errors import InputError
 from ctfix.mesh import Mesh, validate_mesh
@@ -106,8 +107,11 @@ class CovarianceTree:
         self._offsets = np.array([0, m, m + e], np.int64)
         self._stack = np.zeros((self.depth + 3, 2))
         self._out = np.zeros(8)
-        self._seen, self._scratch, self._feat_f, self._feat_i = feature_workspace(m + e + topology.n_vertices)
-        self._set_feature_capacity(len(self._feat_f) - 1)
+        self._seen, self._scratch = feature_workspace(m + e + topology.n_vertices)
+        # The features kernel's array arguments, in its order, but for the outputs.
+        self._feature_args = (self.nodes_f, self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
+                              self._offsets, self.perm, self._stack, self._seen, self._scratch)
+        self._feature_capacity = 256  # doubled past the largest result so far
         self._warm = -1
         self._watertight = topology.watertight
 
@@ -211,27 +215,19 @@ class CovarianceTree:
                 "normal": out_f[:, 5:8]}
 
     def _features(self, p, radius: float, hx: float, hy: float, hz: float) -> Features:
-        # A control loop calls this every tick: the kernel's array arguments are one
-        # prepared tuple, and the fields are views of one copy of each output buffer.
+        # A control loop calls this every tick: the kernel writes into new buffers that
+        # become the result (no copy); the fields are views of them.
         x, y, z = float(p[0]), float(p[1]), float(p[2])
-        n = features_kernel(x, y, z, radius, hx, hy, hz, *self._feature_args)
-        while n >= len(self._feat_f):
-            self._grow_feature_buffers(n)
-            n = features_kernel(x, y, z, radius, hx, hy, hz, *self._feature_args)
-        f, i = self._feat_f[:n].copy(), self._feat_i[:n].copy()
-        return Features(kind=i[:, 1], feature_id=i[:, 2], face=i[:, 3], point=f[:, :3], distance=f[:, 3],
-                        normal=f[:, 4:7])
-
-    def _set_feature_capacity(self, capacity: int) -> None:
-        """Output buffers for ``capacity`` features per query, and the kernel's arguments."""
-        _, _, self._feat_f, self._feat_i = feature_workspace(0, capacity)
-        self._feature_args = (self.nodes_f, self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
-                              self._offsets, self.perm, self._stack, self._seen, self._scratch, self._feat_f,
-                              self._feat_i)
-
-    def _grow_feature_buffers(self, n: int) -> None:
-        """Make room for at least ``n`` features per query (the queries call it)."""
-        self._set_feature_capacity(2 * n)
+        while True:
+            f, i = feature_outputs(self._feature_capacity)
+            n = features_kernel(x, y, z, radius, hx, hy, hz, *self._feature_args, f, i)
+            if n <= self._feature_capacity:
+                break
+            self._feature_capacity = 2 * n
+        if 4 * n < self._feature_capacity:  # do not keep a much larger buffer alive
+            f, i = f[:n].copy(), i[:n].copy()
+        return Features(kind=i[:n, 1], feature_id=i[:n, 2], face=i[:n, 3], point=f[:n, :3], distance=f[:n, 3],
+                        normal=f[:n, 4:7])
 
     def features_within(self, p, radius: float) -> Features:
         """Every feature whose closest point to ``p`` is within ``radius`` mm."""
