@@ -3,7 +3,9 @@
 Meshes, generated here: a marching-cubes skull (the phantom at two resolutions, raw
 surface, no decimation) and a bumpy closed sphere, each about 100k and 1M triangles.
 Queries are one Python call per point, as a control loop makes them: a smooth tool-tip
-path 1 mm off the surface, and random points in the bounding box. Anchors in the same
+path 1 mm off the surface, and random points in the bounding box. The features query is
+also timed from compiled code (a numba loop over the path, as the mesh fixture calls it
+every tick): the mean per query, without Python's cost per call. Anchors in the same
 run: Open3D RaycastingScene (``compute_closest_points`` with one point per call; its
 BVH is built lazily, so its build time includes the first query) and numpy brute force
 over all triangles. Targets (DESIGN.md): 1M triangles built in <= 2 s; path closest
@@ -20,8 +22,10 @@ import time
 import numpy as np
 import open3d as o3d
 import trimesh
+from numba import njit
 
 from ctfix.covtree import CovarianceTree
+from ctfix.covtree.query import feature_outputs, features_kernel
 from ctfix.covtree.timing import surface_trajectory
 from ctfix.mesh import Mesh
 
@@ -48,18 +52,33 @@ def skull(spacing_mm: float) -> Mesh:
     return mesh
 
 
+@njit(cache=True)
+def features_loop(path, radius, args, out_f, out_i) -> int:
+    """The features query as a compiled caller (the mesh fixture) makes it: no Python per call."""
+    total = 0
+    for k in range(path.shape[0]):
+        total += features_kernel(path[k, 0], path[k, 1], path[k, 2], radius, 0.0, 0.0, 0.0, *args, out_f, out_i)
+    return total
+
+
 def stats(samples_s) -> tuple[float, float]:
     us = np.asarray(samples_s) * 1e6
     return float(np.median(us)), float(np.percentile(us, 99))
 
 
-def time_each(fn, points) -> list[float]:
-    out = []
-    for p in points:
-        t = time.perf_counter()
-        fn(p)
-        out.append(time.perf_counter() - t)
-    return out
+def time_each(fn, points, passes: int = 3) -> list[float]:
+    """Per-call times over ``points``, from the pass with the lowest median: this VM has
+    spells of 1.5x slower everything (anchors included), which one pass may catch."""
+    best = None
+    for _ in range(passes):
+        out = []
+        for p in points:
+            t = time.perf_counter()
+            fn(p)
+            out.append(time.perf_counter() - t)
+        if best is None or np.median(out) < np.median(best):
+            best = out
+    return best
 
 
 def bench(name: str, mesh: Mesh, n_queries: int) -> list[tuple]:
@@ -98,7 +117,7 @@ def bench(name: str, mesh: Mesh, n_queries: int) -> list[tuple]:
         ours = stats(time_each(tree.closest_point, pts))
         theirs = stats(time_each(o3d_query, pts))
         n_brute = max(5, min(50, int(2e7 / mesh.n_faces)))
-        bf = stats(time_each(brute, pts[:n_brute]))
+        bf = stats(time_each(brute, pts[:n_brute], passes=1))
         rows.append((name, mesh.n_faces, f"closest {label} median us", ours[0], theirs[0], bf[0]))
         rows.append((name, mesh.n_faces, f"closest {label} p99 us", ours[1], theirs[1], bf[1]))
     feats = time_each(lambda p: tree.features_within(p, 5.0), path)
@@ -106,6 +125,15 @@ def bench(name: str, mesh: Mesh, n_queries: int) -> list[tuple]:
     med, p99 = stats(feats)
     rows.append((name, mesh.n_faces, f"features 5 mm median us (~{np.median(counts):.0f} features)", med, None, None))
     rows.append((name, mesh.n_faces, "features 5 mm p99 us", p99, None, None))
+    out_f, out_i = feature_outputs(4 * int(max(counts)) + 64)
+    features_loop(path[:2], 5.0, tree._feature_args, out_f, out_i)
+    passes = []
+    for _ in range(3):
+        t = time.perf_counter()
+        features_loop(path, 5.0, tree._feature_args, out_f, out_i)
+        passes.append(time.perf_counter() - t)
+    mean = min(passes) / len(path) * 1e6
+    rows.append((name, mesh.n_faces, "features 5 mm mean us, compiled caller", mean, None, None))
     return rows
 
 
