@@ -4,7 +4,7 @@ The tree of Williams, Taylor and Wolff (1997), as Billings implemented it in cis
 (PDTree_Mesh): every node has its own frame from the covariance of its triangles'
 centroids and an oriented bounding box in that frame. Queries are numba kernels in
 float64 with nearest-child-first descent, exact point-to-box distances, warm start and
-no allocation per query.
+no allocation inside the kernels.
 """
 
 from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
