@@ -115,7 +115,8 @@ def test_features_within_match_brute_force_on_soups(mesh, p, radius):
 @given(mesh=soups(), p=point3, start=st.integers(0, 7))
 def test_simd_triangle_test_matches_oracle(mesh, p, start):
     # The branch-free run test against the oracle, triangle by triangle, from an
-    # unaligned start; zero-area triangles are marked -1 (the scalar test takes them).
+    # unaligned start; zero-area triangles and slivers are marked -1 (the scalar test
+    # takes them).
     from ctfix.covtree.geometry import RUN, RUN_ROWS, closest_on_triangle, closest_on_triangles
 
     tri = np.ascontiguousarray(mesh.vertices[mesh.faces].reshape(-1, 9).T)
@@ -125,9 +126,12 @@ def test_simd_triangle_test_matches_oracle(mesh, p, start):
     points, d, kind, local = closest_per_triangle(p, mesh.vertices, mesh.faces)
     for k, s in enumerate(range(start, tri.shape[1])):
         region = int(out[4 * RUN + k])
+        ab, ac = tri[3:6, s] - tri[:3, s], tri[6:, s] - tri[:3, s]
+        area2 = np.linalg.norm(np.cross(ab, ac)) ** 2
+        if area2 <= 1e-24:
+            assert region < 0  # every triangle the scalar test calls zero-area
         if region < 0:  # left to the scalar test: zero-area or a sliver
-            ab, ac = tri[3:6, s] - tri[:3, s], tri[6:, s] - tri[:3, s]
-            assert np.linalg.norm(np.cross(ab, ac)) ** 2 <= 1e-11 * np.dot(ab, ab) * np.dot(ac, ac) + 1e-24
+            assert area2 <= 1e-11 * np.dot(ab, ab) * np.dot(ac, ac) + 1e-24
             continue
         c = out[[k, RUN + k, 2 * RUN + k]]
         assert abs(out[3 * RUN + k] - d[s]) <= TOL
@@ -153,6 +157,19 @@ def test_features_overflowing_the_buffers_are_all_returned():
         assert not tree._seen.any()
         q = rng.uniform(-35, 35, 3)
         check_features(tree, mesh, q, 8.0)
+
+
+def test_a_result_is_not_overwritten_by_later_queries():
+    # Results are the kernel's own output buffers, not copies of shared ones.
+    s = trimesh.creation.icosphere(subdivisions=4, radius=30)
+    tree = CovarianceTree.build(Mesh(s.vertices, s.faces))
+    first = tree.features_within(np.array([0.0, 0.0, 31.0]), 6.0)
+    kept = [a.copy() for a in (first.kind, first.feature_id, first.face, first.point, first.distance, first.normal)]
+    for p in np.random.default_rng(3).uniform(-35, 35, (20, 3)):
+        tree.features_within(p, 6.0)
+        tree.features_in_box(p, 4.0)
+    for a, b in zip(kept, (first.kind, first.feature_id, first.face, first.point, first.distance, first.normal)):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("make", [cube_mesh, notch_mesh])

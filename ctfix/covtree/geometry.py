@@ -146,11 +146,11 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
         (RUN_ROWS * RUN,) flat, so that its rows are compile-time offsets (numba then
         vectorises the stores): for the k-th triangle, row r at ``r * RUN + k``: closest
         point (rows 0-2), distance (3) and the region code as a float (4), or -1 for a
-        zero-area triangle, left to :func:`closest_on_triangle`.
+        zero-area triangle or a sliver, left to :func:`closest_on_triangle`.
     """
     for k in range(min(s1 - s0, RUN)):  # never past ``out``: numba does not check
         # An unsigned index has no negative-index wraparound, so the loads are affine
-        # in k and LLVM emits vector loads rather than gathers (1.3x faster here).
+        # in k and LLVM emits vector loads rather than gathers (the tests 1.3x faster).
         s = np.uint64(s0 + k)
         ax, ay, az, abx, aby, abz, acx, acy, acz, _ = _corner_and_edges(t, s)
         d00 = abx * abx + aby * aby + abz * abz

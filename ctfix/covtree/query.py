@@ -183,7 +183,7 @@ def _scan_run(px, py, pz, radius, hx, hy, hz, start, end, tri, tri_feat, seen, s
         for k in range(s1 - s0):
             s = np.uint64(s0 + k)
             region = int(scratch[4 * RUN + k])
-            if region < 0:  # zero-area triangle: its edges decide
+            if region < 0:  # zero-area or a sliver: the scalar test decides
                 x, y, z, region = closest_on_triangle(px, py, pz, tri, s)
                 scratch[k], scratch[RUN + k], scratch[2 * RUN + k] = x, y, z
                 scratch[3 * RUN + k] = np.sqrt((px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2)
@@ -213,7 +213,7 @@ def _finish_rows(px, py, pz, count, feat_normals, offsets, perm, seen, out_f, ou
     once per feature rather than once per triangle that found it.
     """
     for row in range(min(count, out_f.shape[0] - 1)):
-        feature, region = out_i[row, 0], out_i[row, 2]
+        feature, s, region = out_i[row, 0], np.uint64(out_i[row, 1]), out_i[row, 2]
         f = np.uint64(feature)
         seen[f] = False
         d = out_f[row, 3]
@@ -227,7 +227,7 @@ def _finish_rows(px, py, pz, count, feat_normals, offsets, perm, seen, out_f, ou
             out_f[row, 5] = (py - out_f[row, 1]) * inv
             out_f[row, 6] = (pz - out_f[row, 2]) * inv
         kind = 2 * (region >= 1) - (region >= 4)  # face 0, vertex 1-3 -> 2, edge 4-6 -> 1
-        out_i[row, 1], out_i[row, 2], out_i[row, 3] = kind, feature - offsets[kind], perm[np.uint64(out_i[row, 1])]
+        out_i[row, 1], out_i[row, 2], out_i[row, 3] = kind, feature - offsets[kind], perm[s]
     if count >= out_f.shape[0]:
         seen[:] = False  # features past the capacity were not kept: clear them all
 
@@ -252,8 +252,8 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
     perm : numpy.ndarray
         Face id of each slot.
     seen, scratch, out_f, out_i : numpy.ndarray
-        From :func:`feature_workspace` and :func:`feature_outputs`. ``seen`` (one flag per feature) is all False
-        between calls. ``out_f`` (cap + 1, 7): closest point (3), distance, constraint
+        From :func:`feature_workspace` and :func:`feature_outputs`. ``seen`` (one flag
+        per feature) is all False between calls. ``out_f`` (cap + 1, 7): closest point (3), distance, constraint
         normal (3): the face normal for a face interior, else (p - c) / |p - c|, or the
         pseudonormal when p is on it. ``out_i`` (cap + 1, 4): global feature id, feature
         kind, feature id within its kind, face of the triangle that found it.

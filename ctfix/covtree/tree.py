@@ -108,7 +108,7 @@ class CovarianceTree:
         self._stack = np.zeros((self.depth + 3, 2))
         self._out = np.zeros(8)
         self._seen, self._scratch = feature_workspace(m + e + topology.n_vertices)
-        # The features kernel's array arguments, in its order, but for the outputs.
+        # The features kernel's array arguments in its order, all but the outputs.
         self._feature_args = (self.nodes_f, self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
                               self._offsets, self.perm, self._stack, self._seen, self._scratch)
         self._feature_capacity = 256  # doubled past the largest result so far
