@@ -1,10 +1,11 @@
-"""Real scans from ../shared/data: watertight manifold meshes of plausible size."""
+"""Real scans from ../shared/data: watertight manifold meshes of plausible size, and the
+default pipeline end to end."""
 
 import json
 
 import pytest
 
-from conftest import run_cli
+from conftest import ROOT, run_cli
 from ctfix.ct.repair import is_closed_manifold
 from ctfix.mesh import load_mesh
 
@@ -23,3 +24,16 @@ def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, m
     assert m["watertight"] and m["manifold"]
     assert min_cm3 <= m["volume_mm3"] / 1000 <= max_cm3, m["volume_mm3"]
     assert m["hausdorff_mm"] <= 0.2 + 1e-9 or m["faces"] < m["faces_raw"]
+
+
+def test_default_pipeline_runs_to_the_end_on_the_real_head_ct(shared_data, tmp_path):
+    # Its simulated scan (seed 0, 30 degrees) left plain ICP 13 degrees off; the
+    # restarts of a failed local answer register it.
+    out = tmp_path / "run"
+    run_cli("run", ROOT / "pipelines" / "default.toml", shared_data / "ct" / "head_ct.nii.gz", "-o", out,
+            "--set", "evaluate.duration_s=0.5", "-q", check=True)
+    reg = json.loads((out / "register" / "manifest.json").read_text())["metrics"]
+    assert reg["passed"], reg["reasons"]
+    metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
+    assert metrics["registration_error_mm_at_tip"] < 0.5
+    assert metrics["penetration_true_mm"]["max"] < 0.5

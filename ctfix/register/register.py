@@ -1,8 +1,8 @@
 """Register a point cloud to the mesh and judge the result.
 
 ``register`` chooses the method: paired fiducials when given (then surface ICP from
-there), otherwise ICP from the given start and, unless that passes the verdict, the
-global start. A registration that fails its verdict says why; ``ctfix register`` then
+there), otherwise ICP from the given start and, unless that passes the verdict, ICP
+restarted from its answer turned a little, then the global start. A registration that fails its verdict says why; ``ctfix register`` then
 exits non-zero, and the runtime is never handed it.
 """
 
@@ -18,9 +18,11 @@ from ctfix.errors import InputError
 from ctfix.register.global_start import candidates, robust_score
 from ctfix.register.icp import ICPParams, ICPResult, icp, signed_residuals
 from ctfix.register.paired import check_fiducials, fle_from_fre, fre, paired_point, predicted_tre
-from ctfix.register.transform import apply, rotation_angle_deg
+from ctfix.register.transform import apply, from_rt, rotation_about, rotation_angle_deg
 
 METHODS = ("auto", "fiducials", "icp", "kiss-icp")
+# Restarts of a failed local answer: turned by this much about six axes.
+RESTART_DEG = 15.0
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,25 @@ def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.nd
                                               kernel=voxel / 3))
 
 
+def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, icp_params: ICPParams) -> ICPResult:
+    """Best (robust score) of ``local`` and full ICP restarted from it turned by
+    :data:`RESTART_DEG` about +-x, +-y, +-z through the registered points' centroid.
+
+    ICP from 30 degrees off on the truncated head CT's cap stopped 6-13 degrees from the
+    answer in 7 of 16 simulated scans; these restarts reached it in all 16.
+    """
+    scale = max(icp_params.min_scale_mm, 0.5)
+    best, best_score = local, robust_score(tree, points, local.T, scale)
+    c = apply(local.T, points).mean(axis=0)
+    for axis in np.vstack([np.eye(3), -np.eye(3)]):
+        R = rotation_about(axis, np.deg2rad(RESTART_DEG))
+        restarted = icp(tree, points, from_rt(R, c - R @ c) @ local.T, icp_params)
+        score = robust_score(tree, points, restarted.T, scale)
+        if score < best_score:
+            best, best_score = restarted, score
+    return best
+
+
 def _global_check(tree, points, local: ICPResult, quick: bool, icp_params: ICPParams, verdict: VerdictParams,
                   n_rotations: int, use_fpfh: bool, seed: int) -> tuple[ICPResult, tuple | None]:
     """Best of the local answer and the refined global candidates, and an ambiguity."""
@@ -230,15 +251,20 @@ def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
     timings["icp_s"] = time.perf_counter() - t0
     r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.converged)
     if method == "auto" and not have_fiducials:
-        # A local answer may be a minimum that looks fine, or one of two poses that a
-        # symmetric phantom allows: compare it with a global search, a quick one when
-        # the local answer already passes, the full one (FPFH too) when it does not.
+        # A local answer may be a minimum near the answer (restarts from it turned a
+        # little), a minimum that looks fine, or one of two poses that a symmetric
+        # phantom allows: compare it with a global search, a quick one when it passes,
+        # the full one (FPFH too) when it does not.
         t0 = time.perf_counter()
+        restarted = bool(reasons)
+        if restarted:
+            result = _local_restarts(tree, points, result, icp_params)
+            reasons = _verdict(tree, points, result.T, verdict, result.converged)[4]
         quick = not reasons
         result, ambiguous_with = _global_check(tree, points, result, quick, icp_params, verdict, n_rotations,
                                                use_fpfh and not quick, seed)
         timings["global_s"] = time.perf_counter() - t0
-        used = "icp+global-check" if quick else "global+icp"
+        used = ("icp+restarts+global-check" if restarted else "icp+global-check") if quick else "global+icp"
         r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.converged,
                                                  ambiguous_with)
     return Registration(result.T, used, not reasons, reasons, r, inlier, rms, frac, result.iterations,
