@@ -21,8 +21,9 @@ from ctfix.register.paired import check_fiducials, fle_from_fre, fre, paired_poi
 from ctfix.register.transform import apply, from_rt, rotation_about, rotation_angle_deg
 
 METHODS = ("auto", "fiducials", "icp", "kiss-icp")
-# Restarts of a failed local answer: turned by this much about six axes.
+# Restarts of a failed local answer: turned by this much about six axes, in rounds.
 RESTART_DEG = 15.0
+RESTART_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -148,22 +149,31 @@ def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.nd
                                               kernel=voxel / 3))
 
 
-def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, icp_params: ICPParams) -> ICPResult:
-    """Best (robust score) of ``local`` and full ICP restarted from it turned by
-    :data:`RESTART_DEG` about +-x, +-y, +-z through the registered points' centroid.
+def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, icp_params: ICPParams,
+                    verdict: VerdictParams) -> ICPResult:
+    """Basin hopping from a failed local answer: full ICP restarted from the best pose so
+    far turned by :data:`RESTART_DEG` about +-x, +-y, +-z through the registered points'
+    centroid, for up to :data:`RESTART_ROUNDS` rounds, until the best (robust score)
+    passes the verdict or a round finds nothing better.
 
     ICP from 30 degrees off on the truncated head CT's cap stopped 6-13 degrees from the
-    answer in 7 of 16 simulated scans; these restarts reached it in all 16.
+    answer in 7 of 16 simulated scans; one round reached it in all 16, and three rounds
+    made that benchmark's 60-degree starts succeed 20 of 20 times (one round: 17).
     """
     scale = max(icp_params.min_scale_mm, 0.5)
     best, best_score = local, robust_score(tree, points, local.T, scale)
-    c = apply(local.T, points).mean(axis=0)
-    for axis in np.vstack([np.eye(3), -np.eye(3)]):
-        R = rotation_about(axis, np.deg2rad(RESTART_DEG))
-        restarted = icp(tree, points, from_rt(R, c - R @ c) @ local.T, icp_params)
-        score = robust_score(tree, points, restarted.T, scale)
-        if score < best_score:
-            best, best_score = restarted, score
+    for _ in range(RESTART_ROUNDS):
+        base = best.T
+        c = apply(base, points).mean(axis=0)
+        improved = False
+        for axis in np.vstack([np.eye(3), -np.eye(3)]):
+            R = rotation_about(axis, np.deg2rad(RESTART_DEG))
+            restarted = icp(tree, points, from_rt(R, c - R @ c) @ base, icp_params)
+            score = robust_score(tree, points, restarted.T, scale)
+            if score < best_score:
+                best, best_score, improved = restarted, score, True
+        if not improved or not _verdict(tree, points, best.T, verdict, best.converged)[4]:
+            break
     return best
 
 
@@ -258,7 +268,7 @@ def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
         t0 = time.perf_counter()
         restarted = bool(reasons)
         if restarted:
-            result = _local_restarts(tree, points, result, icp_params)
+            result = _local_restarts(tree, points, result, icp_params, verdict)
             reasons = _verdict(tree, points, result.T, verdict, result.converged)[4]
         quick = not reasons
         result, ambiguous_with = _global_check(tree, points, result, quick, icp_params, verdict, n_rotations,
