@@ -1,11 +1,12 @@
 """Simulated digitizer and surface scans of a mesh, with ground truth.
 
-Points are sampled area-uniformly on the mesh (all of it, or the cranial cap: upward
-faces in the top part), given isotropic Gaussian noise whose 3D RMS is ``noise_mm``
-(a digitizer's accuracy figure; per axis it is ``noise_mm / sqrt(3)``), a fraction replaced by outliers
-5-30 mm off the surface, and expressed in a phantom frame related to the mesh frame by a
-known rigid ``T_points_from_mesh``: a rotation about the points' centroid (random axis,
-a given or uniformly random angle) and an offset.
+Points are sampled area-uniformly on the faces of the mesh a probe can reach (all of
+them, or the cranial cap: upward faces in the top part), given isotropic Gaussian noise
+whose 3D RMS is ``noise_mm`` (a digitizer's accuracy figure; per axis it is
+``noise_mm / sqrt(3)``), a fraction replaced by outliers 5-30 mm off the surface, and
+expressed in a phantom frame related to the mesh frame by a known rigid
+``T_points_from_mesh``: a rotation about the points' centroid (random axis, a given or
+uniformly random angle) and an offset.
 """
 
 from __future__ import annotations
@@ -72,11 +73,15 @@ def random_rotation(rng, angle_deg: float | None = None) -> np.ndarray:
 def simulate_scan(mesh: Mesh, n_points: int = 200, noise_mm: float = 0.25, region: str = "cap",
                   outliers: float = 0.0, rotation_deg: float | None = None, offset_mm: float = 10.0,
                   n_fiducials: int = 6, seed: int = 0) -> Scan:
-    """Sample a digitizer scan of ``mesh`` in a random pose (see the module notes)."""
+    """Sample a digitizer scan of ``mesh`` in a random pose (see the module notes).
+
+    Points and fiducials lie on faces a probe can reach (:func:`outer_faces`).
+    """
     rng = np.random.default_rng(seed)
-    weights = _faces_in_region(mesh, region)
+    reachable = outer_faces(mesh)
+    weights = _faces_in_region(mesh, region) * reachable
     if weights.sum() <= 0:
-        weights = _faces_in_region(mesh, "all")
+        weights = _faces_in_region(mesh, "all") * reachable
     p, nrm = _sample(mesh, weights, n_points, rng)
     sigma = noise_mm / np.sqrt(3.0)
     p_noisy = p + rng.normal(0.0, sigma, p.shape)
@@ -112,14 +117,14 @@ def tre(T_est_mesh_from_points: np.ndarray, T_true_points_from_mesh: np.ndarray,
     return np.linalg.norm(back - targets_mesh, axis=1)
 
 
-def outer_surface(mesh: Mesh) -> Mesh:
-    """The part of the mesh a probe or scanner can reach from outside.
+def outer_faces(mesh: Mesh) -> np.ndarray:
+    """(M,) bool: the faces a probe or scanner can reach from outside.
 
     A face is kept when a ray leaving it along its outward normal escapes without hitting
-    the mesh again. That drops cavity shells (the cranial cavity's surface) and the inner
-    table where it joins the outer one through foramina or a cut: registering digitizer
-    points against them invites matches to the wrong side of the bone. If almost nothing
-    would be left (an inside-out or very open mesh), the mesh is returned as it is.
+    the mesh again. That drops cavity shells (the cranial cavity's surface), the inner
+    table where it joins the outer one through foramina or a cut, and inserts inside a
+    phantom's shell. If almost nothing would be left (an inside-out or very open mesh),
+    every face is kept.
     """
     import open3d as o3d
 
@@ -138,6 +143,16 @@ def outer_surface(mesh: Mesh) -> Mesh:
     hits = scene.count_intersections(o3d.core.Tensor(rays)).numpy()
     keep = ok & (hits == 0)
     if keep.sum() < 0.05 * len(keep):
+        return np.ones(len(keep), bool)
+    return keep
+
+
+def outer_surface(mesh: Mesh) -> Mesh:
+    """The part of the mesh a probe or scanner can reach (:func:`outer_faces`):
+    registering digitizer points against the rest invites matches to the wrong side of
+    the bone."""
+    keep = outer_faces(mesh)
+    if keep.all():
         return mesh
     faces = mesh.faces[keep]
     used, local = np.unique(faces, return_inverse=True)
