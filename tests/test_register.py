@@ -212,3 +212,22 @@ def test_cli_phantom_scan_and_register(tmp_path, segmented_phantom):
     assert not (tmp_path / "r2" / "T_mesh_from_points.json").exists()
     proc = run_cli("register", out / "bone.ply", bad, "-o", tmp_path / "r3", "--method", "icp", "--allow-poor")
     assert proc.returncode == 0 and (tmp_path / "r3" / "T_mesh_from_points.json").exists()
+
+
+def test_simulated_scans_touch_only_the_outer_surface():
+    # A shell with an insert inside (like the DICOM head phantom): the insert's upper
+    # faces are in the cap region, but no probe reaches them.
+    import trimesh
+
+    from ctfix.mesh import Mesh
+
+    outer = trimesh.creation.icosphere(subdivisions=4, radius=50.0)
+    insert = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    insert.vertices += [0.0, 0.0, 30.0]
+    both = trimesh.util.concatenate([outer, insert])
+    mesh = Mesh(both.vertices, both.faces)
+    scan = simulate_scan(mesh, n_points=300, noise_mm=0.0, seed=4)
+    radius = np.linalg.norm(apply(np.linalg.inv(scan.T_points_from_mesh), scan.points), axis=1)
+    assert np.all(radius > 49.0), radius.min()
+    fiducials = np.array(list(scan.fiducials_mesh.values()))
+    assert np.all(np.linalg.norm(fiducials, axis=1) > 49.0)

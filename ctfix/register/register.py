@@ -2,8 +2,9 @@
 
 ``register`` chooses the method: paired fiducials when given (then surface ICP from
 there), otherwise ICP from the given start and, unless that passes the verdict, ICP
-restarted from its answer turned a little, then the global start. A registration that fails its verdict says why; ``ctfix register`` then
-exits non-zero, and the runtime is never handed it.
+restarted from its answer turned a little, then the global start. A registration that
+fails its verdict says why; ``ctfix register`` then exits non-zero, and the runtime is
+never handed it.
 """
 
 from __future__ import annotations
