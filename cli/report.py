@@ -45,7 +45,10 @@ def user_errors() -> Iterator[None]:
         yield
     except CtfixError as exc:
         fail(str(exc))
-    except (ValueError, OSError) as exc:
+    except OSError as exc:
+        # "path: reason", not "[Errno 20] Not a directory: 'path'".
+        fail(f"{exc.filename}: {exc.strerror}" if exc.filename and exc.strerror else str(exc) or type(exc).__name__)
+    except ValueError as exc:
         fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
     except KeyboardInterrupt:
         fail("interrupted; no partial output was kept", code=130)

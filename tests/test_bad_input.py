@@ -135,3 +135,17 @@ def test_failed_run_keeps_previous_output(tmp_path, phantom_path):
     proc = _segment(phantom_path, out, "--hu-min", "5000")
     assert proc.returncode != 0
     assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+
+
+def test_output_folder_under_a_file(tmp_path, phantom_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    out = blocker / "out"
+    proc = _segment(phantom_path, out)
+    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("ctfix: error: "), proc.stderr
+    # mkdir of the parent meets the file ("File exists") or a path below it does.
+    assert "a_file" in lines[0] and "Errno" not in lines[0], lines[0]
+    assert "File exists" in lines[0] or "Not a directory" in lines[0], lines[0]
+    assert blocker.read_text() == "not a folder"
