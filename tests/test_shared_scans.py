@@ -37,3 +37,15 @@ def test_default_pipeline_runs_to_the_end_on_the_real_head_ct(shared_data, tmp_p
     metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
     assert metrics["registration_error_mm_at_tip"] < 0.5
     assert metrics["penetration_true_mm"]["max"] < 0.5
+
+
+def test_unsmoothed_mesh_keeps_the_fixture_working_on_the_real_head_ct(shared_data, tmp_path):
+    # temporal_bone: no smoothing. Faces turned over by refinement used to fold the
+    # surface; at a fold the tip, outside, read -0.5 mm and the fixture held for 1,185
+    # of 3,000 ticks of the slide simulation.
+    out = tmp_path / "run"
+    run_cli("run", ROOT / "pipelines" / "temporal_bone.toml", shared_data / "ct" / "head_ct.nii.gz", "-o", out,
+            "-q", check=True)
+    metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
+    assert metrics["fail_safe_stops"] == 0
+    assert metrics["penetration_mm"]["max"] < 0.05

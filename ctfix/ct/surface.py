@@ -188,11 +188,27 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray | Pa
     return out, levels
 
 
-def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, passes: int = 3) -> np.ndarray:
-    """Send the vertices of faces that refinement collapsed to zero area back to their
-    grid-edge midpoints (where marching cubes put them: distinct, a valid surface)."""
+def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    t = vertices[faces]
+    return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+
+
+def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, turned_over: bool = False,
+                passes: int = 3) -> np.ndarray:
+    """Send the vertices of faces that refinement collapsed to zero area (and, with
+    ``turned_over``, of faces it turned over) back to their grid-edge midpoints, where
+    marching cubes put them: distinct, a valid surface.
+
+    Turned-over faces fold the surface through itself, and a fold flips the sign of the
+    distance near it. Taubin smoothing irons most of them out (head_ct's default mesh:
+    12 self-intersecting face pairs); unsmoothed, head_ct's cortical mesh had 15,453 and
+    10,958 turned-over faces, and 2,298 pairs once they were sent back.
+    """
+    n_mid = _face_normals(midpoints, faces) if turned_over else None
     for _ in range(passes):
         good = nondegenerate_faces(refined, faces)
+        if turned_over:
+            good &= np.einsum("ij,ij->i", _face_normals(refined, faces), n_mid) > 0
         if good.all():
             break
         moved = np.unique(faces[~good])
@@ -398,7 +414,7 @@ def extract_surface(volume: Volume, mask: Mask | PackedMask, params: SurfacePara
         refined, levels = refine_vertices(verts_zyx, volume.hu, packed, fixed, hu_floor, offset_zyx)
         iso = float(np.median(levels))
         del levels
-        verts_zyx = _uncollapse(refined, verts_zyx, faces)
+        verts_zyx = _uncollapse(refined, verts_zyx, faces, turned_over=params.smoothing == "none")
     # No vertex merging: marching cubes already shares vertices, and refinement keeps them apart.
     verts_lps = volume.index_to_lps(verts_zyx[:, ::-1] + offset_zyx[::-1])
     del verts_zyx
