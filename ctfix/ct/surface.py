@@ -201,8 +201,8 @@ def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, t
 
     Turned-over faces fold the surface through itself, and a fold flips the sign of the
     distance near it. Taubin smoothing irons most of them out (head_ct's default mesh:
-    12 self-intersecting face pairs); unsmoothed, head_ct's cortical mesh had 15,453 and
-    10,958 turned-over faces, and 2,298 pairs once they were sent back.
+    12 self-intersecting face pairs); unsmoothed, head_ct's cortical mesh had 15,453
+    pairs from 10,958 turned-over faces, and 2,298 pairs once those were sent back.
     """
     n_mid = _face_normals(midpoints, faces) if turned_over else None
     for _ in range(passes):
