@@ -54,6 +54,12 @@ class Mesh:
         return h.hexdigest()
 
 
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M, 3) ``(b - a) x (c - a)`` per face: outward, twice the face's area long (not unit)."""
+    t = vertices[faces]
+    return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+
+
 def validate_mesh(mesh: Mesh, source: str | os.PathLike | None = None) -> None:
     """Refuse meshes no query can be exact on.
 

@@ -57,14 +57,9 @@ def _degenerate_triangle(px, py, pz, t, s):
 
 @njit(cache=True, inline="always")
 def _corner_and_edges(t, s):
-    """Vertex a, edges ab and ac of triangle s, and whether its area is zero."""
+    """Vertex a and edges ab, ac of triangle s."""
     ax, ay, az = t[0, s], t[1, s], t[2, s]
-    abx, aby, abz = t[3, s] - ax, t[4, s] - ay, t[5, s] - az
-    acx, acy, acz = t[6, s] - ax, t[7, s] - ay, t[8, s] - az
-    nx = aby * acz - abz * acy
-    ny = abz * acx - abx * acz
-    nz = abx * acy - aby * acx
-    return ax, ay, az, abx, aby, abz, acx, acy, acz, nx * nx + ny * ny + nz * nz <= 1e-24
+    return ax, ay, az, t[3, s] - ax, t[4, s] - ay, t[5, s] - az, t[6, s] - ax, t[7, s] - ay, t[8, s] - az
 
 
 @njit(cache=True)
@@ -81,8 +76,11 @@ def closest_on_triangle(px, py, pz, t, s):
     tuple
         ``(cx, cy, cz, region)`` with region one of the ``REGION_*`` codes.
     """
-    ax, ay, az, abx, aby, abz, acx, acy, acz, zero_area = _corner_and_edges(t, s)
-    if zero_area:
+    ax, ay, az, abx, aby, abz, acx, acy, acz = _corner_and_edges(t, s)
+    nx = aby * acz - abz * acy
+    ny = abz * acx - abx * acz
+    nz = abx * acy - aby * acx
+    if nx * nx + ny * ny + nz * nz <= 1e-24:
         return _degenerate_triangle(px, py, pz, t, s)
     apx, apy, apz = px - ax, py - ay, pz - az
     d1 = abx * apx + aby * apy + abz * apz
@@ -152,7 +150,7 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
         # An unsigned index has no negative-index wraparound, so the loads are affine
         # in k and LLVM emits vector loads rather than gathers (the tests 1.3x faster).
         s = np.uint64(s0 + k)
-        ax, ay, az, abx, aby, abz, acx, acy, acz, _ = _corner_and_edges(t, s)
+        ax, ay, az, abx, aby, abz, acx, acy, acz = _corner_and_edges(t, s)
         d00 = abx * abx + aby * aby + abz * abz
         d01 = abx * acx + aby * acy + abz * acz
         d11 = acx * acx + acy * acy + acz * acz

@@ -26,7 +26,7 @@ from skimage.measure import marching_cubes
 
 from ctfix.ct.repair import nondegenerate_faces, signed_volumes
 from ctfix.errors import ProcessingError
-from ctfix.mesh import Mesh
+from ctfix.mesh import Mesh, face_normals
 from ctfix.volume import Mask, PackedMask, Volume
 
 PAD_VOXELS = 2
@@ -188,11 +188,6 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray | Pa
     return out, levels
 
 
-def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    t = vertices[faces]
-    return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-
-
 def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, turned_over: bool = False,
                 passes: int = 3) -> np.ndarray:
     """Send the vertices of faces that refinement collapsed to zero area (and, with
@@ -204,11 +199,11 @@ def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, t
     12 self-intersecting face pairs); unsmoothed, head_ct's cortical mesh had 15,453
     pairs from 10,958 turned-over faces, and 2,298 pairs once those were sent back.
     """
-    n_mid = _face_normals(midpoints, faces) if turned_over else None
+    n_mid = face_normals(midpoints, faces) if turned_over else None
     for _ in range(passes):
         good = nondegenerate_faces(refined, faces)
         if turned_over:
-            good &= np.einsum("ij,ij->i", _face_normals(refined, faces), n_mid) > 0
+            good &= np.einsum("ij,ij->i", face_normals(refined, faces), n_mid) > 0
         if good.all():
             break
         moved = np.unique(faces[~good])

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctfix.ct.deviation import sample_faces
-from ctfix.mesh import Mesh
+from ctfix.mesh import Mesh, face_normals
 from ctfix.register.transform import apply, from_rt, rotation_about
 
 
@@ -52,8 +52,7 @@ def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
 def _sample(mesh: Mesh, weights: np.ndarray, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
     """Points drawn on the weighted faces and their faces' unit normals."""
     p, face = sample_faces(mesh, weights, n, rng)
-    t = mesh.vertices[mesh.faces[face]]
-    nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    nrm = face_normals(mesh.vertices, mesh.faces[face])
     return p, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 
 
