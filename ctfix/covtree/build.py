@@ -188,15 +188,23 @@ def build_tree(vertices, faces, leaf_size):
     return nodes_f[:n_nodes], nodes_i[:n_nodes], perm, depth, tri
 
 
+def slot_features(faces, face_edges, perm, n_faces, n_edges, n_vertices):
+    """(M, 7) global feature ids per slot: face, its vertices, its edges (see query).
+
+    int32 when every id fits (half the memory and cache traffic of int64; the query
+    kernels take either).
+    """
+    fits = n_faces + n_edges + n_vertices <= np.iinfo(np.int32).max
+    out = np.empty((perm.shape[0], 7), np.int32 if fits else np.int64)
+    _fill_slot_features(faces, face_edges, perm, n_faces, n_edges, out)
+    return out
+
+
 @njit(cache=True)
-def slot_features(faces, face_edges, perm, n_faces, n_edges):
-    """(M, 7) global feature ids per slot: face, its vertices, its edges (see query)."""
-    m = perm.shape[0]
-    out = np.empty((m, 7), np.int64)
-    for s in range(m):
+def _fill_slot_features(faces, face_edges, perm, n_faces, n_edges, out):
+    for s in range(perm.shape[0]):
         f = perm[s]
         out[s, 0] = f
         for k in range(3):
             out[s, 1 + k] = faces[f, k] + n_faces + n_edges
             out[s, 4 + k] = face_edges[f, k] + n_faces
-    return out

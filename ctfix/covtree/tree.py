@@ -102,7 +102,7 @@ class CovarianceTree:
             tri_slots = mesh.vertices[mesh.faces[perm]].reshape(-1, 9).T
         self._tri = np.ascontiguousarray(tri_slots)
         m, e = topology.n_faces, topology.n_edges
-        self._tri_feat = slot_features(mesh.faces, topology.face_edges, perm, m, e)
+        self._tri_feat = slot_features(mesh.faces, topology.face_edges, perm, m, e, topology.n_vertices)
         self._feat_normals = topology.feature_normals
         self._offsets = np.array([0, m, m + e], np.int64)
         self._stack = np.zeros((self.depth + 3, 2))
