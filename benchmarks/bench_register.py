@@ -29,7 +29,7 @@ from ctfix.ct.chain import run_chain
 from ctfix.ct.deviation import surface_samples
 from ctfix.mesh import load_mesh
 from ctfix.register.register import _kiss_icp, register
-from ctfix.register.scan import outer_surface, simulate_scan, tre
+from ctfix.register.scan import outer_faces, outer_surface, simulate_scan, tre
 
 ANGLES = (5, 15, 30, 45, 60, 90, 180)
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,7 +64,8 @@ def bench_mesh(name, mesh, trials):
         **open3d_methods(mesh),
         "kiss-icp": lambda p: _kiss_icp(tree, p, np.eye(4)),
     }
-    register(tree, simulate_scan(mesh, seed=0).points)  # compile outside the timing
+    reachable = outer_faces(mesh)  # once: every scan below is of this mesh
+    register(tree, simulate_scan(mesh, seed=0, reachable=reachable).points)  # compile outside the timing
     print(f"\n{name}: {mesh.n_faces} faces, {trials} trials per angle")
     print(f"{'method':24s} " + " ".join(f"{a:>5d}deg" for a in ANGLES) + "   TRE med mm   time med ms")
     for label, fn in methods.items():
@@ -72,7 +73,8 @@ def bench_mesh(name, mesh, trials):
         for angle in ANGLES:
             ok = 0
             for seed in range(trials):
-                scan = simulate_scan(mesh, rotation_deg=angle, offset_mm=10.0, seed=1000 * angle + seed)
+                scan = simulate_scan(mesh, rotation_deg=angle, offset_mm=10.0, seed=1000 * angle + seed,
+                                     reachable=reachable)
                 t = time.perf_counter()
                 T = fn(scan.points)
                 times.append(time.perf_counter() - t)

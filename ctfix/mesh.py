@@ -54,10 +54,15 @@ class Mesh:
         return h.hexdigest()
 
 
+def triangle_normals(triangles: np.ndarray) -> np.ndarray:
+    """(M, 3) ``(b - a) x (c - a)`` of (M, 3, 3) triangles: outward on a consistently
+    wound mesh, twice the triangle's area long (not unit)."""
+    return np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M, 3) ``(b - a) x (c - a)`` per face: outward, twice the face's area long (not unit)."""
-    t = vertices[faces]
-    return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    """(M, 3) :func:`triangle_normals` of a mesh's faces."""
+    return triangle_normals(vertices[faces])
 
 
 def validate_mesh(mesh: Mesh, source: str | os.PathLike | None = None) -> None:

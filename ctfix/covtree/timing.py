@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from ctfix.covtree.tree import CovarianceTree
-from ctfix.mesh import Mesh
+from ctfix.mesh import Mesh, triangle_normals
 
 
 def _stats_us(samples_s: list[float]) -> dict:
@@ -20,7 +20,7 @@ def surface_trajectory(mesh: Mesh, n: int, offset_mm: float = 1.0, seed: int = 0
     rng = np.random.default_rng(seed)
     start = rng.integers(len(mesh.faces))
     tri = mesh.vertices[mesh.faces]
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = triangle_normals(tri)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
     centroids = tri.mean(axis=1)
     # Walk from centroid to nearby centroid: the path stays on the surface and moves a

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from ctfix.mesh import Mesh
+from ctfix.mesh import Mesh, triangle_normals
 
 
 def _face_areas(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
@@ -13,7 +13,7 @@ def _face_areas(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18) -
     area = np.empty(len(faces))
     for s in range(0, len(faces), chunk):
         tri = vertices[faces[s:s + chunk]]
-        area[s:s + chunk] = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        area[s:s + chunk] = 0.5 * np.linalg.norm(triangle_normals(tri), axis=1)
     return area
 
 

@@ -19,7 +19,7 @@ from numba import njit
 from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
 from ctfix.ct.runs import root_labels, union
 from ctfix.errors import ProcessingError
-from ctfix.mesh import Mesh
+from ctfix.mesh import Mesh, triangle_normals
 
 MIN_REDUCTION = 0.9
 MIN_DECIMATE_FACES = 200  # smaller components are kept whole
@@ -155,7 +155,7 @@ def _orient_components_outward(mesh: Mesh) -> Mesh:
         return Mesh(mesh.vertices, faces)
     whole = DistanceField(mesh)
     tri = mesh.vertices[faces]
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = triangle_normals(tri)
     lengths = np.linalg.norm(normals, axis=1)
     eps = 1e-3 * float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     order = np.argsort(labels, kind="stable")

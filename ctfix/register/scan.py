@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctfix.ct.deviation import sample_faces
-from ctfix.mesh import Mesh, face_normals
+from ctfix.mesh import Mesh, face_normals, triangle_normals
 from ctfix.register.transform import apply, from_rt, rotation_about
 
 
@@ -36,7 +36,7 @@ class Scan:
 
 def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
     tri = mesh.vertices[mesh.faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal = triangle_normals(tri)
     area = 0.5 * np.linalg.norm(normal, axis=1)
     if region == "all":
         return area
@@ -71,13 +71,16 @@ def random_rotation(rng, angle_deg: float | None = None) -> np.ndarray:
 
 def simulate_scan(mesh: Mesh, n_points: int = 200, noise_mm: float = 0.25, region: str = "cap",
                   outliers: float = 0.0, rotation_deg: float | None = None, offset_mm: float = 10.0,
-                  n_fiducials: int = 6, seed: int = 0) -> Scan:
+                  n_fiducials: int = 6, seed: int = 0, reachable: np.ndarray | None = None) -> Scan:
     """Sample a digitizer scan of ``mesh`` in a random pose (see the module notes).
 
-    Points and fiducials lie on faces a probe can reach (:func:`outer_faces`).
+    Points and fiducials lie on faces a probe can reach: ``reachable`` (M,) bool, by
+    default :func:`outer_faces` (a ray cast over every face; pass it in when scanning one
+    mesh many times).
     """
     rng = np.random.default_rng(seed)
-    reachable = outer_faces(mesh)
+    if reachable is None:
+        reachable = outer_faces(mesh)
     weights = _faces_in_region(mesh, region) * reachable
     if weights.sum() <= 0:
         weights = _faces_in_region(mesh, "all") * reachable
@@ -128,7 +131,7 @@ def outer_faces(mesh: Mesh) -> np.ndarray:
     import open3d as o3d
 
     tri = mesh.vertices[mesh.faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal = triangle_normals(tri)
     length = np.linalg.norm(normal, axis=1)
     ok = length > 0
     unit = np.zeros_like(normal)
