@@ -162,10 +162,18 @@ def build(
         return
     out_console.print(f"[green]ok[/] {output}: {report['faces']:,} faces, {report['nodes']:,} nodes, depth "
                       f"{report['depth']}, built in {report['build_s']:.3f} s; "
-                      f"{'watertight' if report['watertight'] else 'NOT watertight (signed distance off)'}")
+                      f"{_closure(report)}")
     out_console.print(f"closest point: median {report['closest_us']['median']:.1f} us, p99 "
                       f"{report['closest_us']['p99']:.1f} us; features within 5 mm: median "
                       f"{report['features_us']['median']:.1f} us ({report['features_median_count']:.0f} features)")
+
+
+def _closure(report: dict) -> str:
+    if not report["watertight"]:
+        return "NOT watertight (signed distance off)"
+    if report["inside_out"]:
+        return "watertight but INSIDE OUT (faces wind inward: signed distances are negated; no fixture)"
+    return "watertight"
 
 
 @app.command()
@@ -248,6 +256,9 @@ def simulate(
             tree = CovarianceTree.build(load_mesh(mesh_or_tree), source=mesh_or_tree)
         if not tree.watertight:
             raise ValueError(f"{mesh_or_tree}: mesh is not watertight; a fixture needs a closed surface")
+        if tree.inside_out:
+            raise ValueError(f"{mesh_or_tree}: mesh is inside out (faces wind inward, enclosed volume "
+                             f"{tree.topology.signed_volume_mm3:.4g} mm^3); reverse each face's vertex order")
         result = run_sim(tree, SimConfig(scenario=scenario, duration_s=duration, seed=seed,
                                          calibration_error_mm=calibration_error),
                          ControlConfig(rate_hz=rate, tool_radius_mm=tool_radius, solver=solver))

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import trimesh
 
 from conftest import run_cli
 
@@ -41,3 +42,11 @@ def test_simulate_bad_inputs(tmp_path, segmented_phantom):
         assert not (tmp_path / "s").exists()
     proc = run_cli("simulate", tmp_path / "missing.npz", "-o", tmp_path / "s")
     assert proc.returncode != 0 and "missing.npz" in proc.stderr
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    sphere.invert()  # inside out, as another tool might export it
+    sphere.export(tmp_path / "inverted.stl")
+    proc = run_cli("build", tmp_path / "inverted.stl", "-o", tmp_path / "t.npz", "--json")
+    assert proc.returncode == 0 and json.loads(proc.stdout)["inside_out"]
+    proc = run_cli("simulate", tmp_path / "inverted.stl", "-o", tmp_path / "s")
+    assert proc.returncode != 0 and "inverted.stl: mesh is inside out" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "s").exists()

@@ -341,6 +341,26 @@ def test_open_mesh_flags_sign_but_stays_exact():
     assert np.isnan(tree.closest_points(p[None])["signed_distance"]).all()
 
 
+def test_enclosed_volume_and_inside_out():
+    from ctfix.fixtures.mesh import MeshFixture
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    far = s.vertices + [4e4, -3e4, 2e4]  # far from the origin: digits must not cancel
+    inner = trimesh.creation.icosphere(subdivisions=2, radius=12.0)
+    # A shell: the outer sphere wound outward, a cavity wound inward (outward from the solid).
+    shell = Mesh(np.vstack([far, inner.vertices + [4e4, -3e4, 2e4]]),
+                 np.vstack([s.faces, inner.faces[:, ::-1] + len(far)]))
+    for mesh, volume in ((Mesh(far, s.faces), s.volume), (shell, s.volume - inner.volume)):
+        tree = CovarianceTree.build(mesh)
+        assert tree.topology.signed_volume_mm3 == pytest.approx(volume, rel=1e-9)
+        assert tree.watertight and not tree.inside_out
+        flipped = CovarianceTree.build(Mesh(mesh.vertices, mesh.faces[:, ::-1]))
+        assert flipped.topology.signed_volume_mm3 == pytest.approx(-volume, rel=1e-9)
+        assert flipped.watertight and flipped.inside_out
+        with pytest.raises(ValueError, match="inside out"):
+            MeshFixture(flipped, np.eye(4))
+
+
 def test_degenerate_and_duplicate_faces_are_reported_once():
     mesh = cube_mesh()
     faces = np.vstack([mesh.faces, mesh.faces[:1], [[0, 0, 1]]])  # duplicate and zero-area

@@ -40,8 +40,9 @@ def build_and_time(mesh: Mesh, leaf_size: int = 4, n_queries: int = 2000, source
     -------
     tree : CovarianceTree
     report : dict
-        ``build_s``, ``nodes``, ``depth``, ``faces``, ``watertight``, ``closest_us`` and
-        ``features_us`` (median, p99, max), ``features_median_count``.
+        ``build_s``, ``nodes``, ``depth``, ``faces``, ``watertight``, ``inside_out``,
+        ``signed_volume_mm3``, ``closest_us`` and ``features_us`` (median, p99, max),
+        ``features_median_count``.
     """
     t0 = time.perf_counter()
     tree = CovarianceTree.build(mesh, leaf_size=leaf_size, source=source)
@@ -60,6 +61,7 @@ def build_and_time(mesh: Mesh, leaf_size: int = 4, n_queries: int = 2000, source
         feats.append(time.perf_counter() - t)
         counts.append(len(f))
     report = {"faces": mesh.n_faces, "nodes": tree.n_nodes, "depth": tree.depth, "build_s": build_s,
-              "leaf_size": leaf_size, "watertight": tree.watertight, "closest_us": _stats_us(closest),
+              "leaf_size": leaf_size, "watertight": tree.watertight, "inside_out": tree.inside_out,
+              "signed_volume_mm3": tree.topology.signed_volume_mm3, "closest_us": _stats_us(closest),
               "features_us": _stats_us(feats), "features_median_count": float(np.median(counts))}
     return tree, report

@@ -45,6 +45,10 @@ class MeshTopology:
         Ids of faces on the same three vertices as an earlier face.
     watertight : bool
         Every edge in exactly two faces, traversed once in each direction.
+    signed_volume_mm3 : float
+        Volume the faces enclose, by the divergence theorem: positive when they wind
+        counter-clockwise seen from outside (outward normals), negative when the mesh is
+        inside out. Meaningful on a watertight mesh.
     """
 
     edges: np.ndarray
@@ -55,6 +59,12 @@ class MeshTopology:
     degenerate_faces: np.ndarray
     duplicate_faces: np.ndarray
     watertight: bool
+    signed_volume_mm3: float
+
+    @property
+    def inside_out(self) -> bool:
+        """Watertight but wound inward: every signed distance has the wrong sign."""
+        return self.watertight and self.signed_volume_mm3 < 0.0
 
     @property
     def n_faces(self) -> int:
@@ -90,11 +100,12 @@ class MeshTopology:
         vertices = np.ascontiguousarray(vertices, np.float64)
         faces = np.ascontiguousarray(faces, np.int64)
         (edges, face_edges, edge_faces, edge_face_count, normals, degenerate, duplicate,
-         watertight) = _topology_kernel(vertices, faces, DEGENERATE_AREA2)
+         watertight, volume) = _topology_kernel(vertices, faces, DEGENERATE_AREA2)
         return cls(edges=edges, face_edges=face_edges, edge_faces=edge_faces,
                    edge_face_count=edge_face_count, feature_normals=normals,
                    degenerate_faces=np.flatnonzero(degenerate),
-                   duplicate_faces=np.flatnonzero(duplicate), watertight=bool(watertight))
+                   duplicate_faces=np.flatnonzero(duplicate), watertight=bool(watertight),
+                   signed_volume_mm3=float(volume))
 
 
 @njit(cache=True)
@@ -150,11 +161,15 @@ def _topology_kernel(vertices, faces, degenerate_area2):
     edge_normals = normals[m:m + e]
     vertex_normals = normals[m + e:]
     degenerate = np.zeros(m, np.bool_)
+    volume6 = 0.0  # six times the enclosed volume, as tetrahedra from vertex 0 (not the
+    # origin: far-off coordinates would cancel digits)
     for f in range(m):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         ux, uy, uz = vertices[b, 0] - vertices[a, 0], vertices[b, 1] - vertices[a, 1], vertices[b, 2] - vertices[a, 2]
         wx, wy, wz = vertices[c, 0] - vertices[a, 0], vertices[c, 1] - vertices[a, 1], vertices[c, 2] - vertices[a, 2]
         nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+        volume6 += ((vertices[a, 0] - vertices[0, 0]) * nx + (vertices[a, 1] - vertices[0, 1]) * ny
+                    + (vertices[a, 2] - vertices[0, 2]) * nz)
         a2 = nx * nx + ny * ny + nz * nz
         if a2 <= degenerate_area2:
             degenerate[f] = True
@@ -218,4 +233,5 @@ def _topology_kernel(vertices, faces, degenerate_area2):
                 if fkeys[forder[u], 2] == fkeys[forder[w], 2]:
                     duplicate[max(forder[u], forder[w])] = True
         i = j
-    return edges, face_edges, edge_faces, edge_face_count, normals, degenerate, duplicate, watertight
+    return (edges, face_edges, edge_faces, edge_face_count, normals, degenerate, duplicate, watertight,
+            volume6 / 6.0)

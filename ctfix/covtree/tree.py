@@ -148,6 +148,12 @@ class CovarianceTree:
         return self.topology.watertight
 
     @property
+    def inside_out(self) -> bool:
+        """Whether the mesh is watertight but wound inward (negative enclosed volume):
+        its signed distances are exact for that winding, negative outside the solid."""
+        return self.topology.inside_out
+
+    @property
     def n_nodes(self) -> int:
         return len(self.nodes_i)
 
