@@ -151,10 +151,12 @@ def build(
 ):
     """Build the covariance tree of a mesh; print build time, nodes, depth, query timings."""
     from ctfix.covtree.timing import build_and_time
+    from ctfix.intersect import self_intersecting_pairs
     from ctfix.mesh import load_mesh
 
     with user_errors():
         tree, report = build_and_time(load_mesh(mesh), leaf_size=leaf_size, source=mesh)
+        report["self_intersecting_pairs"] = len(self_intersecting_pairs(tree.mesh.vertices, tree.mesh.faces))
         tree.save(output)
     report["output"] = str(output)
     if as_json:
@@ -173,7 +175,10 @@ def _closure(report: dict) -> str:
         return "NOT watertight (signed distance off)"
     if report["inside_out"]:
         return "watertight but INSIDE OUT (faces wind inward: signed distances are negated; no fixture)"
-    return "watertight"
+    if report["self_intersecting_pairs"]:
+        return (f"watertight, but {report['self_intersecting_pairs']:,} pairs of faces cross (signed distances "
+                f"near them may be wrong)")
+    return "watertight, no crossing faces"
 
 
 @app.command()

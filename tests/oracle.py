@@ -84,3 +84,32 @@ def winding_number(points, vertices, faces):
                + np.einsum("ij,ij->i", c, a) * lb)
         out.append(np.sum(2 * np.arctan2(det, den)) / (4 * np.pi))
     return np.array(out)
+
+
+def _exact_orient(a, b, c, d) -> int:
+    u, w, t = [[y - x for x, y in zip(a, p)] for p in (b, c, d)]
+    det = (u[0] * (w[1] * t[2] - w[2] * t[1]) + u[1] * (w[2] * t[0] - w[0] * t[2])
+           + u[2] * (w[0] * t[1] - w[1] * t[0]))
+    return (det > 0) - (det < 0)
+
+
+def _exact_pierces(p, q, a, b, c) -> bool:
+    if _exact_orient(a, b, c, p) * _exact_orient(a, b, c, q) >= 0:
+        return False
+    s = [_exact_orient(p, q, a, b), _exact_orient(p, q, b, c), _exact_orient(p, q, c, a)]
+    return all(x > 0 for x in s) or all(x < 0 for x in s)
+
+
+def crossing_pairs(vertices, faces) -> np.ndarray:
+    """Every pair of faces where an edge of one passes through the inside of the other,
+    in exact rational arithmetic over all pairs (small meshes only)."""
+    from fractions import Fraction
+
+    tri = [[[Fraction(float(x)) for x in vertices[k]] for k in face] for face in faces]
+    out = []
+    for i in range(len(tri)):
+        for j in range(i + 1, len(tri)):
+            A, B = tri[i], tri[j]
+            if any(_exact_pierces(P[r], P[(r + 1) % 3], *Q) for P, Q in ((A, B), (B, A)) for r in range(3)):
+                out.append((i, j))
+    return np.array(out, np.int64).reshape(-1, 2)

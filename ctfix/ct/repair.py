@@ -19,6 +19,7 @@ from numba import njit
 from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
 from ctfix.ct.runs import root_labels, union
 from ctfix.errors import ProcessingError
+from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh, triangle_normals
 
 MIN_REDUCTION = 0.9
@@ -450,7 +451,8 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         Watertight, 2-manifold, outward-facing.
     report : dict
         Faces before and after, reduction, deviation to the raw surface, components,
-        genus, volume, repair counts, ``method`` and ``warnings``.
+        genus, volume, self-intersecting face pairs, repair counts, ``method`` and
+        ``warnings``.
 
     Raises
     ------
@@ -514,6 +516,10 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         raise ProcessingError(None, "repaired mesh is not a closed 2-manifold")
     man = to_manifold(best)
     tm = trimesh.Trimesh(best.vertices, best.faces, process=False)
+    crossing = self_intersecting_pairs(best.vertices, best.faces)
+    if len(crossing):
+        warnings.append(f"{len(crossing)} pairs of faces cross each other: signed distances near "
+                        f"them may have the wrong sign")
     report = {
         "method": method,
         "faces_raw": int(raw.n_faces),
@@ -526,6 +532,7 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         "watertight": bool(tm.is_watertight),
         "manifold": True,
         "winding_consistent": bool(tm.is_winding_consistent),
+        "self_intersecting_pairs": int(len(crossing)),
         "components": int(face_components(best.faces, len(best.vertices))[0]),
         "genus": int(man.genus()),
         "euler_characteristic": int(tm.euler_number),

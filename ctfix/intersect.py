@@ -1,0 +1,163 @@
+"""Self-intersections of a triangle mesh: pairs of faces that cross each other.
+
+A crossing breaks the sign of the distance near it (the pseudonormal test assumes the
+surface bounds a solid), so the repair stage and ``ctfix build`` count them.
+
+Two faces cross when an edge of one passes through the inside of the other: both of the
+edge's ends strictly on either side of the face's plane, and the edge's line strictly
+inside the face's three sides. Faces that only touch (at a shared vertex or edge, a
+vertex on the other face, an edge along an edge) do not cross, so neighbours are tested
+like any other pair and a fold between faces sharing a vertex is found. Orientation signs
+within Shewchuk's error bound of zero count as zero: a crossing shallower than rounding
+is taken for a touch. Coplanar overlaps are not found.
+
+Broad phase: a uniform grid of cells about twice the mean triangle extent, each face
+listed in every cell its bounding box touches; a pair is tested only in the cell
+holding the low corner of the two boxes' overlap, so no pair is tested twice.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# Shewchuk's static error bound for orient3d, relative to the sum of the absolute terms.
+_ORIENT_BOUND = (7.0 + 56.0 * 2.0 ** -53) * 2.0 ** -53
+
+
+def self_intersecting_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Pairs of faces that cross each other (see the module notes).
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        (N, 3) float, mm (any frame).
+    faces : numpy.ndarray
+        (M, 3) int vertex indices, valid for ``vertices``.
+
+    Returns
+    -------
+    numpy.ndarray
+        (K, 2) int64 face ids, each row ``(lower, higher)``, rows sorted.
+    """
+    v = np.ascontiguousarray(vertices, np.float64)
+    f = np.ascontiguousarray(faces, np.int64)
+    if len(f) < 2:
+        return np.zeros((0, 2), np.int64)
+    pairs = _pairs_kernel(v, f)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+@njit(cache=True, inline="always")
+def _orient(v, a, b, c, d):
+    """Sign of the volume of tetrahedron abcd (vertex ids): 1 when d is above abc
+    (counter-clockwise), -1 below, 0 when rounding cannot tell."""
+    ux, uy, uz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+    wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+    tx, ty, tz = v[d, 0] - v[a, 0], v[d, 1] - v[a, 1], v[d, 2] - v[a, 2]
+    det = ux * (wy * tz - wz * ty) + uy * (wz * tx - wx * tz) + uz * (wx * ty - wy * tx)
+    permanent = (abs(ux) * (abs(wy * tz) + abs(wz * ty)) + abs(uy) * (abs(wz * tx) + abs(wx * tz))
+                 + abs(uz) * (abs(wx * ty) + abs(wy * tx)))
+    if abs(det) <= _ORIENT_BOUND * permanent:
+        return 0
+    return 1 if det > 0.0 else -1
+
+
+@njit(cache=True)
+def _edge_pierces(v, p, q, a, b, c):
+    """Whether segment pq (vertex ids) passes through the inside of triangle abc."""
+    if _orient(v, a, b, c, p) * _orient(v, a, b, c, q) >= 0:
+        return False
+    s1 = _orient(v, p, q, a, b)
+    s2 = _orient(v, p, q, b, c)
+    s3 = _orient(v, p, q, c, a)
+    return (s1 > 0 and s2 > 0 and s3 > 0) or (s1 < 0 and s2 < 0 and s3 < 0)
+
+
+@njit(cache=True)
+def _triangles_cross(v, f, i, j):
+    a0, a1, a2 = f[i, 0], f[i, 1], f[i, 2]
+    b0, b1, b2 = f[j, 0], f[j, 1], f[j, 2]
+    return (_edge_pierces(v, a0, a1, b0, b1, b2) or _edge_pierces(v, a1, a2, b0, b1, b2)
+            or _edge_pierces(v, a2, a0, b0, b1, b2) or _edge_pierces(v, b0, b1, a0, a1, a2)
+            or _edge_pierces(v, b1, b2, a0, a1, a2) or _edge_pierces(v, b2, b0, a0, a1, a2))
+
+
+@njit(cache=True)
+def _pairs_kernel(v, f):
+    m = f.shape[0]
+    lo = np.empty((m, 3))
+    hi = np.empty((m, 3))
+    extent = 0.0
+    for t in range(m):
+        for r in range(3):
+            x0, x1, x2 = v[f[t, 0], r], v[f[t, 1], r], v[f[t, 2], r]
+            lo[t, r] = min(x0, min(x1, x2))
+            hi[t, r] = max(x0, max(x1, x2))
+            extent += hi[t, r] - lo[t, r]
+    origin = np.empty(3)
+    dims = np.empty(3, np.int64)
+    for r in range(3):
+        origin[r] = lo[:, r].min()
+    # Cells about twice the mean box extent: a face touches few cells, a cell holds few faces.
+    h = max(2.0 * extent / (3 * m), 1e-9)
+    for r in range(3):
+        dims[r] = int((hi[:, r].max() - origin[r]) / h) + 1
+    # Cells of each face's box, as (cell key, face) entries sorted by key.
+    n_entries = 0
+    for t in range(m):
+        n = 1
+        for r in range(3):
+            n *= int((hi[t, r] - origin[r]) / h) - int((lo[t, r] - origin[r]) / h) + 1
+        n_entries += n
+    keys = np.empty(n_entries, np.int64)
+    owner = np.empty(n_entries, np.int64)
+    e = 0
+    for t in range(m):
+        i0, j0, k0 = (int((lo[t, 0] - origin[0]) / h), int((lo[t, 1] - origin[1]) / h),
+                      int((lo[t, 2] - origin[2]) / h))
+        i1, j1, k1 = (int((hi[t, 0] - origin[0]) / h), int((hi[t, 1] - origin[1]) / h),
+                      int((hi[t, 2] - origin[2]) / h))
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                for k in range(k0, k1 + 1):
+                    keys[e] = (i * dims[1] + j) * dims[2] + k
+                    owner[e] = t
+                    e += 1
+    order = np.argsort(keys)
+    out = np.empty((16, 2), np.int64)
+    count = 0
+    start = 0
+    while start < n_entries:
+        key = keys[order[start]]
+        stop = start + 1
+        while stop < n_entries and keys[order[stop]] == key:
+            stop += 1
+        ci = key // (dims[1] * dims[2])
+        cj = (key // dims[2]) % dims[1]
+        ck = key % dims[2]
+        for u in range(start, stop):
+            a = owner[order[u]]
+            for w in range(start, u):
+                b = owner[order[w]]
+                overlap = True
+                for r in range(3):
+                    if lo[a, r] > hi[b, r] or lo[b, r] > hi[a, r]:
+                        overlap = False
+                if not overlap:
+                    continue
+                # Test the pair only in the cell of its boxes' overlap's low corner.
+                if (int((max(lo[a, 0], lo[b, 0]) - origin[0]) / h) != ci
+                        or int((max(lo[a, 1], lo[b, 1]) - origin[1]) / h) != cj
+                        or int((max(lo[a, 2], lo[b, 2]) - origin[2]) / h) != ck):
+                    continue
+                if not _triangles_cross(v, f, a, b):
+                    continue
+                if count == out.shape[0]:
+                    grown = np.empty((2 * count, 2), np.int64)
+                    grown[:count] = out
+                    out = grown
+                out[count, 0], out[count, 1] = min(a, b), max(a, b)
+                count += 1
+        start = stop
+    return out[:count].copy()
