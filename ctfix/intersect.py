@@ -83,6 +83,11 @@ def _triangles_cross(v, f, i, j):
             or _edge_pierces(v, b1, b2, a0, a1, a2) or _edge_pierces(v, b2, b0, a0, a1, a2))
 
 
+@njit(cache=True, inline="always")
+def _cell(x, origin, h):
+    return int((x - origin) / h)
+
+
 @njit(cache=True)
 def _pairs_kernel(v, f):
     m = f.shape[0]
@@ -102,25 +107,21 @@ def _pairs_kernel(v, f):
     # Cells about twice the mean box extent: a face touches few cells, a cell holds few faces.
     h = max(2.0 * extent / (3 * m), 1e-9)
     for r in range(3):
-        dims[r] = int((hi[:, r].max() - origin[r]) / h) + 1
+        dims[r] = _cell(hi[:, r].max(), origin[r], h) + 1
     # Cells of each face's box, as (cell key, face) entries sorted by key.
     n_entries = 0
     for t in range(m):
         n = 1
         for r in range(3):
-            n *= int((hi[t, r] - origin[r]) / h) - int((lo[t, r] - origin[r]) / h) + 1
+            n *= _cell(hi[t, r], origin[r], h) - _cell(lo[t, r], origin[r], h) + 1
         n_entries += n
     keys = np.empty(n_entries, np.int64)
     owner = np.empty(n_entries, np.int64)
     e = 0
     for t in range(m):
-        i0, j0, k0 = (int((lo[t, 0] - origin[0]) / h), int((lo[t, 1] - origin[1]) / h),
-                      int((lo[t, 2] - origin[2]) / h))
-        i1, j1, k1 = (int((hi[t, 0] - origin[0]) / h), int((hi[t, 1] - origin[1]) / h),
-                      int((hi[t, 2] - origin[2]) / h))
-        for i in range(i0, i1 + 1):
-            for j in range(j0, j1 + 1):
-                for k in range(k0, k1 + 1):
+        for i in range(_cell(lo[t, 0], origin[0], h), _cell(hi[t, 0], origin[0], h) + 1):
+            for j in range(_cell(lo[t, 1], origin[1], h), _cell(hi[t, 1], origin[1], h) + 1):
+                for k in range(_cell(lo[t, 2], origin[2], h), _cell(hi[t, 2], origin[2], h) + 1):
                     keys[e] = (i * dims[1] + j) * dims[2] + k
                     owner[e] = t
                     e += 1
@@ -147,9 +148,9 @@ def _pairs_kernel(v, f):
                 if not overlap:
                     continue
                 # Test the pair only in the cell of its boxes' overlap's low corner.
-                if (int((max(lo[a, 0], lo[b, 0]) - origin[0]) / h) != ci
-                        or int((max(lo[a, 1], lo[b, 1]) - origin[1]) / h) != cj
-                        or int((max(lo[a, 2], lo[b, 2]) - origin[2]) / h) != ck):
+                if (_cell(max(lo[a, 0], lo[b, 0]), origin[0], h) != ci
+                        or _cell(max(lo[a, 1], lo[b, 1]), origin[1], h) != cj
+                        or _cell(max(lo[a, 2], lo[b, 2]), origin[2], h) != ck):
                     continue
                 if not _triangles_cross(v, f, a, b):
                     continue
