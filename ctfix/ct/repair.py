@@ -532,7 +532,7 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         "watertight": bool(tm.is_watertight),
         "manifold": True,
         "winding_consistent": bool(tm.is_winding_consistent),
-        "self_intersecting_pairs": int(len(crossing)),
+        "self_intersecting_pairs": len(crossing),
         "components": int(face_components(best.faces, len(best.vertices))[0]),
         "genus": int(man.genus()),
         "euler_characteristic": int(tm.euler_number),
