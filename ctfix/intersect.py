@@ -11,7 +11,7 @@ like any other pair and a fold between faces sharing a vertex is found. Orientat
 within Shewchuk's error bound of zero count as zero: a crossing shallower than rounding
 is taken for a touch. Coplanar overlaps are not found.
 
-Broad phase: a uniform grid of cells about twice the mean triangle extent, each face
+Broad phase: a uniform grid of cells four times the mean triangle extent, each face
 listed in every cell its bounding box touches; a pair is tested only in the cell
 holding the low corner of the two boxes' overlap, so no pair is tested twice.
 """
@@ -25,15 +25,19 @@ from numba import njit
 _ORIENT_BOUND = (7.0 + 56.0 * 2.0 ** -53) * 2.0 ** -53
 
 
-def self_intersecting_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def self_intersecting_pairs(vertices: np.ndarray, faces: np.ndarray, among: np.ndarray | None = None
+                            ) -> np.ndarray:
     """Pairs of faces that cross each other (see the module notes).
 
     Parameters
     ----------
     vertices : numpy.ndarray
-        (N, 3) float, mm (any frame).
+        (N, 3) float, mm (any frame: crossings do not change under affine maps).
     faces : numpy.ndarray
         (M, 3) int vertex indices, valid for ``vertices``.
+    among : numpy.ndarray, optional
+        (M,) bool: only pairs with at least one of these faces (e.g. the faces a repair
+        just moved); only the grid cells they touch are visited.
 
     Returns
     -------
@@ -42,9 +46,10 @@ def self_intersecting_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarr
     """
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
-    if len(f) < 2:
+    if len(f) < 2 or (among is not None and not among.any()):
         return np.zeros((0, 2), np.int64)
-    pairs = _pairs_kernel(v, f)
+    restrict = among is not None
+    pairs = _pairs_kernel(v, f, np.ascontiguousarray(among if restrict else np.ones(len(f), np.bool_)), restrict)
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
@@ -64,10 +69,9 @@ def _orient(v, a, b, c, d):
 
 
 @njit(cache=True)
-def _edge_pierces(v, p, q, a, b, c):
-    """Whether segment pq (vertex ids) passes through the inside of triangle abc."""
-    if _orient(v, a, b, c, p) * _orient(v, a, b, c, q) >= 0:
-        return False
+def _line_inside(v, p, q, a, b, c):
+    """Whether the line pq passes strictly inside triangle abc: it turns the same way
+    around all three sides."""
     s1 = _orient(v, p, q, a, b)
     s2 = _orient(v, p, q, b, c)
     s3 = _orient(v, p, q, c, a)
@@ -75,12 +79,34 @@ def _edge_pierces(v, p, q, a, b, c):
 
 
 @njit(cache=True)
+def _off_one_side(s0, s1, s2):
+    """Three points' sides of a plane leave them not straddling it. All zero is not such
+    a case: the plane may be a zero-area face's, which has none."""
+    return not ((s0 > 0 or s1 > 0 or s2 > 0) and (s0 < 0 or s1 < 0 or s2 < 0)) and (s0 or s1 or s2)
+
+
+@njit(cache=True)
 def _triangles_cross(v, f, i, j):
+    """Whether an edge of face i or j passes through the inside of the other.
+
+    An edge can only do so with its ends strictly on both sides of the other's plane, so
+    each face must straddle the other's plane: that rejects most pairs, neighbours
+    included, after three or six orientation tests (not where a face has zero area).
+    """
     a0, a1, a2 = f[i, 0], f[i, 1], f[i, 2]
     b0, b1, b2 = f[j, 0], f[j, 1], f[j, 2]
-    return (_edge_pierces(v, a0, a1, b0, b1, b2) or _edge_pierces(v, a1, a2, b0, b1, b2)
-            or _edge_pierces(v, a2, a0, b0, b1, b2) or _edge_pierces(v, b0, b1, a0, a1, a2)
-            or _edge_pierces(v, b1, b2, a0, a1, a2) or _edge_pierces(v, b2, b0, a0, a1, a2))
+    sa0, sa1, sa2 = _orient(v, b0, b1, b2, a0), _orient(v, b0, b1, b2, a1), _orient(v, b0, b1, b2, a2)
+    if _off_one_side(sa0, sa1, sa2):
+        return False
+    sb0, sb1, sb2 = _orient(v, a0, a1, a2, b0), _orient(v, a0, a1, a2, b1), _orient(v, a0, a1, a2, b2)
+    if _off_one_side(sb0, sb1, sb2):
+        return False
+    return ((sa0 * sa1 < 0 and _line_inside(v, a0, a1, b0, b1, b2))
+            or (sa1 * sa2 < 0 and _line_inside(v, a1, a2, b0, b1, b2))
+            or (sa2 * sa0 < 0 and _line_inside(v, a2, a0, b0, b1, b2))
+            or (sb0 * sb1 < 0 and _line_inside(v, b0, b1, a0, a1, a2))
+            or (sb1 * sb2 < 0 and _line_inside(v, b1, b2, a0, a1, a2))
+            or (sb2 * sb0 < 0 and _line_inside(v, b2, b0, a0, a1, a2)))
 
 
 @njit(cache=True, inline="always")
@@ -88,8 +114,24 @@ def _cell(x, origin, h):
     return int((x - origin) / h)
 
 
+@njit(cache=True, inline="always")
+def _face_cells(lo, hi, t, origin, h, dims, out):
+    """Keys of the grid cells face t's box touches, into ``out`` (grown as needed)."""
+    n = 0
+    for i in range(_cell(lo[t, 0], origin[0], h), _cell(hi[t, 0], origin[0], h) + 1):
+        for j in range(_cell(lo[t, 1], origin[1], h), _cell(hi[t, 1], origin[1], h) + 1):
+            for k in range(_cell(lo[t, 2], origin[2], h), _cell(hi[t, 2], origin[2], h) + 1):
+                if n == out.shape[0]:
+                    grown = np.empty(2 * n, np.int64)
+                    grown[:n] = out
+                    out = grown
+                out[n] = (i * dims[1] + j) * dims[2] + k
+                n += 1
+    return out, n
+
+
 @njit(cache=True)
-def _pairs_kernel(v, f):
+def _pairs_kernel(v, f, among, restrict):
     m = f.shape[0]
     lo = np.empty((m, 3))
     hi = np.empty((m, 3))
@@ -104,27 +146,49 @@ def _pairs_kernel(v, f):
     dims = np.empty(3, np.int64)
     for r in range(3):
         origin[r] = lo[:, r].min()
-    # Cells about twice the mean box extent: a face touches few cells, a cell holds few faces.
-    h = max(2.0 * extent / (3 * m), 1e-9)
+    # Cells four times the mean box extent: a face touches about two cells (memory), a cell
+    # holds a few dozen faces (the pair tests reject most at once).
+    h = max(4.0 * extent / (3 * m), 1e-9)
     for r in range(3):
         dims[r] = _cell(hi[:, r].max(), origin[r], h) + 1
-    # Cells of each face's box, as (cell key, face) entries sorted by key.
-    n_entries = 0
-    for t in range(m):
-        n = 1
-        for r in range(3):
-            n *= _cell(hi[t, r], origin[r], h) - _cell(lo[t, r], origin[r], h) + 1
-        n_entries += n
-    keys = np.empty(n_entries, np.int64)
-    owner = np.empty(n_entries, np.int64)
-    e = 0
-    for t in range(m):
-        for i in range(_cell(lo[t, 0], origin[0], h), _cell(hi[t, 0], origin[0], h) + 1):
-            for j in range(_cell(lo[t, 1], origin[1], h), _cell(hi[t, 1], origin[1], h) + 1):
-                for k in range(_cell(lo[t, 2], origin[2], h), _cell(hi[t, 2], origin[2], h) + 1):
-                    keys[e] = (i * dims[1] + j) * dims[2] + k
+    cells = np.empty(64, np.int64)
+    # With ``restrict``, only the cells the chosen faces touch (sorted, for lookups).
+    wanted = np.empty(0, np.int64)
+    if restrict:
+        n_wanted = 0
+        for t in range(m):
+            if among[t]:
+                cells, n = _face_cells(lo, hi, t, origin, h, dims, cells)
+                n_wanted += n
+        wanted = np.empty(n_wanted, np.int64)
+        n_wanted = 0
+        for t in range(m):
+            if among[t]:
+                cells, n = _face_cells(lo, hi, t, origin, h, dims, cells)
+                wanted[n_wanted:n_wanted + n] = cells[:n]
+                n_wanted += n
+        wanted = np.unique(wanted)
+    # (cell key, face) entries, counted then filled, then sorted by key.
+    keys = np.empty(0, np.int64)
+    owner = np.empty(0, np.int32)
+    for fill in range(2):
+        e = 0
+        for t in range(m):
+            cells, n = _face_cells(lo, hi, t, origin, h, dims, cells)
+            for c in range(n):
+                key = cells[c]
+                if restrict:
+                    at = np.searchsorted(wanted, key)
+                    if at == wanted.shape[0] or wanted[at] != key:
+                        continue
+                if fill:
+                    keys[e] = key
                     owner[e] = t
-                    e += 1
+                e += 1
+        if not fill:
+            keys = np.empty(e, np.int64)
+            owner = np.empty(e, np.int32)
+    n_entries = keys.shape[0]
     order = np.argsort(keys)
     out = np.empty((16, 2), np.int64)
     count = 0
@@ -141,6 +205,8 @@ def _pairs_kernel(v, f):
             a = owner[order[u]]
             for w in range(start, u):
                 b = owner[order[w]]
+                if not (among[a] or among[b]):
+                    continue
                 overlap = True
                 for r in range(3):
                     if lo[a, r] > hi[b, r] or lo[b, r] > hi[a, r]:

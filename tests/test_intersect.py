@@ -51,3 +51,6 @@ def test_folds_and_clean_meshes():
     assert self_intersecting_pairs(v, np.array([[0, 1, 2], [0, 3, 4]])).tolist() == [[0, 1]]
     assert len(self_intersecting_pairs(v, np.array([[0, 1, 2], [1, 5, 2], [0, 5, 3]]))) == 0
     assert self_intersecting_pairs(v, np.array([[0, 1, 2]])).shape == (0, 2)
+    # A zero-area face (two vertices at one point) is a segment; through a face, it crosses.
+    v = np.vstack([v, v[3]])
+    assert self_intersecting_pairs(v, np.array([[0, 1, 2], [3, 4, 6]])).tolist() == [[0, 1]]

@@ -13,7 +13,9 @@ inflates the bone by a large fraction of the point-spread width. Vertices move a
 the iso-level puts several crossings on its centre; vertices of two edges on one grid
 line can reach each other across a one-voxel gap), the vertices of the collapsed faces
 go back to their edge midpoints, so the mesh stays a 2-manifold with the mask's topology: thin bone that is dimmer than the iso-level is kept, not
-perforated.
+perforated. Faces that refinement or smoothing made cross other faces (a fold through
+the surface flips the distance's sign) likewise get their vertices back from the
+crossing-free surface before that step: the midpoints, or the unsmoothed mesh.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from skimage.measure import marching_cubes
 
 from ctfix.ct.repair import nondegenerate_faces, signed_volumes
 from ctfix.errors import ProcessingError
+from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh, face_normals
 from ctfix.volume import Mask, PackedMask, Volume
 
@@ -195,9 +198,9 @@ def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, t
     marching cubes put them: distinct, a valid surface.
 
     Turned-over faces fold the surface through itself, and a fold flips the sign of the
-    distance near it. Taubin smoothing irons most of them out (head_ct's default mesh:
-    12 self-intersecting face pairs); unsmoothed, head_ct's cortical mesh had 15,453
-    pairs from 10,958 turned-over faces, and 2,298 pairs once those were sent back.
+    distance near it: unsmoothed, head_ct's cortical mesh had 15,453 crossing pairs (by
+    Open3D's count) from 10,958 turned-over faces; :func:`_uncross` then sends back the
+    vertices of the faces that still cross.
     """
     n_mid = face_normals(midpoints, faces) if turned_over else None
     for _ in range(passes):
@@ -209,6 +212,28 @@ def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, t
         moved = np.unique(faces[~good])
         refined[moved] = midpoints[moved]
     return refined
+
+
+def _uncross(vertices: np.ndarray, fallback: np.ndarray, faces: np.ndarray, passes: int = 10) -> int:
+    """Send the vertices of faces that cross other faces back to ``fallback`` (in place)
+    until no face crosses another; returns the crossing pairs left (0 unless ``passes``
+    ran out).
+
+    ``fallback`` must be crossing-free on the same faces (marching cubes' midpoints are;
+    so is the mesh before smoothing, once uncrossed): a pair all of whose vertices are
+    back there cannot cross, so every pass sends back at least one more vertex. After the
+    first pass only faces next to the vertices just moved are checked.
+    """
+    among = None
+    for _ in range(passes):
+        pairs = self_intersecting_pairs(vertices, faces, among)
+        if len(pairs) == 0:
+            return 0
+        moved = np.zeros(len(vertices), np.bool_)
+        moved[faces[pairs.ravel()].ravel()] = True
+        vertices[moved] = fallback[moved]
+        among = moved[faces].any(axis=1)
+    return len(self_intersecting_pairs(vertices, faces, among))
 
 
 def _box_planes(mask: np.ndarray | PackedMask, box: tuple, z0: int, z1: int) -> np.ndarray:
@@ -403,22 +428,30 @@ def extract_surface(volume: Volume, mask: Mask | PackedMask, params: SurfacePara
     # meets the grid edge); refinement reads the whole grid, off-grid voxels at the minimum HU.
     verts_zyx, faces = marching_cubes_binary(packed, PAD_VOXELS, box)
     offset_zyx = np.array([s.start for s in box]) - PAD_VOXELS
-    iso = None
+    if params.smoothing not in ("none", "taubin"):
+        raise ValueError(f"smoothing must be 'none' or 'taubin', not {params.smoothing!r}")
+    to_lps = lambda zyx: volume.index_to_lps(zyx[:, ::-1] + offset_zyx[::-1])
+    iso, crossing = None, 0
+    midpoints = verts_zyx
     if params.iso_hu != "mask":
         fixed = None if params.iso_hu == "half_max" else float(params.iso_hu)
         refined, levels = refine_vertices(verts_zyx, volume.hu, packed, fixed, hu_floor, offset_zyx)
         iso = float(np.median(levels))
         del levels
-        verts_zyx = _uncollapse(refined, verts_zyx, faces, turned_over=params.smoothing == "none")
+        verts_zyx = _uncollapse(refined, midpoints, faces, turned_over=params.smoothing == "none")
+        if params.smoothing == "none":
+            crossing = _uncross(verts_zyx, midpoints, faces)
     # No vertex merging: marching cubes already shares vertices, and refinement keeps them apart.
-    verts_lps = volume.index_to_lps(verts_zyx[:, ::-1] + offset_zyx[::-1])
+    verts_lps = to_lps(verts_zyx)
     del verts_zyx
     if signed_volume(verts_lps, faces) < 0:
         faces = np.ascontiguousarray(faces[:, ::-1])
     if params.smoothing == "taubin":
+        # Smoothing irons out most of refinement's folds (head_ct: 59,180 crossing pairs
+        # before, 21 after); the rest go back to the midpoints, not to the folded mesh.
         verts_lps = taubin_smooth(verts_lps, faces, params.smoothing_iterations)
-    elif params.smoothing != "none":
-        raise ValueError(f"smoothing must be 'none' or 'taubin', not {params.smoothing!r}")
-    stats = {"iso_hu": iso, "faces": int(len(faces)), "vertices": int(len(verts_lps)),
+        crossing = _uncross(verts_lps, to_lps(midpoints), faces)
+    del midpoints
+    stats = {"iso_hu": iso, "faces": int(len(faces)), "vertices": int(len(verts_lps)), "crossing_pairs": crossing,
              "box_ijk": [[s.start for s in box[::-1]], [s.stop for s in box[::-1]]]}
     return Mesh(verts_lps, faces), stats
