@@ -16,10 +16,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ctfix.ct.deviation import surface_deviation
-from ctfix.ct.repair import (RepairParams, _decimate, _drop_duplicate_faces, _half_edges_paired, _tidy_decimated,
-                             face_components, is_closed_manifold)
+from ctfix.ct.repair import (RepairParams, _accept, _decimate, _drop_duplicate_faces, _half_edges_paired,
+                             _Reference, _tidy_decimated, face_components, is_closed_manifold)
 from ctfix.ct.runs import label_runs, paint_components
-from ctfix.ct.surface import marching_cubes_binary, refine_vertices, signed_volume, taubin_smooth
+from ctfix.ct.surface import _uncross, marching_cubes_binary, refine_vertices, signed_volume, taubin_smooth
+from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh
 
 grids = st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)).flatmap(
@@ -196,3 +197,23 @@ def test_surface_from_packed_mask_equals_surface_from_mask(phantom_path):
     np.testing.assert_array_equal(a.vertices, b.vertices)
     np.testing.assert_array_equal(a.faces, b.faces)
     assert stats_a == stats_b
+
+
+def test_candidates_with_crossing_faces_are_refused():
+    a = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    b = trimesh.creation.icosphere(subdivisions=3, radius=15.0).apply_translation([25.0, 0.0, 0.0])
+    apart = trimesh.util.concatenate([a, b.copy().apply_translation([40.0, 0.0, 0.0])])
+    overlapping = trimesh.util.concatenate([a, b])  # each sphere closed, the two cross
+    reference = _Reference(Mesh(apart.vertices, apart.faces), 2000)
+    assert _accept(Mesh(apart.vertices, apart.faces), reference)[0] is not None
+    assert _accept(Mesh(overlapping.vertices, overlapping.faces), reference) == (None, None)
+
+
+def test_surface_undoes_crossings_back_to_the_midpoints():
+    s = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    folded = s.vertices + np.random.default_rng(5).normal(0, 1.5, s.vertices.shape)
+    assert len(self_intersecting_pairs(folded, s.faces)) > 0
+    left = _uncross(folded, s.vertices, s.faces)
+    assert left == 0 and len(self_intersecting_pairs(folded, s.faces)) == 0
+    kept = np.any(folded != s.vertices, axis=1)
+    assert kept.any()  # only the crossing faces' vertices went back, not all

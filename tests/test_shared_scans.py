@@ -10,14 +10,12 @@ from ctfix.ct.repair import is_closed_manifold
 from ctfix.mesh import load_mesh
 
 
-# Crossing face pairs: head_ct had 18 before smoothing's folds were undone; the DICOM
-# phantom's surface has none, but decimation makes 3.
-@pytest.mark.parametrize("name, min_cm3, max_cm3, max_crossings", [
-    ("head_ct.nii.gz", 150, 1500, 0),      # adult skull and facial bones
-    ("pelvis_ct.nii.gz", 250, 4000, 0),    # lumbar spine, pelvis, femoral heads (3 mm voxels)
-    ("phantom_head_dicom", 50, 2000, 3),   # skull-like shell of the head phantom
+@pytest.mark.parametrize("name, min_cm3, max_cm3", [
+    ("head_ct.nii.gz", 150, 1500),      # adult skull and facial bones
+    ("pelvis_ct.nii.gz", 250, 4000),    # lumbar spine, pelvis, femoral heads (3 mm voxels)
+    ("phantom_head_dicom", 50, 2000),   # skull-like shell of the head phantom
 ])
-def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3, max_crossings):
+def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3):
     out = tmp_path / "out"
     run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", check=True)
     mesh = load_mesh(out / "bone.stl")
@@ -26,7 +24,9 @@ def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, m
     assert m["watertight"] and m["manifold"]
     assert min_cm3 <= m["volume_mm3"] / 1000 <= max_cm3, m["volume_mm3"]
     assert m["hausdorff_mm"] <= 0.2 + 1e-9 or m["faces"] < m["faces_raw"]
-    assert m["self_intersecting_pairs"] <= max_crossings
+    # No face crosses another: head_ct had 18 crossing pairs from smoothing, the DICOM
+    # phantom 3 from decimation.
+    assert m["self_intersecting_pairs"] == 0
 
 
 def test_default_pipeline_runs_to_the_end_on_the_real_head_ct(shared_data, tmp_path):

@@ -416,12 +416,14 @@ class _Reference:
 
 
 def _accept(candidate: Mesh, reference: _Reference):
-    """The tidied candidate and its deviation, or ``(None, None)`` unless a closed 2-manifold.
+    """The tidied candidate and its deviation, or ``(None, None)`` unless a closed 2-manifold
+    none of whose faces cross (quadric decimation can fold a face through another).
 
     manifold3d returns an empty mesh when it refuses its input; that is refused here too.
     """
     cleaned = _tidy_decimated(candidate)
-    if cleaned.n_faces == 0 or not is_closed_manifold(cleaned):
+    if (cleaned.n_faces == 0 or not is_closed_manifold(cleaned)
+            or len(self_intersecting_pairs(cleaned.vertices, cleaned.faces))):
         return None, None
     return cleaned, reference.deviation(cleaned)
 
@@ -506,7 +508,8 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         best = raw_clean
         best_dev = reference.deviation(best)
         method = "none"
-        warnings.append("no decimation stayed a closed 2-manifold; the undecimated surface is kept")
+        warnings.append("no decimation stayed a closed 2-manifold without crossing faces; the undecimated "
+                        "surface is kept")
     if best_dev["hausdorff_mm"] > params.max_error_mm and params.target_faces is None:
         warnings.append(f"deviation {best_dev['hausdorff_mm']:.3f} mm exceeds the bound {params.max_error_mm} mm")
     reduction = 1.0 - best.n_faces / max(n_raw, 1)
