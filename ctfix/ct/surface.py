@@ -14,8 +14,8 @@ the iso-level puts several crossings on its centre; vertices of two edges on one
 line can reach each other across a one-voxel gap), the vertices of the collapsed faces
 go back to their edge midpoints, so the mesh stays a 2-manifold with the mask's topology: thin bone that is dimmer than the iso-level is kept, not
 perforated. Faces that refinement or smoothing made cross other faces (a fold through
-the surface flips the distance's sign) likewise get their vertices back from the
-crossing-free surface before that step: the midpoints, or the unsmoothed mesh.
+the surface flips the distance's sign) likewise get their vertices back at the edge
+midpoints, where marching cubes' surface crosses nowhere.
 """
 
 from __future__ import annotations
@@ -219,10 +219,10 @@ def _uncross(vertices: np.ndarray, fallback: np.ndarray, faces: np.ndarray, pass
     until no face crosses another; returns the crossing pairs left (0 unless ``passes``
     ran out).
 
-    ``fallback`` must be crossing-free on the same faces (marching cubes' midpoints are;
-    so is the mesh before smoothing, once uncrossed): a pair all of whose vertices are
-    back there cannot cross, so every pass sends back at least one more vertex. After the
-    first pass only faces next to the vertices just moved are checked.
+    ``fallback`` must be crossing-free on the same faces (marching cubes' midpoints are):
+    a pair all of whose vertices are back there cannot cross, so every pass sends back at
+    least one more vertex. After the first pass only faces next to the vertices just
+    moved are checked: a new crossing needs a face that moved.
     """
     among = None
     for _ in range(passes):
