@@ -1,7 +1,8 @@
 """Self-intersections of a triangle mesh: pairs of faces that cross each other.
 
 A crossing breaks the sign of the distance near it (the pseudonormal test assumes the
-surface bounds a solid), so the repair stage and ``ctfix build`` count them.
+surface bounds a solid), so the surface stage undoes them, repair refuses decimated
+meshes with them and reports the count, and ``ctfix build`` counts them.
 
 Two faces cross when an edge of one passes through the inside of the other: both of the
 edge's ends strictly on either side of the face's plane, and the edge's line strictly
@@ -80,8 +81,8 @@ def _line_inside(v, p, q, a, b, c):
 
 @njit(cache=True)
 def _off_one_side(s0, s1, s2):
-    """Three points' sides of a plane leave them not straddling it. All zero is not such
-    a case: the plane may be a zero-area face's, which has none."""
+    """Whether three points' signs put them all on one side of a plane, touching it
+    allowed. All zeros do not count: the plane may be a zero-area face's, which has none."""
     return not ((s0 > 0 or s1 > 0 or s2 > 0) and (s0 < 0 or s1 < 0 or s2 < 0)) and (s0 or s1 or s2)
 
 
