@@ -46,7 +46,7 @@ def test_folds_and_clean_meshes():
     assert len(ours) > 0
     np.testing.assert_array_equal(ours, crossing_pairs(noisy, sphere.faces))
     # A face folded through its neighbour around their shared vertex counts; faces that
-    # only share an edge or a vertex do not.
+    # only touch (a shared edge; an edge lying on the other face, from beneath) do not.
     v = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [0.5, 0.5, -1], [0.5, 0.5, 1], [1, 1, 0]], float)
     assert self_intersecting_pairs(v, np.array([[0, 1, 2], [0, 3, 4]])).tolist() == [[0, 1]]
     assert len(self_intersecting_pairs(v, np.array([[0, 1, 2], [1, 5, 2], [0, 5, 3]]))) == 0
