@@ -245,6 +245,7 @@ def simulate(
     """Drive the simulated Mark I against a mesh fixture; write trajectory, metrics, plots."""
     from ctfix.control import ControlConfig
     from ctfix.covtree import CovarianceTree
+    from ctfix.fixtures.mesh import fixture_refusal
     from ctfix.mesh import load_mesh
     from ctfix.sim.run import SimConfig, simulate as run_sim, write_outputs
     from ctfix.sim.scenarios import SCENARIOS
@@ -259,11 +260,9 @@ def simulate(
             tree = CovarianceTree.load(mesh_or_tree)
         else:
             tree = CovarianceTree.build(load_mesh(mesh_or_tree), source=mesh_or_tree)
-        if not tree.watertight:
-            raise ValueError(f"{mesh_or_tree}: mesh is not watertight; a fixture needs a closed surface")
-        if tree.inside_out:
-            raise ValueError(f"{mesh_or_tree}: mesh is inside out (faces wind inward, enclosed volume "
-                             f"{tree.topology.signed_volume_mm3:.4g} mm^3); reverse each face's vertex order")
+        refusal = fixture_refusal(tree)
+        if refusal:
+            raise ValueError(f"{mesh_or_tree}: {refusal}")
         result = run_sim(tree, SimConfig(scenario=scenario, duration_s=duration, seed=seed,
                                          calibration_error_mm=calibration_error),
                          ControlConfig(rate_hz=rate, tool_radius_mm=tool_radius, solver=solver))
