@@ -150,12 +150,13 @@ def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.nd
                                               kernel=voxel / 3))
 
 
-def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, icp_params: ICPParams,
-                    verdict: VerdictParams) -> ICPResult:
-    """Basin hopping from a failed local answer: full ICP restarted from the best pose so
-    far turned by :data:`RESTART_DEG` about +-x, +-y, +-z through the registered points'
-    centroid, for up to :data:`RESTART_ROUNDS` rounds, until the best (robust score)
-    passes the verdict or a round finds nothing better.
+def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, reasons: list, icp_params: ICPParams,
+                    verdict: VerdictParams) -> tuple[ICPResult, list]:
+    """Basin hopping from a failed local answer (``reasons``: its verdict's): full ICP
+    restarted from the best pose so far turned by :data:`RESTART_DEG` about +-x, +-y,
+    +-z through the registered points' centroid, for up to :data:`RESTART_ROUNDS`
+    rounds, until the best (robust score) passes the verdict or a round finds nothing
+    better. Returns the best and its verdict's reasons.
 
     ICP from 30 degrees off on the truncated head CT's cap stopped 6-13 degrees from the
     answer in 7 of 16 simulated scans; one round reached it in all 16, and three rounds
@@ -173,9 +174,12 @@ def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, 
             score = robust_score(tree, points, restarted.T, scale)
             if score < best_score:
                 best, best_score, improved = restarted, score, True
-        if not improved or not _verdict(tree, points, best.T, verdict, best.converged)[4]:
+        if not improved:
             break
-    return best
+        reasons = _verdict(tree, points, best.T, verdict, best.converged)[4]
+        if not reasons:
+            break
+    return best, reasons
 
 
 def _global_check(tree, points, local: ICPResult, quick: bool, icp_params: ICPParams, verdict: VerdictParams,
@@ -269,8 +273,7 @@ def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
         t0 = time.perf_counter()
         restarted = bool(reasons)
         if restarted:
-            result = _local_restarts(tree, points, result, icp_params, verdict)
-            reasons = _verdict(tree, points, result.T, verdict, result.converged)[4]
+            result, reasons = _local_restarts(tree, points, result, reasons, icp_params, verdict)
         quick = not reasons
         result, ambiguous_with = _global_check(tree, points, result, quick, icp_params, verdict, n_rotations,
                                                use_fpfh and not quick, seed)
