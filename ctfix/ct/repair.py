@@ -504,12 +504,14 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
             cand, dev = _accept(_manifold_simplify(raw_clean, params.max_error_mm), reference)
             if within(cand, dev) and (best is None or cand.n_faces < best.n_faces):
                 best, best_dev, method = cand, dev, "manifold3d.simplify"
+    n_crossing = 0  # every candidate was checked by _accept
     if best is None:
         best = raw_clean
         best_dev = reference.deviation(best)
         method = "none"
         warnings.append("no decimation stayed a closed 2-manifold without crossing faces; the undecimated "
                         "surface is kept")
+        n_crossing = len(self_intersecting_pairs(best.vertices, best.faces))
     if best_dev["hausdorff_mm"] > params.max_error_mm and params.target_faces is None:
         warnings.append(f"deviation {best_dev['hausdorff_mm']:.3f} mm exceeds the bound {params.max_error_mm} mm")
     reduction = 1.0 - best.n_faces / max(n_raw, 1)
@@ -519,9 +521,8 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         raise ProcessingError(None, "repaired mesh is not a closed 2-manifold")
     man = to_manifold(best)
     tm = trimesh.Trimesh(best.vertices, best.faces, process=False)
-    crossing = self_intersecting_pairs(best.vertices, best.faces)
-    if len(crossing):
-        warnings.append(f"{len(crossing)} pairs of faces cross each other: signed distances near "
+    if n_crossing:
+        warnings.append(f"{n_crossing} pairs of faces cross each other: signed distances near "
                         f"them may have the wrong sign")
     report = {
         "method": method,
@@ -535,7 +536,7 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         "watertight": bool(tm.is_watertight),
         "manifold": True,
         "winding_consistent": bool(tm.is_winding_consistent),
-        "self_intersecting_pairs": len(crossing),
+        "self_intersecting_pairs": n_crossing,
         "components": int(face_components(best.faces, len(best.vertices))[0]),
         "genus": int(man.genus()),
         "euler_characteristic": int(tm.euler_number),
