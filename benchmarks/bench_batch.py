@@ -31,14 +31,29 @@ OVERRIDES = ["evaluate.duration_s=1.0"]
 def start_dask(n_workers: int, folder: Path):
     dask = Path(sys.executable).with_name("dask")
     sched_file = folder / f"scheduler{n_workers}.json"
-    scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--scheduler-file",
-                                  str(sched_file), "--no-dashboard"], stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.DEVNULL)
+    scheduler = subprocess.Popen(
+        [
+            str(dask),
+            "scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--scheduler-file",
+            str(sched_file),
+            "--no-dashboard",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     while not (sched_file.exists() and sched_file.stat().st_size):
         time.sleep(0.1)
     address = json.loads(sched_file.read_text())["address"]
-    worker = subprocess.Popen([str(dask), "worker", address, "--nworkers", str(n_workers), "--nthreads", "1",
-                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen(
+        [str(dask), "worker", address, "--nworkers", str(n_workers), "--nthreads", "1", "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     from distributed import Client
 
     with Client(address, timeout="30s") as client:
@@ -68,8 +83,9 @@ def main() -> None:
                     address, procs = start_dask(n, tmp)
                 try:
                     t0 = time.perf_counter()
-                    records = run_batch(PIPELINE, scans, tmp / f"out_{backend}_{n}", workers=n, scheduler=address,
-                                        overrides=OVERRIDES)
+                    records = run_batch(
+                        PIPELINE, scans, tmp / f"out_{backend}_{n}", workers=n, scheduler=address, overrides=OVERRIDES
+                    )
                     wall = time.perf_counter() - t0
                 finally:
                     for p in procs:

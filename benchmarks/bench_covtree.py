@@ -44,8 +44,9 @@ def skull(spacing_mm: float) -> Mesh:
 
     extent = np.array([150.0, 178.0, 128.0])
     spacing = np.array([spacing_mm, spacing_mm, 1.5 * spacing_mm])
-    params = PhantomParams(shape_ijk=tuple(int(v) for v in np.ceil(extent / spacing)), spacing_mm=tuple(spacing),
-                           scale=1.0, noise_hu=20.0)
+    params = PhantomParams(
+        shape_ijk=tuple(int(v) for v in np.ceil(extent / spacing)), spacing_mm=tuple(spacing), scale=1.0, noise_hu=20.0
+    )
     volume = synthesize(params)
     mask, _ = segment_bone(volume)
     mesh, _ = extract_surface(volume, mask)
@@ -95,8 +96,9 @@ def bench(name: str, mesh: Mesh, n_queries: int) -> list[tuple]:
     center = mesh.vertices.mean(axis=0)  # Open3D is float32: query relative to the centre
     t = time.perf_counter()
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor((mesh.vertices - center).astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor((mesh.vertices - center).astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
     scene.compute_closest_points(o3d.core.Tensor(np.zeros((1, 3), np.float32)))
     build_o3d = time.perf_counter() - t
 
@@ -146,15 +148,16 @@ def main() -> None:
     if not args.quick:
         meshes += [("bumpy sphere", lambda: bumpy_sphere(8)), ("MC skull", lambda: skull(0.5))]
     CovarianceTree.build(bumpy_sphere(2))  # compile the kernels outside every timing
-    print(f"{'mesh':14s} {'faces':>9s} {'what':44s} {'ctfix':>9s} {'Open3D':>9s} {'brute':>10s} "
-          f"{'O3D/ctfix':>9s}")
+    print(f"{'mesh':14s} {'faces':>9s} {'what':44s} {'ctfix':>9s} {'Open3D':>9s} {'brute':>10s} {'O3D/ctfix':>9s}")
     for name, make in meshes:
         for row in bench(name, make(), args.queries):
             n, faces, what, ours, o3d_v, bf = row
             ratio = f"{o3d_v / ours:9.2f}" if o3d_v else " " * 9
-            print(f"{n:14s} {faces:9d} {what:44s} {ours:9.2f} "
-                  f"{o3d_v if o3d_v is not None else float('nan'):9.2f} "
-                  f"{bf if bf is not None else float('nan'):10.1f} {ratio}")
+            print(
+                f"{n:14s} {faces:9d} {what:44s} {ours:9.2f} "
+                f"{o3d_v if o3d_v is not None else float('nan'):9.2f} "
+                f"{bf if bf is not None else float('nan'):10.1f} {ratio}"
+            )
 
 
 if __name__ == "__main__":

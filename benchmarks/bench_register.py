@@ -46,8 +46,9 @@ def open3d_methods(mesh):
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         if isinstance(estimator, reg.TransformationEstimationForGeneralizedICP):
             src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=10.0, max_nn=30))
-            return np.asarray(reg.registration_generalized_icp(src, target, 20.0, np.eye(4), estimator, crit)
-                              .transformation)
+            return np.asarray(
+                reg.registration_generalized_icp(src, target, 20.0, np.eye(4), estimator, crit).transformation
+            )
         return np.asarray(reg.registration_icp(src, target, 20.0, np.eye(4), estimator, crit).transformation)
 
     return {
@@ -73,8 +74,9 @@ def bench_mesh(name, mesh, trials):
         for angle in ANGLES:
             ok = 0
             for seed in range(trials):
-                scan = simulate_scan(mesh, rotation_deg=angle, offset_mm=10.0, seed=1000 * angle + seed,
-                                     reachable=reachable)
+                scan = simulate_scan(
+                    mesh, rotation_deg=angle, offset_mm=10.0, seed=1000 * angle + seed, reachable=reachable
+                )
                 t = time.perf_counter()
                 T = fn(scan.points)
                 times.append(time.perf_counter() - t)
@@ -83,8 +85,11 @@ def bench_mesh(name, mesh, trials):
                     ok += 1
                     tres.append(e)
             rates.append(100.0 * ok / trials)
-        print(f"{label:24s} " + " ".join(f"{r:7.0f}%" for r in rates)
-              + f"   {np.median(tres) if tres else float('nan'):10.3f}   {1e3 * np.median(times):11.1f}")
+        print(
+            f"{label:24s} "
+            + " ".join(f"{r:7.0f}%" for r in rates)
+            + f"   {np.median(tres) if tres else float('nan'):10.3f}   {1e3 * np.median(times):11.1f}"
+        )
 
 
 def main() -> None:

@@ -35,11 +35,22 @@ def mesh_rows(subdivisions, duration):
     for sub in subdivisions:
         tree = CovarianceTree.build(bumpy_sphere(sub))
         for solver in ("daqp", "osqp"):
-            res = simulate(tree, SimConfig(scenario="random", duration_s=duration, seed=1),
-                           ControlConfig(solver=solver))
+            res = simulate(
+                tree, SimConfig(scenario="random", duration_s=duration, seed=1), ControlConfig(solver=solver)
+            )
             m = res.metrics
-            rows.append((tree.topology.n_faces, solver, m["tick_us"]["median"], m["tick_us"]["p99"],
-                         m["tick_us"]["max"], m["deadline_misses"], m["penetration_mm"]["max"], m["max_active_rows"]))
+            rows.append(
+                (
+                    tree.topology.n_faces,
+                    solver,
+                    m["tick_us"]["median"],
+                    m["tick_us"]["p99"],
+                    m["tick_us"]["max"],
+                    m["deadline_misses"],
+                    m["penetration_mm"]["max"],
+                    m["max_active_rows"],
+                )
+            )
     return rows
 
 
@@ -79,8 +90,10 @@ def main() -> None:
     CovarianceTree.build(bumpy_sphere(2))
     simulate(CovarianceTree.build(bumpy_sphere(3)), SimConfig(duration_s=0.1))  # compile
     print("full tick, random scenario at 1 kHz")
-    print(f"{'faces':>9s} {'solver':>6s} {'median us':>10s} {'p99 us':>8s} {'max us':>8s} {'misses':>7s} "
-          f"{'max pen mm':>11s} {'max rows':>8s}")
+    print(
+        f"{'faces':>9s} {'solver':>6s} {'median us':>10s} {'p99 us':>8s} {'max us':>8s} {'misses':>7s} "
+        f"{'max pen mm':>11s} {'max rows':>8s}"
+    )
     rows = mesh_rows(subs, 2.0 if args.quick else 5.0)
     for faces, solver, med, p99, mx, miss, pen, nrows in rows:
         print(f"{faces:9d} {solver:>6s} {med:10.1f} {p99:8.1f} {mx:8.0f} {miss:7d} {pen:11.5f} {nrows:8d}")

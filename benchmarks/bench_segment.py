@@ -24,7 +24,9 @@ import json, resource, sys, time, psutil
 def rss(): return psutil.Process().memory_info().rss
 """
 
-CTFIX_CHILD = CHILD_COMMON + """
+CTFIX_CHILD = (
+    CHILD_COMMON
+    + """
 import tempfile
 from ctfix.ct.chain import run_chain
 cold = rss()
@@ -39,8 +41,11 @@ print(json.dumps({"wall_s": wall, "cold_rss": cold, "base_rss": base, "peak_rss"
                   "faces": mesh["faces"], "watertight": mesh["watertight"] and mesh["manifold"],
                   "hausdorff_mm": mesh["hausdorff_mm"], "timings": m.timings_s}))
 """
+)
 
-NAIVE_CHILD = CHILD_COMMON + """
+NAIVE_CHILD = (
+    CHILD_COMMON
+    + """
 import numpy as np, SimpleITK as sitk, open3d as o3d
 from skimage.measure import marching_cubes
 def chain(path):
@@ -58,10 +63,12 @@ t0 = time.perf_counter()
 faces, dec, t_mc = chain(sys.argv[1])
 wall = time.perf_counter() - t0
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-print(json.dumps({"wall_s": wall, "mc_s": t_mc, "cold_rss": cold, "base_rss": base, "peak_rss": peak, "faces_raw": len(faces),
+print(json.dumps({"wall_s": wall, "mc_s": t_mc, "cold_rss": cold, "base_rss": base, "peak_rss": peak,
+                  "faces_raw": len(faces),
                   "faces": len(dec.triangles), "watertight": bool(dec.is_watertight() and dec.is_edge_manifold()
                   and dec.is_vertex_manifold())}))
 """
+)
 
 
 def _run(code: str, *args: str) -> dict:
@@ -80,8 +87,12 @@ def main() -> None:
 
     shape = tuple(args.shape)
     # Field of view about 205 x 205 x 180 mm: an adult head fills it like a clinical scan.
-    params = PhantomParams(shape_ijk=shape, spacing_mm=(205.0 / shape[0], 205.0 / shape[1], 180.0 / shape[2]),
-                           scale=1.0, center_lps_mm=(0.0, 0.0, 0.0))
+    params = PhantomParams(
+        shape_ijk=shape,
+        spacing_mm=(205.0 / shape[0], 205.0 / shape[1], 180.0 / shape[2]),
+        scale=1.0,
+        center_lps_mm=(0.0, 0.0, 0.0),
+    )
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "head.nii.gz"
         volume = synthesize(params)
@@ -97,20 +108,34 @@ def main() -> None:
         del small
         ours = _run(CTFIX_CHILD, str(path), str(Path(tmp) / "out"), str(warm))
         naive = _run(NAIVE_CHILD, str(path), str(warm))
-    gb = 2 ** 30
+    gb = 2**30
     rows = []
     for name, r in (("ctfix segment", ours), ("naive: skimage MC + Open3D decimation", naive)):
         added = r["peak_rss"] - r["base_rss"]
         cold = r["peak_rss"] - r["cold_rss"]
-        rows.append((name, r["wall_s"], added / gb, added / volume_bytes, cold / volume_bytes, r["faces_raw"],
-                     r["faces"], r["watertight"]))
+        rows.append(
+            (
+                name,
+                r["wall_s"],
+                added / gb,
+                added / volume_bytes,
+                cold / volume_bytes,
+                r["faces_raw"],
+                r["faces"],
+                r["watertight"],
+            )
+        )
     print(f"volume {shape[0]}x{shape[1]}x{shape[2]} int16 = {volume_bytes / gb:.3f} GiB")
-    print(f"{'chain':40s} {'wall s':>8s} {'added GiB':>10s} {'x volume':>9s} {'x cold':>7s} {'raw faces':>10s} "
-          f"{'faces':>9s} closed-manifold")
+    print(
+        f"{'chain':40s} {'wall s':>8s} {'added GiB':>10s} {'x volume':>9s} {'x cold':>7s} {'raw faces':>10s} "
+        f"{'faces':>9s} closed-manifold"
+    )
     for name, wall, added, ratio, cold, raw, faces, ok in rows:
         print(f"{name:40s} {wall:8.1f} {added:10.2f} {ratio:9.2f} {cold:7.2f} {raw:10d} {faces:9d} {ok}")
-    print(f"ratio naive/ctfix wall time: {naive['wall_s'] / ours['wall_s']:.2f}x; "
-          f"ctfix Hausdorff to its raw surface {ours['hausdorff_mm']:.3f} mm")
+    print(
+        f"ratio naive/ctfix wall time: {naive['wall_s'] / ours['wall_s']:.2f}x; "
+        f"ctfix Hausdorff to its raw surface {ours['hausdorff_mm']:.3f} mm"
+    )
     print("ctfix stage timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in ours["timings"].items()))
 
 

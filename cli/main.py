@@ -5,16 +5,18 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 from rich.table import Table
 
-import numpy as np
+from ctfix_cli.report import err_console, fail, out_console, print_json, quiet_libraries, step_progress, user_errors
 
-from ctfix_cli.report import (err_console, fail, out_console, print_json, quiet_libraries, step_progress,
-                              user_errors)
-
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="CT scans to virtual fixtures for a cooperative surgical robot.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="CT scans to virtual fixtures for a cooperative surgical robot.",
+)
 
 
 @app.callback()
@@ -62,8 +64,10 @@ def info(
         series_list = []
         if input.is_dir():
             found, _ = scan_dicom_folder(input)
-            series_list = [{"uid": s.uid, "slices": s.n_slices, "description": s.description,
-                            "size": f"{s.columns}x{s.rows}"} for s in found]
+            series_list = [
+                {"uid": s.uid, "slices": s.n_slices, "description": s.description, "size": f"{s.columns}x{s.rows}"}
+                for s in found
+            ]
             if len(found) > 1 and series is None:
                 series = "largest"
         summary = describe(read_volume(input, series_uid=series))
@@ -94,8 +98,9 @@ def segment(
     max_error_mm: float = typer.Option(0.2, "--max-error-mm", min=0.0, help="Hausdorff bound to the raw surface."),
     series: Optional[str] = typer.Option(None, "--series", help="SeriesInstanceUID, or 'largest'."),
     strict: bool = typer.Option(False, "--strict", help="Refuse missing slices, uneven gaps and tilt."),
-    max_memory_gb: Optional[float] = typer.Option(None, "--max-memory-gb", min=0.0,
-                                                  help="Refuse volumes needing more (default: available RAM)."),
+    max_memory_gb: Optional[float] = typer.Option(
+        None, "--max-memory-gb", min=0.0, help="Refuse volumes needing more (default: available RAM)."
+    ),
     islands: str = typer.Option("min_volume", help="'largest' or 'min_volume'."),
     min_island_mm3: float = typer.Option(500.0, help="Smallest component kept with --islands min_volume."),
     closing_mm: float = typer.Option(0.0, help="Morphological closing radius in mm."),
@@ -112,17 +117,21 @@ def segment(
     from ctfix.ct.surface import SurfaceParams
 
     with user_errors():
-        seg = SegmentParams.from_preset(preset, islands=islands, min_island_mm3=min_island_mm3,
-                                        closing_mm=closing_mm)
+        seg = SegmentParams.from_preset(preset, islands=islands, min_island_mm3=min_island_mm3, closing_mm=closing_mm)
         if hu_min is not None:
             seg = replace(seg, hu_min=hu_min)
         if hu_max is not None:
             seg = replace(seg, hu_max=hu_max)
-        config = ChainConfig(ingest=IngestParams(
-            series_uid=series, strict=strict,
-            max_bytes=None if max_memory_gb is None else int(max_memory_gb * 2**30)), segment=seg,
-                             surface=SurfaceParams(smoothing=smoothing),
-                             repair=RepairParams(target_faces=target_faces, max_error_mm=max_error_mm))
+        config = ChainConfig(
+            ingest=IngestParams(
+                series_uid=series,
+                strict=strict,
+                max_bytes=None if max_memory_gb is None else int(max_memory_gb * 2**30),
+            ),
+            segment=seg,
+            surface=SurfaceParams(smoothing=smoothing),
+            repair=RepairParams(target_faces=target_faces, max_error_mm=max_error_mm),
+        )
         with step_progress(STEPS, quiet or as_json) as on_step:
             manifest = run_chain(input, outdir, config, progress=on_step)
     record = manifest.to_dict()
@@ -132,11 +141,13 @@ def segment(
     if quiet:
         return
     mesh = record["metrics"]["mesh"]
-    out_console.print(f"[green]ok[/] {outdir}/bone.stl: {mesh['faces']:,} faces "
-                      f"({100 * mesh['reduction']:.1f}% fewer than {mesh['faces_raw']:,}), "
-                      f"Hausdorff {mesh['hausdorff_mm']:.3f} mm, watertight 2-manifold, "
-                      f"{mesh['components']} component(s), volume {mesh['volume_mm3'] / 1000:.1f} cm^3, "
-                      f"{sum(record['timings_s'].values()):.1f} s")
+    out_console.print(
+        f"[green]ok[/] {outdir}/bone.stl: {mesh['faces']:,} faces "
+        f"({100 * mesh['reduction']:.1f}% fewer than {mesh['faces_raw']:,}), "
+        f"Hausdorff {mesh['hausdorff_mm']:.3f} mm, watertight 2-manifold, "
+        f"{mesh['components']} component(s), volume {mesh['volume_mm3'] / 1000:.1f} cm^3, "
+        f"{sum(record['timings_s'].values()):.1f} s"
+    )
     for w in record["warnings"]:
         out_console.print(f"[yellow]warning:[/] {w}")
     out_console.print(f"outputs in {outdir} (LPS mm; see manifest.json)")
@@ -162,12 +173,16 @@ def build(
     if as_json:
         print_json(report)
         return
-    out_console.print(f"[green]ok[/] {output}: {report['faces']:,} faces, {report['nodes']:,} nodes, depth "
-                      f"{report['depth']}, built in {report['build_s']:.3f} s; "
-                      f"{_closure(report)}")
-    out_console.print(f"closest point: median {report['closest_us']['median']:.1f} us, p99 "
-                      f"{report['closest_us']['p99']:.1f} us; features within 5 mm: median "
-                      f"{report['features_us']['median']:.1f} us ({report['features_median_count']:.0f} features)")
+    out_console.print(
+        f"[green]ok[/] {output}: {report['faces']:,} faces, {report['nodes']:,} nodes, depth "
+        f"{report['depth']}, built in {report['build_s']:.3f} s; "
+        f"{_closure(report)}"
+    )
+    out_console.print(
+        f"closest point: median {report['closest_us']['median']:.1f} us, p99 "
+        f"{report['closest_us']['p99']:.1f} us; features within 5 mm: median "
+        f"{report['features_us']['median']:.1f} us ({report['features_median_count']:.0f} features)"
+    )
 
 
 def _closure(report: dict) -> str:
@@ -176,8 +191,10 @@ def _closure(report: dict) -> str:
     if report["inside_out"]:
         return "watertight but INSIDE OUT (faces wind inward: signed distances are negated; no fixture)"
     if report["self_intersecting_pairs"]:
-        return (f"watertight, but {report['self_intersecting_pairs']:,} pairs of faces cross (signed distances "
-                f"near them may be wrong)")
+        return (
+            f"watertight, but {report['self_intersecting_pairs']:,} pairs of faces cross (signed distances "
+            f"near them may be wrong)"
+        )
     return "watertight, no crossing faces"
 
 
@@ -185,7 +202,9 @@ def _closure(report: dict) -> str:
 def query(
     tree_path: Path = typer.Argument(..., metavar="TREE", help="Tree file from ctfix build."),
     mesh: Path = typer.Argument(..., help="The mesh the tree was built on."),
-    x: float = typer.Argument(...), y: float = typer.Argument(...), z: float = typer.Argument(...),
+    x: float = typer.Argument(...),
+    y: float = typer.Argument(...),
+    z: float = typer.Argument(...),
     radius: float = typer.Option(5.0, min=0.0, help="Radius for the features listing, mm."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ):
@@ -201,35 +220,57 @@ def query(
         feats = tree.features_within(p, radius)
     record = {
         "query_mm": list(p),
-        "closest": {"point_mm": res.point.tolist(), "distance_mm": res.distance,
-                    "signed_distance_mm": None if res.signed_distance != res.signed_distance else res.signed_distance,
-                    "face": res.face, "feature": FEATURE_NAMES[res.kind], "feature_id": res.feature_id},
-        "features_within": [{"feature": FEATURE_NAMES[int(k)], "id": int(i), "face": int(f),
-                             "point_mm": c.tolist(), "distance_mm": float(d), "normal": n.tolist()}
-                            for k, i, f, c, d, n in zip(feats.kind, feats.feature_id, feats.face, feats.point,
-                                                        feats.distance, feats.normal)],
+        "closest": {
+            "point_mm": res.point.tolist(),
+            "distance_mm": res.distance,
+            "signed_distance_mm": None if res.signed_distance != res.signed_distance else res.signed_distance,
+            "face": res.face,
+            "feature": FEATURE_NAMES[res.kind],
+            "feature_id": res.feature_id,
+        },
+        "features_within": [
+            {
+                "feature": FEATURE_NAMES[int(k)],
+                "id": int(i),
+                "face": int(f),
+                "point_mm": c.tolist(),
+                "distance_mm": float(d),
+                "normal": n.tolist(),
+            }
+            for k, i, f, c, d, n in zip(
+                feats.kind, feats.feature_id, feats.face, feats.point, feats.distance, feats.normal
+            )
+        ],
         "radius_mm": radius,
     }
     if as_json:
         print_json(record)
         return
     c = record["closest"]
-    out_console.print(f"closest {c['feature']} {c['feature_id']} on face {c['face']}: "
-                      f"({', '.join(f'{v:.4f}' for v in c['point_mm'])}) mm, distance {c['distance_mm']:.4f} mm, "
-                      f"signed {c['signed_distance_mm'] if c['signed_distance_mm'] is None else round(c['signed_distance_mm'], 4)}")
+    out_console.print(
+        f"closest {c['feature']} {c['feature_id']} on face {c['face']}: "
+        f"({', '.join(f'{v:.4f}' for v in c['point_mm'])}) mm, distance {c['distance_mm']:.4f} mm, "
+        f"signed {c['signed_distance_mm'] if c['signed_distance_mm'] is None else round(c['signed_distance_mm'], 4)}"
+    )
     table = Table(title=f"{len(feats)} features within {radius:g} mm")
     for col in ("feature", "id", "distance mm", "closest point mm", "normal"):
         table.add_column(col)
     for r in record["features_within"]:
-        table.add_row(r["feature"], str(r["id"]), f"{r['distance_mm']:.4f}",
-                      " ".join(f"{v:.3f}" for v in r["point_mm"]), " ".join(f"{v:.3f}" for v in r["normal"]))
+        table.add_row(
+            r["feature"],
+            str(r["id"]),
+            f"{r['distance_mm']:.4f}",
+            " ".join(f"{v:.3f}" for v in r["point_mm"]),
+            " ".join(f"{v:.3f}" for v in r["normal"]),
+        )
     out_console.print(table)
 
 
 @app.command()
 def simulate(
-    mesh_or_tree: Path = typer.Argument(..., metavar="MESH_OR_TREE",
-                                        help="Mesh file, or a tree .npz from ctfix build (it embeds its mesh)."),
+    mesh_or_tree: Path = typer.Argument(
+        ..., metavar="MESH_OR_TREE", help="Mesh file, or a tree .npz from ctfix build (it embeds its mesh)."
+    ),
     outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder."),
     scenario: str = typer.Option("random", help="approach, slide, corner, insertion, plane or random."),
     rate: float = typer.Option(1000.0, "--rate", min=1.0, help="Control rate, Hz."),
@@ -237,8 +278,9 @@ def simulate(
     seed: int = typer.Option(0, "--seed"),
     tool_radius: float = typer.Option(0.0, "--tool-radius", min=0.0, help="Burr radius, mm."),
     solver: str = typer.Option("daqp", "--solver", help="daqp (active set) or osqp."),
-    calibration_error: float = typer.Option(0.0, "--calibration-error-mm", min=0.0,
-                                            help="Length errors of the simulated robot against its model."),
+    calibration_error: float = typer.Option(
+        0.0, "--calibration-error-mm", min=0.0, help="Length errors of the simulated robot against its model."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
     as_json: bool = typer.Option(False, "--json", help="Print metrics as JSON."),
 ):
@@ -247,7 +289,8 @@ def simulate(
     from ctfix.covtree import CovarianceTree
     from ctfix.fixtures.mesh import fixture_refusal
     from ctfix.mesh import load_mesh
-    from ctfix.sim.run import SimConfig, simulate as run_sim, write_outputs
+    from ctfix.sim.run import SimConfig, write_outputs
+    from ctfix.sim.run import simulate as run_sim
     from ctfix.sim.scenarios import SCENARIOS
     from ctfix.solver import SOLVERS
 
@@ -263,20 +306,24 @@ def simulate(
         refusal = fixture_refusal(tree)
         if refusal:
             raise ValueError(f"{mesh_or_tree}: {refusal}")
-        result = run_sim(tree, SimConfig(scenario=scenario, duration_s=duration, seed=seed,
-                                         calibration_error_mm=calibration_error),
-                         ControlConfig(rate_hz=rate, tool_radius_mm=tool_radius, solver=solver))
+        result = run_sim(
+            tree,
+            SimConfig(scenario=scenario, duration_s=duration, seed=seed, calibration_error_mm=calibration_error),
+            ControlConfig(rate_hz=rate, tool_radius_mm=tool_radius, solver=solver),
+        )
         write_outputs(result, tree.mesh, outdir)
     m = result.metrics
     if as_json:
         print_json(m)
         return
     if not quiet:
-        out_console.print(f"[green]ok[/] {scenario}: {m['ticks']} ticks at {rate:g} Hz, tick median "
-                          f"{m['tick_us']['median']:.0f} us / p99 {m['tick_us']['p99']:.0f} us, "
-                          f"{m['deadline_misses']} deadline misses, max penetration "
-                          f"{m['penetration_mm']['max']:.4f} mm, {m['fail_safe_stops']} fail-safe stops, "
-                          f"{m['mode_switches']} mode switches")
+        out_console.print(
+            f"[green]ok[/] {scenario}: {m['ticks']} ticks at {rate:g} Hz, tick median "
+            f"{m['tick_us']['median']:.0f} us / p99 {m['tick_us']['p99']:.0f} us, "
+            f"{m['deadline_misses']} deadline misses, max penetration "
+            f"{m['penetration_mm']['max']:.4f} mm, {m['fail_safe_stops']} fail-safe stops, "
+            f"{m['mode_switches']} mode switches"
+        )
         out_console.print(f"outputs in {outdir}: trajectory.npz, metrics.json, distance.png, ticks.png, path.png")
 
 
@@ -311,9 +358,15 @@ def phantom_scan(
 
             with atomic_file(output) as tmp:
                 np.savetxt(tmp, scan.points, fmt="%.6f", delimiter=",", header="x,y,z", comments="")
-        save_json(np.linalg.inv(scan.T_points_from_mesh), f"{stem}.truth.json", name="T_mesh_from_points",
-                  extra={"T_points_from_mesh": scan.T_points_from_mesh.tolist(),
-                         "outliers": np.flatnonzero(scan.is_outlier).tolist()})
+        save_json(
+            np.linalg.inv(scan.T_points_from_mesh),
+            f"{stem}.truth.json",
+            name="T_mesh_from_points",
+            extra={
+                "T_points_from_mesh": scan.T_points_from_mesh.tolist(),
+                "outliers": np.flatnonzero(scan.is_outlier).tolist(),
+            },
+        )
         write_fiducials_csv(scan.fiducials_mesh, f"{stem}.fiducials_mesh.csv")
         write_fiducials_csv(scan.fiducials_points, f"{stem}.fiducials_points.csv")
         write_fiducials_csv({f"T{i + 1}": t for i, t in enumerate(scan.targets_mesh)}, f"{stem}.targets.csv")
@@ -337,15 +390,18 @@ def register(
     from ctfix.register.stage import run_register
 
     with user_errors():
-        reg, manifest = run_register(mesh, points, outdir, method, fiducials_mesh, fiducials_points, targets,
-                                     whole_mesh, allow_poor)
+        reg, manifest = run_register(
+            mesh, points, outdir, method, fiducials_mesh, fiducials_points, targets, whole_mesh, allow_poor
+        )
     if as_json:
         print_json(manifest.to_dict()["metrics"])
     elif reg.passed:
-        out_console.print(f"[green]PASS[/] {reg.method}: residual RMS {reg.rms_mm:.3f} mm, "
-                          f"{100 * reg.inlier_fraction:.0f}% inliers, {reg.iterations} ICP iterations"
-                          + (f", FRE {reg.fre_mm:.3f} mm" if reg.fre_mm is not None else "")
-                          + f"; outputs in {outdir}")
+        out_console.print(
+            f"[green]PASS[/] {reg.method}: residual RMS {reg.rms_mm:.3f} mm, "
+            f"{100 * reg.inlier_fraction:.0f}% inliers, {reg.iterations} ICP iterations"
+            + (f", FRE {reg.fre_mm:.3f} mm" if reg.fre_mm is not None else "")
+            + f"; outputs in {outdir}"
+        )
     if not reg.passed:
         message = f"registration failed: {'; '.join(reg.reasons)}"
         if allow_poor:
@@ -380,9 +436,14 @@ def run(
     if as_json:
         print_json(report)
     elif not quiet:
-        out_console.print(f"[green]ok[/] {config.name}: " + ", ".join(
-            f"{k} {v['status']}" + (f" {v['seconds']:.1f} s" if v["status"] == "ran" else "")
-            for k, v in report.items()) + f"; outputs in {outdir}")
+        out_console.print(
+            f"[green]ok[/] {config.name}: "
+            + ", ".join(
+                f"{k} {v['status']}" + (f" {v['seconds']:.1f} s" if v["status"] == "ran" else "")
+                for k, v in report.items()
+            )
+            + f"; outputs in {outdir}"
+        )
 
 
 @app.command()
@@ -419,9 +480,14 @@ def batch(
         for col in ("scan", "status", "seconds", "faces", "penetration mm", "error"):
             table.add_column(col)
         for r in records:
-            table.add_row(Path(r["scan"]).name, r["status"], f"{r['seconds']:.1f}", str(r.get("faces") or ""),
-                          "" if r.get("penetration_max_mm") is None else f"{r['penetration_max_mm']:.4f}",
-                          r["error"])
+            table.add_row(
+                Path(r["scan"]).name,
+                r["status"],
+                f"{r['seconds']:.1f}",
+                str(r.get("faces") or ""),
+                "" if r.get("penetration_max_mm") is None else f"{r['penetration_max_mm']:.4f}",
+                r["error"],
+            )
         out_console.print(table)
         out_console.print(f"summary: {outdir}/summary.csv, {outdir}/summary.json")
     if failed:

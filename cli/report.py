@@ -64,8 +64,14 @@ def step_progress(steps: tuple[str, ...], quiet: bool) -> Iterator:
     if quiet or not sys.stderr.isatty():
         yield lambda step: None
         return
-    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
-                  console=err_console, transient=True) as bar:
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TimeElapsedColumn(),
+        console=err_console,
+        transient=True,
+    ) as bar:
         task = bar.add_task("starting", total=len(steps))
         seen: list[str] = []
 

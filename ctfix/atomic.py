@@ -36,8 +36,7 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
         Where to write. Removed if the block raises.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name.split('.')[0]}.", suffix=f".tmp{_suffix(path)}",
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name.split('.')[0]}.", suffix=f".tmp{_suffix(path)}", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     try:

@@ -161,8 +161,16 @@ class FixtureController:
             tip = self.robot.tip(q) if tip_measured is None else np.asarray(tip_measured, float)
         except (ValueError, np.linalg.LinAlgError) as exc:
             return self._stop(t0, f"kinematics failed: {exc}", 0)
-        state = TickState(q=q, tip=tip, J=J, dt=c.dt, v_max=c.v_max_mm_s, tool_radius=c.tool_radius_mm, eta=c.eta,
-                          qdot_max=self.robot.qdot_max)
+        state = TickState(
+            q=q,
+            tip=tip,
+            J=J,
+            dt=c.dt,
+            v_max=c.v_max_mm_s,
+            tool_radius=c.tool_radius_mm,
+            eta=c.eta,
+            qdot_max=self.robot.qdot_max,
+        )
         parts = [f.rows(state) for f in self.fixtures]
         engaged = any(p.engaged for p in parts)
         recovering = any(p.recovering for p in parts)

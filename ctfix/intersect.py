@@ -23,11 +23,10 @@ import numpy as np
 from numba import njit
 
 # Shewchuk's static error bound for orient3d, relative to the sum of the absolute terms.
-_ORIENT_BOUND = (7.0 + 56.0 * 2.0 ** -53) * 2.0 ** -53
+_ORIENT_BOUND = (7.0 + 56.0 * 2.0**-53) * 2.0**-53
 
 
-def self_intersecting_pairs(vertices: np.ndarray, faces: np.ndarray, among: np.ndarray | None = None
-                            ) -> np.ndarray:
+def self_intersecting_pairs(vertices: np.ndarray, faces: np.ndarray, among: np.ndarray | None = None) -> np.ndarray:
     """Pairs of faces that cross each other (see the module notes).
 
     Parameters
@@ -62,8 +61,11 @@ def _orient(v, a, b, c, d):
     wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
     tx, ty, tz = v[d, 0] - v[a, 0], v[d, 1] - v[a, 1], v[d, 2] - v[a, 2]
     det = ux * (wy * tz - wz * ty) + uy * (wz * tx - wx * tz) + uz * (wx * ty - wy * tx)
-    permanent = (abs(ux) * (abs(wy * tz) + abs(wz * ty)) + abs(uy) * (abs(wz * tx) + abs(wx * tz))
-                 + abs(uz) * (abs(wx * ty) + abs(wy * tx)))
+    permanent = (
+        abs(ux) * (abs(wy * tz) + abs(wz * ty))
+        + abs(uy) * (abs(wz * tx) + abs(wx * tz))
+        + abs(uz) * (abs(wx * ty) + abs(wy * tx))
+    )
     if abs(det) <= _ORIENT_BOUND * permanent:
         return 0
     return 1 if det > 0.0 else -1
@@ -102,12 +104,14 @@ def _triangles_cross(v, f, i, j):
     sb0, sb1, sb2 = _orient(v, a0, a1, a2, b0), _orient(v, a0, a1, a2, b1), _orient(v, a0, a1, a2, b2)
     if _off_one_side(sb0, sb1, sb2):
         return False
-    return ((sa0 * sa1 < 0 and _line_inside(v, a0, a1, b0, b1, b2))
-            or (sa1 * sa2 < 0 and _line_inside(v, a1, a2, b0, b1, b2))
-            or (sa2 * sa0 < 0 and _line_inside(v, a2, a0, b0, b1, b2))
-            or (sb0 * sb1 < 0 and _line_inside(v, b0, b1, a0, a1, a2))
-            or (sb1 * sb2 < 0 and _line_inside(v, b1, b2, a0, a1, a2))
-            or (sb2 * sb0 < 0 and _line_inside(v, b2, b0, a0, a1, a2)))
+    return (
+        (sa0 * sa1 < 0 and _line_inside(v, a0, a1, b0, b1, b2))
+        or (sa1 * sa2 < 0 and _line_inside(v, a1, a2, b0, b1, b2))
+        or (sa2 * sa0 < 0 and _line_inside(v, a2, a0, b0, b1, b2))
+        or (sb0 * sb1 < 0 and _line_inside(v, b0, b1, a0, a1, a2))
+        or (sb1 * sb2 < 0 and _line_inside(v, b1, b2, a0, a1, a2))
+        or (sb2 * sb0 < 0 and _line_inside(v, b2, b0, a0, a1, a2))
+    )
 
 
 @njit(cache=True, inline="always")
@@ -166,7 +170,7 @@ def _pairs_kernel(v, f, among, restrict):
         for t in range(m):
             if among[t]:
                 cells, n = _face_cells(lo, hi, t, origin, h, dims, cells)
-                wanted[n_wanted:n_wanted + n] = cells[:n]
+                wanted[n_wanted : n_wanted + n] = cells[:n]
                 n_wanted += n
         wanted = np.unique(wanted)
     # (cell key, face) entries, counted then filled, then sorted by key.
@@ -215,9 +219,11 @@ def _pairs_kernel(v, f, among, restrict):
                 if not overlap:
                     continue
                 # Test the pair only in the cell of its boxes' overlap's low corner.
-                if (_cell(max(lo[a, 0], lo[b, 0]), origin[0], h) != ci
-                        or _cell(max(lo[a, 1], lo[b, 1]), origin[1], h) != cj
-                        or _cell(max(lo[a, 2], lo[b, 2]), origin[2], h) != ck):
+                if (
+                    _cell(max(lo[a, 0], lo[b, 0]), origin[0], h) != ci
+                    or _cell(max(lo[a, 1], lo[b, 1]), origin[1], h) != cj
+                    or _cell(max(lo[a, 2], lo[b, 2]), origin[2], h) != ck
+                ):
                     continue
                 if not _triangles_cross(v, f, a, b):
                     continue

@@ -15,8 +15,20 @@ import numpy as np
 
 from ctfix.atomic import atomic_file
 
-_PACKAGES = ("ctfix", "numpy", "scipy", "SimpleITK", "pydicom", "scikit-image", "trimesh",
-             "manifold3d", "fast-simplification", "numba", "open3d-cpu", "open3d")
+_PACKAGES = (
+    "ctfix",
+    "numpy",
+    "scipy",
+    "SimpleITK",
+    "pydicom",
+    "scikit-image",
+    "trimesh",
+    "manifold3d",
+    "fast-simplification",
+    "numba",
+    "open3d-cpu",
+    "open3d",
+)
 
 
 def sha256_path(path: str | os.PathLike) -> str:
@@ -95,18 +107,20 @@ class Manifest:
         return _Timer(self.timings_s, name)
 
     def to_dict(self) -> dict:
-        return jsonable({
-            "stage": self.stage,
-            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "frame": self.frame,
-            "inputs": self.inputs,
-            "parameters": self.parameters,
-            "outputs": self.outputs,
-            "timings_s": self.timings_s,
-            "metrics": self.metrics,
-            "warnings": self.warnings,
-            "versions": package_versions(),
-        })
+        return jsonable(
+            {
+                "stage": self.stage,
+                "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "frame": self.frame,
+                "inputs": self.inputs,
+                "parameters": self.parameters,
+                "outputs": self.outputs,
+                "timings_s": self.timings_s,
+                "metrics": self.metrics,
+                "warnings": self.warnings,
+                "versions": package_versions(),
+            }
+        )
 
     def write(self, path: str | os.PathLike) -> Path:
         path = Path(path)

@@ -83,7 +83,9 @@ def validate_mesh(mesh: Mesh, source: str | os.PathLike | None = None) -> None:
         raise InputError(source, f"face indices {f.min()}..{f.max()} outside the {len(v)} vertices")
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():
-        raise InputError(source, f"{int(bad.sum())} vertices have non-finite coordinates (first: {np.flatnonzero(bad)[0]})")
+        raise InputError(
+            source, f"{int(bad.sum())} vertices have non-finite coordinates (first: {np.flatnonzero(bad)[0]})"
+        )
 
 
 def load_mesh(path: str | os.PathLike) -> Mesh:

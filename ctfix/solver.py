@@ -34,8 +34,13 @@ class SolveResult:
 def _finite(*arrays) -> bool:
     # Infinite bounds are allowed (an open side); NaN anywhere, or infinite matrix data, is not.
     H, f, A, lower, upper = arrays
-    return bool(np.isfinite(H).all() and np.isfinite(f).all() and np.isfinite(A).all()
-                and not np.isnan(lower).any() and not np.isnan(upper).any())
+    return bool(
+        np.isfinite(H).all()
+        and np.isfinite(f).all()
+        and np.isfinite(A).all()
+        and not np.isnan(lower).any()
+        and not np.isnan(upper).any()
+    )
 
 
 def _fail(n: int, status: str) -> SolveResult:
@@ -71,11 +76,18 @@ class ActiveSetSolver:
             A, lower, upper = np.zeros((1, self.n)), np.array([-INF]), np.array([INF])
             m = 1
         sense = (lower == upper).astype(np.int32) * 5
-        x, _, flag, info = daqp.solve(H, f, np.ascontiguousarray(A), np.minimum(upper, INF), np.maximum(lower, -INF),
-                                      sense)
+        x, _, flag, info = daqp.solve(
+            H, f, np.ascontiguousarray(A), np.minimum(upper, INF), np.maximum(lower, -INF), sense
+        )
         if flag != 1:
-            reason = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
-                      -5: "non-convex", -6: "initial point infeasible"}.get(flag, f"exit flag {flag}")
+            reason = {
+                -1: "infeasible",
+                -2: "cycling",
+                -3: "unbounded",
+                -4: "iteration limit",
+                -5: "non-convex",
+                -6: "initial point infeasible",
+            }.get(flag, f"exit flag {flag}")
             return _fail(self.n, f"daqp: {reason}")
         if not np.isfinite(x).all():
             return _fail(self.n, "daqp: non-finite solution")
@@ -122,10 +134,19 @@ class OSQPSolver:
         P_data = H[self._P_rows, self._P_cols]
         if self._solver is None:
             self._solver = self._osqp.OSQP()
-            self._solver.setup(sp.csc_matrix((P_data, self._P_rows, self._P_indptr), shape=(self.n, self.n)), f,
-                               sp.csc_matrix((A_data, self._A_indices, self._A_indptr), shape=A_pad.shape),
-                               lo, hi, verbose=False, eps_abs=self.eps, eps_rel=self.eps, polishing=False,
-                               warm_starting=True, max_iter=4000)
+            self._solver.setup(
+                sp.csc_matrix((P_data, self._P_rows, self._P_indptr), shape=(self.n, self.n)),
+                f,
+                sp.csc_matrix((A_data, self._A_indices, self._A_indptr), shape=A_pad.shape),
+                lo,
+                hi,
+                verbose=False,
+                eps_abs=self.eps,
+                eps_rel=self.eps,
+                polishing=False,
+                warm_starting=True,
+                max_iter=4000,
+            )
         else:
             self._solver.update(q=f, l=lo, u=hi, Px=P_data, Ax=A_data)
         res = self._solver.solve(raise_error=False)

@@ -149,8 +149,8 @@ class PackedMask:
         plane = self.shape[1] * self.shape[2]
         first, count = z0 * plane, (z1 - z0) * plane
         lo = first // 8
-        raw = np.unpackbits(self.bits[lo:(first + count + 7) // 8])
-        return raw[first - 8 * lo:first - 8 * lo + count].view(bool).reshape(z1 - z0, *self.shape[1:])
+        raw = np.unpackbits(self.bits[lo : (first + count + 7) // 8])
+        return raw[first - 8 * lo : first - 8 * lo + count].view(bool).reshape(z1 - z0, *self.shape[1:])
 
     def unpack(self) -> Mask:
         return Mask(self.planes(0, self.shape[0]), self.affine)

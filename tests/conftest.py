@@ -32,8 +32,13 @@ def phantom_path() -> Path:
 def run_cli(*args, check=None, timeout=600) -> subprocess.CompletedProcess:
     """Run the installed ``ctfix`` entry point as a user would."""
     exe = Path(sys.executable).with_name("ctfix")
-    proc = subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "COLUMNS": "200"})
+    proc = subprocess.run(
+        [str(exe), *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "COLUMNS": "200"},
+    )
     if check is True:
         assert proc.returncode == 0, proc.stderr
     return proc

@@ -26,11 +26,22 @@ def scene_hu(points_lps: np.ndarray) -> np.ndarray:
     return hu + w * (BONE_HU - hu)
 
 
-def write_series(folder: Path, n_slices: int = 30, step_mm: float = 2.0, size: int = 96,
-                 pixel_mm: float = 1.0, tilt_deg: float = 0.0, drop: tuple[int, ...] = (),
-                 gaps_mm: np.ndarray | None = None, slope: float = 1.0, intercept: float = -1024.0,
-                 compress: str | None = None, series_uid: str | None = None, shuffle_instance: bool = True,
-                 seed: int = 0) -> dict:
+def write_series(
+    folder: Path,
+    n_slices: int = 30,
+    step_mm: float = 2.0,
+    size: int = 96,
+    pixel_mm: float = 1.0,
+    tilt_deg: float = 0.0,
+    drop: tuple[int, ...] = (),
+    gaps_mm: np.ndarray | None = None,
+    slope: float = 1.0,
+    intercept: float = -1024.0,
+    compress: str | None = None,
+    series_uid: str | None = None,
+    shuffle_instance: bool = True,
+    seed: int = 0,
+) -> dict:
     """Write one series; returns its UID and geometry.
 
     Parameters

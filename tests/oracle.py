@@ -80,16 +80,19 @@ def winding_number(points, vertices, faces):
         a, b, c = tri[:, 0] - p, tri[:, 1] - p, tri[:, 2] - p
         la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
         det = np.einsum("ij,ij->i", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
-               + np.einsum("ij,ij->i", c, a) * lb)
+        den = (
+            la * lb * lc
+            + np.einsum("ij,ij->i", a, b) * lc
+            + np.einsum("ij,ij->i", b, c) * la
+            + np.einsum("ij,ij->i", c, a) * lb
+        )
         out.append(np.sum(2 * np.arctan2(det, den)) / (4 * np.pi))
     return np.array(out)
 
 
 def _exact_orient(a, b, c, d) -> int:
     u, w, t = [[y - x for x, y in zip(a, p)] for p in (b, c, d)]
-    det = (u[0] * (w[1] * t[2] - w[2] * t[1]) + u[1] * (w[2] * t[0] - w[0] * t[2])
-           + u[2] * (w[0] * t[1] - w[1] * t[0]))
+    det = u[0] * (w[1] * t[2] - w[2] * t[1]) + u[1] * (w[2] * t[0] - w[0] * t[2]) + u[2] * (w[0] * t[1] - w[1] * t[0])
     return (det > 0) - (det < 0)
 
 

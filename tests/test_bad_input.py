@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import SimpleITK as sitk
-
 from conftest import run_cli
 from dicom_series import write_series
 
@@ -93,14 +92,14 @@ def test_missing_slices_under_strict(tmp_path):
 
 def test_threshold_selects_nothing(tmp_path, phantom_path):
     out = tmp_path / "out"
-    _assert_clean_failure(_segment(phantom_path, out, "--hu-min", "5000", "--hu-max", "6000"), out,
-                          phantom_path.name, "selects no voxel")
+    _assert_clean_failure(
+        _segment(phantom_path, out, "--hu-min", "5000", "--hu-max", "6000"), out, phantom_path.name, "selects no voxel"
+    )
 
 
 def test_volume_too_large_for_memory(tmp_path, phantom_path):
     out = tmp_path / "out"
-    _assert_clean_failure(_segment(phantom_path, out, "--max-memory-gb", "0.001"), out,
-                          phantom_path.name, "GiB")
+    _assert_clean_failure(_segment(phantom_path, out, "--max-memory-gb", "0.001"), out, phantom_path.name, "GiB")
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])

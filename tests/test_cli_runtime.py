@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import trimesh
-
 from conftest import run_cli
 
 
@@ -20,8 +19,20 @@ def test_build_query_simulate(tmp_path, segmented_phantom):
     proc = run_cli("query", tree, out / "bone.stl", "0", "0", "80")  # STL merges vertices in another order
     assert proc.returncode != 0 and "built for mesh" in proc.stderr
     sim = tmp_path / "sim"
-    proc = run_cli("simulate", tree, "-o", sim, "--scenario", "slide", "--duration", "0.5", "--tool-radius", "0.5",
-                   "--quiet", check=True)
+    proc = run_cli(
+        "simulate",
+        tree,
+        "-o",
+        sim,
+        "--scenario",
+        "slide",
+        "--duration",
+        "0.5",
+        "--tool-radius",
+        "0.5",
+        "--quiet",
+        check=True,
+    )
     data = np.load(sim / "trajectory.npz")
     for key in ("t", "q", "tip_mm", "mode", "active_rows", "tick_us"):
         assert key in data.files

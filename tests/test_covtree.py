@@ -5,11 +5,11 @@ import pytest
 import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from oracle import closest_per_triangle, edge_index_of, feature_key, winding_number
 
 from ctfix.covtree import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, CovarianceTree
 from ctfix.errors import InputError
 from ctfix.mesh import Mesh
-from oracle import closest_per_triangle, edge_index_of, feature_key, winding_number
 
 TOL = 1e-9
 
@@ -24,7 +24,8 @@ def notch_mesh():
     import manifold3d
 
     body = manifold3d.Manifold.cube([30.0, 30.0, 10.0]) - manifold3d.Manifold.cube([15.0, 15.0, 10.0]).translate(
-        [15.0, 15.0, 0.0])
+        [15.0, 15.0, 0.0]
+    )
     m = body.to_mesh()
     return Mesh(np.asarray(m.vert_properties[:, :3], float), np.asarray(m.tri_verts))
 
@@ -174,8 +175,9 @@ def test_a_result_is_not_overwritten_by_later_queries():
 
 @pytest.mark.parametrize("make", [cube_mesh, notch_mesh])
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(p=st.tuples(st.floats(-25, 40), st.floats(-25, 40), st.floats(-25, 30)).map(np.array),
-       radius=st.floats(0.5, 12.0))
+@given(
+    p=st.tuples(st.floats(-25, 40), st.floats(-25, 40), st.floats(-25, 30)).map(np.array), radius=st.floats(0.5, 12.0)
+)
 def test_closed_meshes_closest_features_and_sign(make, p, radius):
     mesh = make()
     tree = CovarianceTree.build(mesh, leaf_size=1)
@@ -318,13 +320,16 @@ def test_save_load_round_trip_and_hash_mismatch(tmp_path):
         CovarianceTree.load(tmp_path / "junk.npz", mesh)
 
 
-@pytest.mark.parametrize("vertices, faces, message", [
-    (np.zeros((0, 3)), np.zeros((0, 3), int), "no triangles"),
-    (np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), "non-finite"),
-    (np.array([[0, 0, 0], [1, 0, 0], [np.inf, 1, 0]]), np.array([[0, 1, 2]]), "non-finite"),
-    (np.eye(3), np.array([[0, 1, 3]]), "outside the 3 vertices"),
-    (np.eye(3), np.array([[0, -1, 2]]), "outside"),
-])
+@pytest.mark.parametrize(
+    "vertices, faces, message",
+    [
+        (np.zeros((0, 3)), np.zeros((0, 3), int), "no triangles"),
+        (np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), "non-finite"),
+        (np.array([[0, 0, 0], [1, 0, 0], [np.inf, 1, 0]]), np.array([[0, 1, 2]]), "non-finite"),
+        (np.eye(3), np.array([[0, 1, 3]]), "outside the 3 vertices"),
+        (np.eye(3), np.array([[0, -1, 2]]), "outside"),
+    ],
+)
 def test_bad_meshes_are_refused(vertices, faces, message):
     with pytest.raises(InputError, match=message):
         CovarianceTree.build(Mesh(vertices, faces))
@@ -348,8 +353,9 @@ def test_enclosed_volume_and_inside_out():
     far = s.vertices + [4e4, -3e4, 2e4]  # far from the origin: digits must not cancel
     inner = trimesh.creation.icosphere(subdivisions=2, radius=12.0)
     # A shell: the outer sphere wound outward, a cavity wound inward (outward from the solid).
-    shell = Mesh(np.vstack([far, inner.vertices + [4e4, -3e4, 2e4]]),
-                 np.vstack([s.faces, inner.faces[:, ::-1] + len(far)]))
+    shell = Mesh(
+        np.vstack([far, inner.vertices + [4e4, -3e4, 2e4]]), np.vstack([s.faces, inner.faces[:, ::-1] + len(far)])
+    )
     for mesh, volume in ((Mesh(far, s.faces), s.volume), (shell, s.volume - inner.volume)):
         tree = CovarianceTree.build(mesh)
         assert tree.topology.signed_volume_mm3 == pytest.approx(volume, rel=1e-9)

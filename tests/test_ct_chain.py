@@ -44,8 +44,15 @@ def test_segment_mesh_matches_true_surface(segmented_phantom):
 
 def test_segment_outputs_and_manifest(segmented_phantom, phantom_path):
     out, _ = segmented_phantom
-    for name in ("bone.stl", "bone.ply", "mask.nii.gz", "manifest.json",
-                 "qa/axial.png", "qa/coronal.png", "qa/sagittal.png"):
+    for name in (
+        "bone.stl",
+        "bone.ply",
+        "mask.nii.gz",
+        "manifest.json",
+        "qa/axial.png",
+        "qa/coronal.png",
+        "qa/sagittal.png",
+    ):
         assert (out / name).is_file(), name
     m = json.loads((out / "manifest.json").read_text())
     assert m["frame"] == {"coordinates": "LPS", "units": "mm"}

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from dicom_series import SPHERE_CENTER_LPS, SPHERE_RADIUS_MM, sphere_centroid_lps, write_series
 
 from ctfix.ct.ingest import read_volume
 from ctfix.errors import InputError
-from dicom_series import SPHERE_CENTER_LPS, SPHERE_RADIUS_MM, sphere_centroid_lps, write_series
 
-SPHERE_VOLUME = 4.0 / 3.0 * np.pi * SPHERE_RADIUS_MM ** 3
+SPHERE_VOLUME = 4.0 / 3.0 * np.pi * SPHERE_RADIUS_MM**3
 
 
 def _check_sphere(volume, tol_mm=0.1, vol_tol=0.03):
@@ -27,8 +27,7 @@ def _dcm2niix(folder: Path, out: Path) -> list[Path]:
     if not exe.exists():
         pytest.skip("dcm2niix not installed")
     out.mkdir()
-    subprocess.run([str(exe), "-z", "y", "-f", "%s", "-o", str(out), str(folder)], check=True,
-                   capture_output=True)
+    subprocess.run([str(exe), "-z", "y", "-f", "%s", "-o", str(out), str(folder)], check=True, capture_output=True)
     return sorted(out.glob("*.nii.gz"))
 
 
@@ -135,8 +134,10 @@ def test_nifti_nrrd_mha_round_trip(tmp_path):
         np.testing.assert_allclose(w.affine, v.affine, atol=1e-4)
 
 
-@pytest.mark.parametrize("dtype, slope, inter", [("<i2", 1.0, 0.0), (">i2", 1.0, 0.0), ("<u2", 1.0, -1024.0),
-                                                 ("<f4", 0.5, -1000.0), (">f8", 2.0, 10.0)])
+@pytest.mark.parametrize(
+    "dtype, slope, inter",
+    [("<i2", 1.0, 0.0), (">i2", 1.0, 0.0), ("<u2", 1.0, -1024.0), ("<f4", 0.5, -1000.0), (">f8", 2.0, 10.0)],
+)
 def test_nifti_voxels_and_scaling_match_itk(tmp_path, dtype, slope, inter):
     # ctfix reads NIfTI voxels with nibabel and geometry with ITK: both must agree with
     # ITK's own reading of the file, whatever the stored type, byte order and scaling.

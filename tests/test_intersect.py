@@ -5,14 +5,19 @@ import pytest
 import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from oracle import crossing_pairs
 
 from ctfix.intersect import self_intersecting_pairs
-from oracle import crossing_pairs
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31), n_faces=st.integers(2, 40), n_vertices=st.integers(3, 30),
-       spread=st.sampled_from([1.0, 10.0, 1e3]), grid=st.booleans())
+@given(
+    seed=st.integers(0, 2**31),
+    n_faces=st.integers(2, 40),
+    n_vertices=st.integers(3, 30),
+    spread=st.sampled_from([1.0, 10.0, 1e3]),
+    grid=st.booleans(),
+)
 def test_random_meshes_match_exact_oracle(seed, n_faces, n_vertices, spread, grid):
     rng = np.random.default_rng(seed)
     # Shared vertices (folds around them count, touching there does not); on a coarse

@@ -16,15 +16,25 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ctfix.ct.deviation import surface_deviation
-from ctfix.ct.repair import (RepairParams, _accept, _decimate, _drop_duplicate_faces, _half_edges_paired,
-                             _Reference, _tidy_decimated, face_components, is_closed_manifold)
+from ctfix.ct.repair import (
+    RepairParams,
+    _accept,
+    _decimate,
+    _drop_duplicate_faces,
+    _half_edges_paired,
+    _Reference,
+    _tidy_decimated,
+    face_components,
+    is_closed_manifold,
+)
 from ctfix.ct.runs import label_runs, paint_components
 from ctfix.ct.surface import _uncross, marching_cubes_binary, refine_vertices, signed_volume, taubin_smooth
 from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh
 
 grids = st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)).flatmap(
-    lambda shape: arrays(np.bool_, shape))
+    lambda shape: arrays(np.bool_, shape)
+)
 
 
 @settings(max_examples=200, deadline=None)
@@ -58,7 +68,7 @@ def _box_mesh(n=1):
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2 ** 31 - 1), n_drop=st.integers(0, 3), n_flip=st.integers(0, 2))
+@given(seed=st.integers(0, 2**31 - 1), n_drop=st.integers(0, 3), n_flip=st.integers(0, 2))
 def test_half_edge_test_matches_trimesh(seed, n_drop, n_flip):
     rng = np.random.default_rng(seed)
     tm = trimesh.creation.icosphere(subdivisions=1)
@@ -71,7 +81,7 @@ def test_half_edge_test_matches_trimesh(seed, n_drop, n_flip):
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2 ** 31 - 1), n_faces=st.integers(1, 60), n_vertices=st.integers(3, 40))
+@given(seed=st.integers(0, 2**31 - 1), n_faces=st.integers(1, 60), n_vertices=st.integers(3, 40))
 def test_face_components_match_scipy(seed, n_faces, n_vertices):
     faces = np.random.default_rng(seed).integers(0, n_vertices, size=(n_faces, 3))
     n, labels = face_components(faces, n_vertices)
@@ -139,7 +149,7 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
     rng = np.random.default_rng(1)
     bumps = 1 + 0.05 * np.sin(3 * tm.vertices[:, 0] / 30) * np.cos(2 * tm.vertices[:, 1] / 30)
     raw = Mesh(tm.vertices * bumps[:, None] + rng.normal(scale=0.01, size=tm.vertices.shape), tm.faces)
-    whole = _tidy_decimated(_decimate(raw, 0.9, block_faces=10 ** 9))
+    whole = _tidy_decimated(_decimate(raw, 0.9, block_faces=10**9))
     slabs = _tidy_decimated(_decimate(raw, 0.9, block_faces=15_000))
     assert is_closed_manifold(slabs)
     assert 0.09 * raw.n_faces <= slabs.n_faces <= 0.12 * raw.n_faces

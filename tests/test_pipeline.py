@@ -4,21 +4,24 @@ import json
 from pathlib import Path
 
 import pytest
-
 from conftest import ROOT, run_cli
+
 from ctfix.errors import InputError
 from ctfix.pipeline.schema import load_pipeline
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[segment]\nmax_eror_mm = 0.2\n", "unknown key segment.max_eror_mm"),
-    ("[segmnt]\n", "unknown key segmnt"),
-    ("[segment]\nmax_error_mm = \"fine\"\n", "segment.max_error_mm must be float"),
-    ("[build]\nleaf_size = 0\n", "build.leaf_size = 0 is outside 1..1024"),
-    ("[evaluate]\nscenario = \"dance\"\n", "evaluate.scenario must be one of"),
-    ("stages = [\"build\"]\n", "stage build needs stage segment"),
-    ("[segment\n", "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[segment]\nmax_eror_mm = 0.2\n", "unknown key segment.max_eror_mm"),
+        ("[segmnt]\n", "unknown key segmnt"),
+        ('[segment]\nmax_error_mm = "fine"\n', "segment.max_error_mm must be float"),
+        ("[build]\nleaf_size = 0\n", "build.leaf_size = 0 is outside 1..1024"),
+        ('[evaluate]\nscenario = "dance"\n', "evaluate.scenario must be one of"),
+        ('stages = ["build"]\n', "stage build needs stage segment"),
+        ("[segment\n", "not valid TOML"),
+    ],
+)
 def test_bad_pipeline_files_name_the_key_and_file(tmp_path, text, message):
     path = tmp_path / "bad.toml"
     path.write_text(text)
@@ -39,13 +42,30 @@ def test_bundled_pipelines_are_valid():
 
 def test_run_end_to_end_and_resume(tmp_path, phantom_path):
     out = tmp_path / "run"
-    base = ["run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--json",
-            "--set", "evaluate.duration_s=0.3"]
+    base = [
+        "run",
+        ROOT / "pipelines" / "default.toml",
+        phantom_path,
+        "-o",
+        out,
+        "--json",
+        "--set",
+        "evaluate.duration_s=0.3",
+    ]
     first = json.loads(run_cli(*base, check=True).stdout)
     assert [v["status"] for v in first.values()] == ["ran"] * 4
-    for rel in ("segment/bone.stl", "segment/qa/axial.png", "segment/manifest.json", "build/tree.npz",
-                "register/T_mesh_from_points.json", "register/T_mesh_from_points.tfm", "register/residuals.png",
-                "evaluate/metrics.json", "evaluate/trajectory.npz", "evaluate/distance.png"):
+    for rel in (
+        "segment/bone.stl",
+        "segment/qa/axial.png",
+        "segment/manifest.json",
+        "build/tree.npz",
+        "register/T_mesh_from_points.json",
+        "register/T_mesh_from_points.tfm",
+        "register/residuals.png",
+        "evaluate/metrics.json",
+        "evaluate/trajectory.npz",
+        "evaluate/distance.png",
+    ):
         assert (out / rel).is_file(), rel
     for stage in ("segment", "build", "register", "evaluate"):
         assert len(json.loads((out / stage / "manifest.json").read_text())["stage_key"]) == 64
@@ -56,8 +76,12 @@ def test_run_end_to_end_and_resume(tmp_path, phantom_path):
     second = json.loads(run_cli(*base, check=True).stdout)
     assert [v["status"] for v in second.values()] == ["skipped"] * 4
     changed = json.loads(run_cli(*base[:-1], "evaluate.duration_s=0.4", check=True).stdout)
-    assert [changed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == \
-        ["skipped", "skipped", "skipped", "ran"]
+    assert [changed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == [
+        "skipped",
+        "skipped",
+        "skipped",
+        "ran",
+    ]
     forced = json.loads(run_cli(*base, "--force", check=True).stdout)
     assert [v["status"] for v in forced.values()] == ["ran"] * 4
 
@@ -70,8 +94,19 @@ def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path):
 
     out = tmp_path / "run"
     exe = Path(sys.executable).with_name("ctfix")
-    proc = subprocess.Popen([str(exe), "run", str(ROOT / "pipelines" / "default.toml"), str(phantom_path), "-o", str(out),
-                             "--set", "evaluate.duration_s=0.2", "-q"])
+    proc = subprocess.Popen(
+        [
+            str(exe),
+            "run",
+            str(ROOT / "pipelines" / "default.toml"),
+            str(phantom_path),
+            "-o",
+            str(out),
+            "--set",
+            "evaluate.duration_s=0.2",
+            "-q",
+        ]
+    )
     time.sleep(2.0)  # somewhere in the first stages
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -80,8 +115,19 @@ def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path):
     for stage, names in OUTPUTS.items():  # whatever is visible is complete
         if (out / stage / "manifest.json").exists():
             assert all((out / stage / n).exists() for n in names), stage
-    done = json.loads(run_cli("run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--set",
-                              "evaluate.duration_s=0.2", "--json", check=True).stdout)
+    done = json.loads(
+        run_cli(
+            "run",
+            ROOT / "pipelines" / "default.toml",
+            phantom_path,
+            "-o",
+            out,
+            "--set",
+            "evaluate.duration_s=0.2",
+            "--json",
+            check=True,
+        ).stdout
+    )
     assert all(v["status"] in ("ran", "skipped") for v in done.values())
     assert (out / "evaluate" / "metrics.json").is_file() and (out / "report.html").is_file()
     assert not [p for p in out.rglob(".*.tmp*")]  # the killed run's staging is gone
@@ -91,8 +137,17 @@ def test_a_failing_stage_keeps_the_finished_ones_and_resumes(tmp_path, phantom_p
     out = tmp_path / "run"
     far = tmp_path / "far.csv"
     far.write_text("x,y,z\n" + "\n".join(f"{500 + i},{i % 7},{i % 5}" for i in range(50)) + "\n")
-    base = ["run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--set",
-            "evaluate.duration_s=0.3", "--set", "register.method=\"icp\""]
+    base = [
+        "run",
+        ROOT / "pipelines" / "default.toml",
+        phantom_path,
+        "-o",
+        out,
+        "--set",
+        "evaluate.duration_s=0.3",
+        "--set",
+        'register.method="icp"',
+    ]
     proc = run_cli(*base, "--points", far)
     assert proc.returncode != 0 and "registration failed" in proc.stderr
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
@@ -100,8 +155,12 @@ def test_a_failing_stage_keeps_the_finished_ones_and_resumes(tmp_path, phantom_p
     assert not (out / "register" / "T_mesh_from_points.json").exists()
     assert not (out / "evaluate").exists()
     resumed = json.loads(run_cli(*base, "--json", check=True).stdout)
-    assert [resumed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == \
-        ["skipped", "skipped", "ran", "ran"]
+    assert [resumed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == [
+        "skipped",
+        "skipped",
+        "ran",
+        "ran",
+    ]
 
 
 def _chromium():
@@ -115,18 +174,44 @@ def test_report_loads_in_headless_chromium_with_its_images(tmp_path, phantom_pat
     import subprocess
 
     out = tmp_path / "run"
-    run_cli("run", ROOT / "pipelines" / "default.toml", phantom_path, "-o", out, "--set", "evaluate.duration_s=0.2",
-            "-q", check=True)
+    run_cli(
+        "run",
+        ROOT / "pipelines" / "default.toml",
+        phantom_path,
+        "-o",
+        out,
+        "--set",
+        "evaluate.duration_s=0.2",
+        "-q",
+        check=True,
+    )
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") >= 8 and "http://" not in page and "https://" not in page
     exe = _chromium()
     if exe is None:
         pytest.skip("Debian's chromium is not installed (scripts/bootstrap.sh installs it as root)")
-    proc = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                           f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr", "--v=0",
-                           "--virtual-time-budget=5000", "--dump-dom", (out / "report.html").as_uri()],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            exe,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--enable-logging=stderr",
+            "--v=0",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            (out / "report.html").as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     ok = re.search(r'data-images-ok="(\d+)/(\d+)"', proc.stdout)
     assert ok and ok.group(1) == ok.group(2) and int(ok.group(2)) >= 8, proc.stdout[-500:]

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import run_cli
+
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.mesh import load_mesh
@@ -82,8 +82,13 @@ def test_any_rotation_with_fiducials(skull):
     medians = []
     for seed in range(5, 10):
         scan = simulate_scan(mesh, rotation_deg=None, seed=seed)
-        reg = register(tree, scan.points, fiducials_mesh=scan.fiducials_mesh,
-                       fiducials_points=scan.fiducials_points, targets_mesh=scan.targets_mesh)
+        reg = register(
+            tree,
+            scan.points,
+            fiducials_mesh=scan.fiducials_mesh,
+            fiducials_points=scan.fiducials_points,
+            targets_mesh=scan.targets_mesh,
+        )
         assert reg.passed and reg.method == "fiducials+icp"
         e = tre(reg.T_mesh_from_points, scan.T_points_from_mesh, scan.targets_mesh)
         assert e.max() < 0.5
@@ -100,12 +105,15 @@ def test_non_overlapping_cloud_fails_the_verdict(skull):
     assert not reg.passed and any("within" in r for r in reg.reasons)
 
 
-@pytest.mark.parametrize("points, message", [
-    (np.zeros((0, 3)), "at least 3"),
-    (np.zeros((1, 3)), "at least 3"),
-    (np.array([[0, 0, np.nan], [1, 0, 0], [0, 1, 0]]), "NaN"),
-    (np.ones((10, 3)), "coincide"),
-])
+@pytest.mark.parametrize(
+    "points, message",
+    [
+        (np.zeros((0, 3)), "at least 3"),
+        (np.zeros((1, 3)), "at least 3"),
+        (np.array([[0, 0, np.nan], [1, 0, 0], [0, 1, 0]]), "NaN"),
+        (np.ones((10, 3)), "coincide"),
+    ],
+)
 def test_bad_clouds(skull, points, message):
     _, tree = skull
     with pytest.raises(InputError, match=message):
@@ -119,11 +127,14 @@ def test_points_in_metres_are_detected(skull):
         register(tree, scan.points / 1000.0)
 
 
-@pytest.mark.parametrize("fid, message", [
-    (np.array([[0, 0, 0], [10, 0, 0.0]]), "at least 3"),
-    (np.array([[0, 0, 0], [10, 0, 0], [20, 0, 0.0]]), "collinear"),
-    (np.array([[0, 0, 0], [0, 0, 0], [0, 10, 0.0]]), "coincide"),
-])
+@pytest.mark.parametrize(
+    "fid, message",
+    [
+        (np.array([[0, 0, 0], [10, 0, 0.0]]), "at least 3"),
+        (np.array([[0, 0, 0], [10, 0, 0], [20, 0, 0.0]]), "collinear"),
+        (np.array([[0, 0, 0], [0, 0, 0], [0, 10, 0.0]]), "coincide"),
+    ],
+)
 def test_bad_fiducial_configurations(fid, message):
     with pytest.raises(InputError, match=message):
         check_fiducials(fid)
@@ -147,29 +158,49 @@ def test_point_and_fiducial_formats(tmp_path):
     (tmp_path / "f.fcsv").write_text(
         "# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n"
         "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID\n"
-        "1,1,2,3,0,0,0,1,1,1,0,A,,\n2,4,5,6,0,0,0,1,1,1,0,B,,\n")
-    (tmp_path / "f.mrk.json").write_text(json.dumps({"markups": [{"coordinateSystem": "RAS", "controlPoints": [
-        {"label": "A", "position": [-1, -2, 3]}, {"label": "B", "position": [-4, -5, 6]}]}]}))
+        "1,1,2,3,0,0,0,1,1,1,0,A,,\n2,4,5,6,0,0,0,1,1,1,0,B,,\n"
+    )
+    (tmp_path / "f.mrk.json").write_text(
+        json.dumps(
+            {
+                "markups": [
+                    {
+                        "coordinateSystem": "RAS",
+                        "controlPoints": [
+                            {"label": "A", "position": [-1, -2, 3]},
+                            {"label": "B", "position": [-4, -5, 6]},
+                        ],
+                    }
+                ]
+            }
+        )
+    )
     f1, f2 = read_fiducials(tmp_path / "f.fcsv"), read_fiducials(tmp_path / "f.mrk.json")
     np.testing.assert_allclose(f1["A"], f2["A"])  # RAS converted to LPS
     (tmp_path / "bad.csv").write_text("x,y,z\n1,2,3\n4,oops,6\n")
     with pytest.raises(InputError, match="not numeric"):
         read_points(tmp_path / "bad.csv")
-    (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
-                                        "property float y\nproperty float z\nend_header\n")
+    (tmp_path / "empty.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     with pytest.raises(InputError, match="no points"):
         read_points(tmp_path / "empty.ply")
 
 
 def test_cli_bad_mesh_is_one_line(tmp_path):
     bad = tmp_path / "oob.ply"
-    bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                   "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
-                   "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    bad.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n"
+    )
     pts = tmp_path / "p.csv"
     pts.write_text("1,2,3\n4,5,6\n7,8,9\n")
-    for args in (["register", bad, pts, "-o", tmp_path / "r"], ["build", bad, "-o", tmp_path / "t.npz"],
-                 ["simulate", bad, "-o", tmp_path / "s"]):
+    for args in (
+        ["register", bad, pts, "-o", tmp_path / "r"],
+        ["build", bad, "-o", tmp_path / "t.npz"],
+        ["simulate", bad, "-o", tmp_path / "s"],
+    ):
         proc = run_cli(*args)
         assert proc.returncode != 0 and proc.stderr.count("\n") == 1, proc.stderr
         assert "oob.ply" in proc.stderr and "outside the 3 vertices" in proc.stderr
@@ -190,12 +221,28 @@ def test_itk_transform_round_trip(tmp_path):
 def test_cli_phantom_scan_and_register(tmp_path, segmented_phantom):
     out, _ = segmented_phantom
     pts = tmp_path / "scan" / "points.ply"
-    run_cli("phantom-scan", out / "bone.ply", "-o", pts, "--rotation-deg", "40", "--outliers", "0.05",
-            "--seed", "3", check=True)
+    run_cli(
+        "phantom-scan",
+        out / "bone.ply",
+        "-o",
+        pts,
+        "--rotation-deg",
+        "40",
+        "--outliers",
+        "0.05",
+        "--seed",
+        "3",
+        check=True,
+    )
     reg_dir = tmp_path / "reg"
     run_cli("register", out / "bone.ply", pts, "-o", reg_dir, check=True)
-    for name in ("T_mesh_from_points.json", "T_mesh_from_points.tfm", "registered_points.ply", "residuals.png",
-                 "manifest.json"):
+    for name in (
+        "T_mesh_from_points.json",
+        "T_mesh_from_points.tfm",
+        "registered_points.ply",
+        "residuals.png",
+        "manifest.json",
+    ):
         assert (reg_dir / name).is_file(), name
     T = load_json(reg_dir / "T_mesh_from_points.json")
     truth = load_json(tmp_path / "scan" / "points.truth.json")

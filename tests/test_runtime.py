@@ -32,7 +32,8 @@ def notch():
     import manifold3d as m3
 
     body = m3.Manifold.cube([40.0, 40.0, 20.0], center=True) - m3.Manifold.cube([20.0, 20.0, 20.0]).translate(
-        [0.0, 0.0, -10.0])
+        [0.0, 0.0, -10.0]
+    )
     return _manifold_mesh(body)
 
 
@@ -100,8 +101,9 @@ def _push(tree, start, target, speed, duration=0.4, radius=0.0, solver="daqp"):
     return simulate(tree, SimConfig(duration_s=duration), control=control, scenario=scenario)
 
 
-surface_targets = st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(5.0, 50.0),
-                            st.sampled_from([0.0, 0.5, 1.5]))
+surface_targets = st.tuples(
+    st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(5.0, 50.0), st.sampled_from([0.0, 0.5, 1.5])
+)
 
 
 @pytest.mark.parametrize("name", ["cube", "notch"])

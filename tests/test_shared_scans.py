@@ -4,17 +4,20 @@ default pipeline end to end."""
 import json
 
 import pytest
-
 from conftest import ROOT, run_cli
+
 from ctfix.ct.repair import is_closed_manifold
 from ctfix.mesh import load_mesh
 
 
-@pytest.mark.parametrize("name, min_cm3, max_cm3", [
-    ("head_ct.nii.gz", 150, 1500),      # adult skull and facial bones
-    ("pelvis_ct.nii.gz", 250, 4000),    # lumbar spine, pelvis, femoral heads (3 mm voxels)
-    ("phantom_head_dicom", 50, 2000),   # skull-like shell of the head phantom
-])
+@pytest.mark.parametrize(
+    "name, min_cm3, max_cm3",
+    [
+        ("head_ct.nii.gz", 150, 1500),  # adult skull and facial bones
+        ("pelvis_ct.nii.gz", 250, 4000),  # lumbar spine, pelvis, femoral heads (3 mm voxels)
+        ("phantom_head_dicom", 50, 2000),  # skull-like shell of the head phantom
+    ],
+)
 def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3):
     out = tmp_path / "out"
     run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", check=True)
@@ -33,8 +36,17 @@ def test_default_pipeline_runs_to_the_end_on_the_real_head_ct(shared_data, tmp_p
     # Its simulated scan (seed 0, 30 degrees) left plain ICP 13 degrees off; the
     # restarts of a failed local answer register it.
     out = tmp_path / "run"
-    run_cli("run", ROOT / "pipelines" / "default.toml", shared_data / "ct" / "head_ct.nii.gz", "-o", out,
-            "--set", "evaluate.duration_s=0.5", "-q", check=True)
+    run_cli(
+        "run",
+        ROOT / "pipelines" / "default.toml",
+        shared_data / "ct" / "head_ct.nii.gz",
+        "-o",
+        out,
+        "--set",
+        "evaluate.duration_s=0.5",
+        "-q",
+        check=True,
+    )
     reg = json.loads((out / "register" / "manifest.json").read_text())["metrics"]
     assert reg["passed"], reg["reasons"]
     metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
@@ -47,8 +59,15 @@ def test_unsmoothed_mesh_keeps_the_fixture_working_on_the_real_head_ct(shared_da
     # surface; at a fold the tip, outside, read -0.5 mm and the fixture held for 1,185
     # of 3,000 ticks of the slide simulation.
     out = tmp_path / "run"
-    run_cli("run", ROOT / "pipelines" / "temporal_bone.toml", shared_data / "ct" / "head_ct.nii.gz", "-o", out,
-            "-q", check=True)
+    run_cli(
+        "run",
+        ROOT / "pipelines" / "temporal_bone.toml",
+        shared_data / "ct" / "head_ct.nii.gz",
+        "-o",
+        out,
+        "-q",
+        check=True,
+    )
     metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
     assert metrics["fail_safe_stops"] == 0
     assert metrics["penetration_mm"]["max"] < 0.05

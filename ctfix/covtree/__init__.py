@@ -10,5 +10,12 @@ no allocation inside the kernels.
 from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
 from ctfix.covtree.tree import ClosestPoint, CovarianceTree, Features
 
-__all__ = ["CovarianceTree", "ClosestPoint", "Features", "MeshTopology",
-           "FEATURE_FACE", "FEATURE_EDGE", "FEATURE_VERTEX"]
+__all__ = [
+    "CovarianceTree",
+    "ClosestPoint",
+    "Features",
+    "MeshTopology",
+    "FEATURE_FACE",
+    "FEATURE_EDGE",
+    "FEATURE_VERTEX",
+]

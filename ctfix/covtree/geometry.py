@@ -41,8 +41,9 @@ def _degenerate_triangle(px, py, pz, t, s):
     region = REGION_V0
     for k in range(3):
         a, b = k, (k + 1) % 3
-        u, x, y, z = _segment(px, py, pz, t[3 * a, s], t[3 * a + 1, s], t[3 * a + 2, s], t[3 * b, s], t[3 * b + 1, s],
-                              t[3 * b + 2, s])
+        u, x, y, z = _segment(
+            px, py, pz, t[3 * a, s], t[3 * a + 1, s], t[3 * a + 2, s], t[3 * b, s], t[3 * b + 1, s], t[3 * b + 2, s]
+        )
         d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
         if d2 < best:
             best, cx, cy, cz = d2, x, y, z
@@ -119,8 +120,12 @@ def closest_on_triangle(px, py, pz, t, s):
 @njit(cache=True, inline="always")
 def _take(holds, nv, nw, den, region, state):
     """``(nv, nw, den, region)`` if ``holds``, else ``state``: a select, not a branch."""
-    return ((nv if holds else state[0]), (nw if holds else state[1]), (den if holds else state[2]),
-            (region if holds else state[3]))
+    return (
+        (nv if holds else state[0]),
+        (nw if holds else state[1]),
+        (den if holds else state[2]),
+        (region if holds else state[3]),
+    )
 
 
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
@@ -169,8 +174,7 @@ def closest_on_triangles(px, py, pz, t, s0, s1, out):
         # The point is a + (nv ab + nw ac) / den. Ericson's tests are applied last to
         # first, so the first that holds decides.
         state = (vb, vc, va + vb + vc, REGION_FACE)
-        state = _take((va <= 0.0) & (d4 >= d3) & (d5 >= d6), d5 - d6, d4 - d3, (d4 - d3) + (d5 - d6), REGION_E12,
-                      state)
+        state = _take((va <= 0.0) & (d4 >= d3) & (d5 >= d6), d5 - d6, d4 - d3, (d4 - d3) + (d5 - d6), REGION_E12, state)
         state = _take((vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0), 0.0, d2, d2 - d6, REGION_E20, state)
         state = _take((d6 >= 0.0) & (d5 <= d6), 0.0, 1.0, 1.0, REGION_V2, state)
         state = _take((vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0), d1, 0.0, d1 - d3, REGION_E01, state)

@@ -122,8 +122,9 @@ def closest_points_kernel(points, warm, nodes_f, nodes_i, tri, tri_feat, feat_no
     row = np.empty(8)
     for k in range(points.shape[0]):
         start = warm[k] if warm[k] >= 0 else previous
-        slot, region, feature = closest_point_kernel(points[k, 0], points[k, 1], points[k, 2], start, nodes_f,
-                                                     nodes_i, tri, tri_feat, feat_normals, stack, row)
+        slot, region, feature = closest_point_kernel(
+            points[k, 0], points[k, 1], points[k, 2], start, nodes_f, nodes_i, tri, tri_feat, feat_normals, stack, row
+        )
         out_f[k] = row
         out_i[k, 0], out_i[k, 1], out_i[k, 2] = slot, region, feature
         previous = slot
@@ -190,8 +191,11 @@ def _scan_run(px, py, pz, radius, hx, hy, hz, start, end, tri, tri_feat, seen, s
             if radius >= 0.0:
                 near = scratch[3 * RUN + k] <= radius
             else:
-                near = ((abs(px - scratch[k]) <= hx) & (abs(py - scratch[RUN + k]) <= hy)
-                        & (abs(pz - scratch[2 * RUN + k]) <= hz))
+                near = (
+                    (abs(px - scratch[k]) <= hx)
+                    & (abs(py - scratch[RUN + k]) <= hy)
+                    & (abs(pz - scratch[2 * RUN + k]) <= hz)
+                )
             if not near:
                 continue
             feature = np.uint64(tri_feat[s, np.uint64(region)])
@@ -233,8 +237,27 @@ def _finish_rows(px, py, pz, count, feat_normals, offsets, perm, seen, out_f, ou
 
 
 @njit(cache=True)
-def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_feat, feat_normals,
-                    offsets, perm, stack, seen, scratch, out_f, out_i):
+def features_kernel(
+    px,
+    py,
+    pz,
+    radius,
+    hx,
+    hy,
+    hz,
+    nodes_f,
+    nodes_i,
+    tri,
+    tri_feat,
+    feat_normals,
+    offsets,
+    perm,
+    stack,
+    seen,
+    scratch,
+    out_f,
+    out_i,
+):
     """Every feature whose closest point to p lies within a ball or an axis-aligned box.
 
     Each triangle near p contributes the feature holding its closest point to p; a
@@ -287,10 +310,12 @@ def features_kernel(px, py, pz, radius, hx, hy, hz, nodes_f, nodes_i, tri, tri_f
         elif start == run_end:
             run_end = end
         else:
-            count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, seen, scratch,
-                              out_f, out_i, count)
+            count = _scan_run(
+                px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, seen, scratch, out_f, out_i, count
+            )
             run_start, run_end = start, end
-    count = _scan_run(px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, seen, scratch, out_f, out_i,
-                      count)
+    count = _scan_run(
+        px, py, pz, radius, hx, hy, hz, run_start, run_end, tri, tri_feat, seen, scratch, out_f, out_i, count
+    )
     _finish_rows(px, py, pz, count, feat_normals, offsets, perm, seen, out_f, out_i)
     return count

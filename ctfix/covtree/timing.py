@@ -25,7 +25,7 @@ def surface_trajectory(mesh: Mesh, n: int, offset_mm: float = 1.0, seed: int = 0
     centroids = tri.mean(axis=1)
     # Walk from centroid to nearby centroid: the path stays on the surface and moves a
     # fraction of a millimetre per tick, like a tool tip at 1 kHz.
-    order = np.argsort(np.linalg.norm(centroids - centroids[start], axis=1))[:max(n // 10, 2)]
+    order = np.argsort(np.linalg.norm(centroids - centroids[start], axis=1))[: max(n // 10, 2)]
     anchors = centroids[order] + offset_mm * normals[order]
     t = np.linspace(0, len(anchors) - 1, n)
     i = np.minimum(t.astype(int), len(anchors) - 2)
@@ -60,8 +60,17 @@ def build_and_time(mesh: Mesh, leaf_size: int = 4, n_queries: int = 2000, source
         f = tree.features_within(p, 5.0)
         feats.append(time.perf_counter() - t)
         counts.append(len(f))
-    report = {"faces": mesh.n_faces, "nodes": tree.n_nodes, "depth": tree.depth, "build_s": build_s,
-              "leaf_size": leaf_size, "watertight": tree.watertight, "inside_out": tree.inside_out,
-              "signed_volume_mm3": tree.topology.signed_volume_mm3, "closest_us": _stats_us(closest),
-              "features_us": _stats_us(feats), "features_median_count": float(np.median(counts))}
+    report = {
+        "faces": mesh.n_faces,
+        "nodes": tree.n_nodes,
+        "depth": tree.depth,
+        "build_s": build_s,
+        "leaf_size": leaf_size,
+        "watertight": tree.watertight,
+        "inside_out": tree.inside_out,
+        "signed_volume_mm3": tree.topology.signed_volume_mm3,
+        "closest_us": _stats_us(closest),
+        "features_us": _stats_us(feats),
+        "features_median_count": float(np.median(counts)),
+    }
     return tree, report

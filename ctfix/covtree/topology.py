@@ -80,15 +80,15 @@ class MeshTopology:
 
     @property
     def face_normals(self) -> np.ndarray:
-        return self.feature_normals[:self.n_faces]
+        return self.feature_normals[: self.n_faces]
 
     @property
     def edge_normals(self) -> np.ndarray:
-        return self.feature_normals[self.n_faces:self.n_faces + self.n_edges]
+        return self.feature_normals[self.n_faces : self.n_faces + self.n_edges]
 
     @property
     def vertex_normals(self) -> np.ndarray:
-        return self.feature_normals[self.n_faces + self.n_edges:]
+        return self.feature_normals[self.n_faces + self.n_edges :]
 
     def global_feature_id(self, kind: np.ndarray, local_id: np.ndarray) -> np.ndarray:
         offsets = np.array([0, self.n_faces, self.n_faces + self.n_edges])
@@ -99,13 +99,20 @@ class MeshTopology:
         """Compute the topology of a validated mesh (see ``CovarianceTree.build``)."""
         vertices = np.ascontiguousarray(vertices, np.float64)
         faces = np.ascontiguousarray(faces, np.int64)
-        (edges, face_edges, edge_faces, edge_face_count, normals, degenerate, duplicate,
-         watertight, volume) = _topology_kernel(vertices, faces, DEGENERATE_AREA2)
-        return cls(edges=edges, face_edges=face_edges, edge_faces=edge_faces,
-                   edge_face_count=edge_face_count, feature_normals=normals,
-                   degenerate_faces=np.flatnonzero(degenerate),
-                   duplicate_faces=np.flatnonzero(duplicate), watertight=bool(watertight),
-                   signed_volume_mm3=float(volume))
+        (edges, face_edges, edge_faces, edge_face_count, normals, degenerate, duplicate, watertight, volume) = (
+            _topology_kernel(vertices, faces, DEGENERATE_AREA2)
+        )
+        return cls(
+            edges=edges,
+            face_edges=face_edges,
+            edge_faces=edge_faces,
+            edge_face_count=edge_face_count,
+            feature_normals=normals,
+            degenerate_faces=np.flatnonzero(degenerate),
+            duplicate_faces=np.flatnonzero(duplicate),
+            watertight=bool(watertight),
+            signed_volume_mm3=float(volume),
+        )
 
 
 @njit(cache=True)
@@ -158,8 +165,8 @@ def _topology_kernel(vertices, faces, degenerate_area2):
     # One array of normals by global feature id: faces, then edges, then vertices.
     normals = np.zeros((m + e + n, 3))
     face_normals = normals[:m]
-    edge_normals = normals[m:m + e]
-    vertex_normals = normals[m + e:]
+    edge_normals = normals[m : m + e]
+    vertex_normals = normals[m + e :]
     degenerate = np.zeros(m, np.bool_)
     volume6 = 0.0  # six times the enclosed volume, as tetrahedra from vertex 0 (not the
     # origin: far-off coordinates would cancel digits)
@@ -168,8 +175,11 @@ def _topology_kernel(vertices, faces, degenerate_area2):
         ux, uy, uz = vertices[b, 0] - vertices[a, 0], vertices[b, 1] - vertices[a, 1], vertices[b, 2] - vertices[a, 2]
         wx, wy, wz = vertices[c, 0] - vertices[a, 0], vertices[c, 1] - vertices[a, 1], vertices[c, 2] - vertices[a, 2]
         nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
-        volume6 += ((vertices[a, 0] - vertices[0, 0]) * nx + (vertices[a, 1] - vertices[0, 1]) * ny
-                    + (vertices[a, 2] - vertices[0, 2]) * nz)
+        volume6 += (
+            (vertices[a, 0] - vertices[0, 0]) * nx
+            + (vertices[a, 1] - vertices[0, 1]) * ny
+            + (vertices[a, 2] - vertices[0, 2]) * nz
+        )
         a2 = nx * nx + ny * ny + nz * nz
         if a2 <= degenerate_area2:
             degenerate[f] = True
@@ -180,8 +190,16 @@ def _topology_kernel(vertices, faces, degenerate_area2):
         # Angle-weighted vertex pseudonormals (Baerentzen and Aanaes 2005).
         for k in range(3):
             v0, v1, v2 = faces[f, k], faces[f, (k + 1) % 3], faces[f, (k + 2) % 3]
-            px, py, pz = vertices[v1, 0] - vertices[v0, 0], vertices[v1, 1] - vertices[v0, 1], vertices[v1, 2] - vertices[v0, 2]
-            qx, qy, qz = vertices[v2, 0] - vertices[v0, 0], vertices[v2, 1] - vertices[v0, 1], vertices[v2, 2] - vertices[v0, 2]
+            px, py, pz = (
+                vertices[v1, 0] - vertices[v0, 0],
+                vertices[v1, 1] - vertices[v0, 1],
+                vertices[v1, 2] - vertices[v0, 2],
+            )
+            qx, qy, qz = (
+                vertices[v2, 0] - vertices[v0, 0],
+                vertices[v2, 1] - vertices[v0, 1],
+                vertices[v2, 2] - vertices[v0, 2],
+            )
             den = np.sqrt((px * px + py * py + pz * pz) * (qx * qx + qy * qy + qz * qz))
             cosang = (px * qx + py * qy + pz * qz) / den if den > 0 else 1.0
             ang = np.arccos(min(max(cosang, -1.0), 1.0))
@@ -233,5 +251,4 @@ def _topology_kernel(vertices, faces, degenerate_area2):
                 if fkeys[forder[u], 2] == fkeys[forder[w], 2]:
                     duplicate[max(forder[u], forder[w])] = True
         i = j
-    return (edges, face_edges, edge_faces, edge_face_count, normals, degenerate, duplicate, watertight,
-            volume6 / 6.0)
+    return (edges, face_edges, edge_faces, edge_face_count, normals, degenerate, duplicate, watertight, volume6 / 6.0)

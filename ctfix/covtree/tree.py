@@ -12,8 +12,13 @@ import numpy as np
 
 from ctfix.atomic import atomic_file
 from ctfix.covtree.build import build_tree, slot_features
-from ctfix.covtree.query import (closest_point_kernel, closest_points_kernel, feature_outputs, feature_workspace,
-                                 features_kernel)
+from ctfix.covtree.query import (
+    closest_point_kernel,
+    closest_points_kernel,
+    feature_outputs,
+    feature_workspace,
+    features_kernel,
+)
 from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
 from ctfix.errors import InputError
 from ctfix.mesh import Mesh, validate_mesh
@@ -90,8 +95,18 @@ class CovarianceTree:
     but signed distances are ``nan``.
     """
 
-    def __init__(self, mesh: Mesh, topology: MeshTopology, nodes_f, nodes_i, perm, depth: int,
-                 params: BuildParams, mesh_sha256: str, tri_slots: np.ndarray | None = None):
+    def __init__(
+        self,
+        mesh: Mesh,
+        topology: MeshTopology,
+        nodes_f,
+        nodes_i,
+        perm,
+        depth: int,
+        params: BuildParams,
+        mesh_sha256: str,
+        tri_slots: np.ndarray | None = None,
+    ):
         self.mesh = mesh
         self.topology = topology
         self.nodes_f, self.nodes_i, self.perm = nodes_f, nodes_i, perm
@@ -109,8 +124,18 @@ class CovarianceTree:
         self._out = np.zeros(8)
         self._seen, self._scratch = feature_workspace(m + e + topology.n_vertices)
         # The features kernel's array arguments in its order, all but the outputs.
-        self._feature_args = (self.nodes_f, self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
-                              self._offsets, self.perm, self._stack, self._seen, self._scratch)
+        self._feature_args = (
+            self.nodes_f,
+            self.nodes_i,
+            self._tri,
+            self._tri_feat,
+            self._feat_normals,
+            self._offsets,
+            self.perm,
+            self._stack,
+            self._seen,
+            self._scratch,
+        )
         self._feature_capacity = 256  # doubled past the largest result so far
         self._warm = -1
         self._watertight = topology.watertight
@@ -174,9 +199,19 @@ class CovarianceTree:
             control ticks); the answer is exact either way.
         """
         x, y, z = float(p[0]), float(p[1]), float(p[2])
-        slot, _, feature = closest_point_kernel(x, y, z, self._warm if warm_start else -1, self.nodes_f,
-                                                self.nodes_i, self._tri, self._tri_feat, self._feat_normals,
-                                                self._stack, self._out)
+        slot, _, feature = closest_point_kernel(
+            x,
+            y,
+            z,
+            self._warm if warm_start else -1,
+            self.nodes_f,
+            self.nodes_i,
+            self._tri,
+            self._tri_feat,
+            self._feat_normals,
+            self._stack,
+            self._out,
+        )
         self._warm = slot
         out = self._out.copy()  # one copy; point and normal are views of it
         kind, local = self._split_feature(feature)
@@ -209,16 +244,32 @@ class CovarianceTree:
         out_i = np.empty((len(pts), 3), np.int64)
         warm = np.full(len(pts), -1, np.int64) if warm_slots is None else warm_slots
         if len(pts):
-            closest_points_kernel(pts, warm, self.nodes_f, self.nodes_i, self._tri, self._tri_feat,
-                                  self._feat_normals, self._stack, out_f, out_i)
+            closest_points_kernel(
+                pts,
+                warm,
+                self.nodes_f,
+                self.nodes_i,
+                self._tri,
+                self._tri_feat,
+                self._feat_normals,
+                self._stack,
+                out_f,
+                out_i,
+            )
         if warm_slots is not None:
             warm_slots[:] = out_i[:, 0]
         feature = out_i[:, 2]
         kind = np.searchsorted(self._offsets, feature, side="right") - 1
         signed = out_f[:, 4] if self.topology.watertight else np.full(len(pts), np.nan)
-        return {"point": out_f[:, :3], "distance": out_f[:, 3], "signed_distance": signed,
-                "face": self.perm[out_i[:, 0]], "kind": kind, "feature_id": feature - self._offsets[kind],
-                "normal": out_f[:, 5:8]}
+        return {
+            "point": out_f[:, :3],
+            "distance": out_f[:, 3],
+            "signed_distance": signed,
+            "face": self.perm[out_i[:, 0]],
+            "kind": kind,
+            "feature_id": feature - self._offsets[kind],
+            "normal": out_f[:, 5:8],
+        }
 
     def _features(self, p, radius: float, hx: float, hy: float, hz: float) -> Features:
         # A control loop calls this every tick: the kernel writes into new buffers that
@@ -232,8 +283,9 @@ class CovarianceTree:
             self._feature_capacity = 2 * n
         if 4 * n < self._feature_capacity:  # do not keep a much larger buffer alive
             f, i = f[:n].copy(), i[:n].copy()
-        return Features(kind=i[:n, 1], feature_id=i[:n, 2], face=i[:n, 3], point=f[:n, :3], distance=f[:n, 3],
-                        normal=f[:n, 4:7])
+        return Features(
+            kind=i[:n, 1], feature_id=i[:n, 2], face=i[:n, 3], point=f[:n, :3], distance=f[:n, 3], normal=f[:n, 4:7]
+        )
 
     def features_within(self, p, radius: float) -> Features:
         """Every feature whose closest point to ``p`` is within ``radius`` mm."""
@@ -257,13 +309,25 @@ class CovarianceTree:
         loading it against a separate mesh file still checks that mesh's hash.
         """
         path = Path(path)
-        header = {"format_version": FORMAT_VERSION, "mesh_sha256": self.mesh_sha256,
-                  "build": asdict(self.params), "depth": self.depth,
-                  "n_faces": self.topology.n_faces, "n_vertices": self.topology.n_vertices}
+        header = {
+            "format_version": FORMAT_VERSION,
+            "mesh_sha256": self.mesh_sha256,
+            "build": asdict(self.params),
+            "depth": self.depth,
+            "n_faces": self.topology.n_faces,
+            "n_vertices": self.topology.n_vertices,
+        }
         with atomic_file(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, header=np.array(json.dumps(header)), nodes_f=self.nodes_f, nodes_i=self.nodes_i,
-                         perm=self.perm, vertices=self.mesh.vertices, faces=self.mesh.faces)
+                np.savez(
+                    fh,
+                    header=np.array(json.dumps(header)),
+                    nodes_f=self.nodes_f,
+                    nodes_i=self.nodes_i,
+                    perm=self.perm,
+                    vertices=self.mesh.vertices,
+                    faces=self.mesh.faces,
+                )
         return path
 
     @classmethod
@@ -291,12 +355,20 @@ class CovarianceTree:
             raise InputError(path, f"tree format {header.get('format_version')} is not {FORMAT_VERSION}")
         digest = mesh.sha256()
         if digest != header["mesh_sha256"]:
-            raise InputError(path, f"tree was built for mesh {header['mesh_sha256'][:12]}..., "
-                                   f"not this mesh ({digest[:12]}...)")
+            raise InputError(
+                path, f"tree was built for mesh {header['mesh_sha256'][:12]}..., not this mesh ({digest[:12]}...)"
+            )
         validate_mesh(mesh, path)
         topology = MeshTopology.from_mesh(mesh.vertices, mesh.faces)
         return cls(mesh, topology, nodes_f, nodes_i, perm, header["depth"], BuildParams(**header["build"]), digest)
 
 
-__all__ = ["CovarianceTree", "ClosestPoint", "Features", "BuildParams",
-           "FEATURE_FACE", "FEATURE_EDGE", "FEATURE_VERTEX"]
+__all__ = [
+    "CovarianceTree",
+    "ClosestPoint",
+    "Features",
+    "BuildParams",
+    "FEATURE_FACE",
+    "FEATURE_EDGE",
+    "FEATURE_VERTEX",
+]

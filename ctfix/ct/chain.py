@@ -48,8 +48,12 @@ class ChainConfig:
 STEPS = ("ingest", "segment", "surface", "repair", "qa", "write")
 
 
-def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: ChainConfig = ChainConfig(),
-              progress: Progress | None = None) -> Manifest:
+def run_chain(
+    input_path: str | os.PathLike,
+    outdir: str | os.PathLike,
+    config: ChainConfig = ChainConfig(),
+    progress: Progress | None = None,
+) -> Manifest:
     """Run CT to repaired bone mesh and write every output into ``outdir``.
 
     Writes ``bone.stl``, ``bone.ply``, ``mask.nii.gz``, ``qa/{axial,coronal,sagittal}.png``
@@ -83,9 +87,12 @@ def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: 
     manifest.add_input("ct", input_path)
     manifest.warnings.extend(volume.warnings)
     manifest.metrics["volume"] = {
-        "shape_ijk": list(volume.shape_ijk), "spacing_mm": volume.spacing_mm.tolist(),
-        "affine_ijk_to_lps": volume.affine.tolist(), "gantry_tilt_deg": volume.meta.get("gantry_tilt_deg"),
-        "resampled": volume.meta.get("resampled"), "series_uid": volume.meta.get("series_uid"),
+        "shape_ijk": list(volume.shape_ijk),
+        "spacing_mm": volume.spacing_mm.tolist(),
+        "affine_ijk_to_lps": volume.affine.tolist(),
+        "gantry_tilt_deg": volume.meta.get("gantry_tilt_deg"),
+        "resampled": volume.meta.get("resampled"),
+        "series_uid": volume.meta.get("series_uid"),
         "hu_range": [int(volume.hu.min()), int(volume.hu.max())],
     }
     notify("segment")
@@ -120,9 +127,12 @@ def run_chain(input_path: str | os.PathLike, outdir: str | os.PathLike, config: 
             save_mesh(mesh, tmp / "bone.stl")
             save_mesh(mesh, tmp / "bone.ply")
             write_image(mask.unpack().data, mask.affine, tmp / "mask.nii.gz")
-        manifest.outputs = {"mesh_stl": "bone.stl", "mesh_ply": "bone.ply", "mask": "mask.nii.gz",
-                            "qa": ["qa/axial.png", "qa/coronal.png", "qa/sagittal.png"],
-                            "mesh_sha256": mesh.sha256()}
+        manifest.outputs = {
+            "mesh_stl": "bone.stl",
+            "mesh_ply": "bone.ply",
+            "mask": "mask.nii.gz",
+            "qa": ["qa/axial.png", "qa/coronal.png", "qa/sagittal.png"],
+            "mesh_sha256": mesh.sha256(),
+        }
         manifest.write(tmp / "manifest.json")
     return manifest
-

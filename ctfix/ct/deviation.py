@@ -12,13 +12,12 @@ def _face_areas(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 18) -
     # In chunks: a (faces, 3, 3) gather of a CT-sized mesh would be ~100 MB per million faces.
     area = np.empty(len(faces))
     for s in range(0, len(faces), chunk):
-        tri = vertices[faces[s:s + chunk]]
-        area[s:s + chunk] = 0.5 * np.linalg.norm(triangle_normals(tri), axis=1)
+        tri = vertices[faces[s : s + chunk]]
+        area[s : s + chunk] = 0.5 * np.linalg.norm(triangle_normals(tri), axis=1)
     return area
 
 
-def sample_faces(mesh: Mesh, weights: np.ndarray, n: int, rng: np.random.Generator
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def sample_faces(mesh: Mesh, weights: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """``n`` points uniform within faces drawn with probability proportional to ``weights``.
 
     Returns
@@ -64,8 +63,10 @@ class DistanceField:
         for m in meshes:
             # from_numpy shares the arrays (add_triangles copies them into Embree), so a
             # CT-sized mesh is not held three times while the scene is built.
-            self.scene.add_triangles(o3d.core.Tensor.from_numpy((m.vertices - self.center).astype(np.float32)),
-                                     o3d.core.Tensor.from_numpy(np.ascontiguousarray(m.faces, np.uint32)))
+            self.scene.add_triangles(
+                o3d.core.Tensor.from_numpy((m.vertices - self.center).astype(np.float32)),
+                o3d.core.Tensor.from_numpy(np.ascontiguousarray(m.faces, np.uint32)),
+            )
 
     def _query(self, points_lps_mm: np.ndarray) -> o3d.core.Tensor:
         return o3d.core.Tensor((np.asarray(points_lps_mm) - self.center).astype(np.float32))
@@ -79,8 +80,12 @@ class DistanceField:
 
 
 def _summary(d: np.ndarray) -> dict:
-    return {"max_mm": float(d.max()), "mean_mm": float(d.mean()), "p95_mm": float(np.percentile(d, 95)),
-            "rms_mm": float(np.sqrt(np.mean(d ** 2)))}
+    return {
+        "max_mm": float(d.max()),
+        "mean_mm": float(d.mean()),
+        "p95_mm": float(np.percentile(d, 95)),
+        "rms_mm": float(np.sqrt(np.mean(d**2))),
+    }
 
 
 def reference_points(reference, n_samples: int, max_points: int = 200_000, seed: int = 1) -> np.ndarray:
@@ -97,9 +102,14 @@ def reference_points(reference, n_samples: int, max_points: int = 200_000, seed:
     return np.vstack(out)
 
 
-def surface_deviation(mesh: Mesh, reference, n_samples: int = 100_000, seed: int = 0,
-                      reference_field: DistanceField | None = None,
-                      reference_samples: np.ndarray | None = None) -> dict:
+def surface_deviation(
+    mesh: Mesh,
+    reference,
+    n_samples: int = 100_000,
+    seed: int = 0,
+    reference_field: DistanceField | None = None,
+    reference_samples: np.ndarray | None = None,
+) -> dict:
     """Symmetric deviation between ``mesh`` and ``reference`` surface(s).
 
     Parameters

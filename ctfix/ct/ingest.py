@@ -117,15 +117,25 @@ def scan_dicom_folder(folder: str | os.PathLike) -> tuple[list[DicomSeries], lis
         if magic and (sop_class is None or len(ds) == 0):
             raise InputError(path, "corrupt DICOM file (no SOP class; header unreadable)")
         if int(ds.get("NumberOfFrames", 1) or 1) > 1:
-            raise InputError(path, "multi-frame (enhanced) DICOM is not supported yet; convert it to NIfTI "
-                                   "(e.g. with dcm2niix) and pass that file")
+            raise InputError(
+                path,
+                "multi-frame (enhanced) DICOM is not supported yet; convert it to NIfTI "
+                "(e.g. with dcm2niix) and pass that file",
+            )
         if "Rows" not in ds or "ImagePositionPatient" not in ds or "SeriesInstanceUID" not in ds:
             skipped.append(f"{path.name}: not a DICOM image slice")
             continue
         uid = str(ds.SeriesInstanceUID)
-        series = by_uid.setdefault(uid, DicomSeries(uid, description=str(ds.get("SeriesDescription", "")),
-                                                    modality=str(ds.get("Modality", "")),
-                                                    rows=int(ds.Rows), columns=int(ds.Columns)))
+        series = by_uid.setdefault(
+            uid,
+            DicomSeries(
+                uid,
+                description=str(ds.get("SeriesDescription", "")),
+                modality=str(ds.get("Modality", "")),
+                rows=int(ds.Rows),
+                columns=int(ds.Columns),
+            ),
+        )
         series.files.append(path)
     return sorted(by_uid.values(), key=lambda s: -s.n_slices), skipped
 
@@ -134,12 +144,14 @@ def _check_memory(path, n_voxels: int, max_bytes: int | None) -> None:
     need = int(n_voxels * 2 * WORKING_SET_FACTOR)
     limit = max_bytes if max_bytes is not None else psutil.virtual_memory().available
     if need > limit:
-        raise InputError(path, f"volume of {n_voxels:,} voxels needs about {need / 2**30:.1f} GiB "
-                               f"to process, more than the {limit / 2**30:.1f} GiB available")
+        raise InputError(
+            path,
+            f"volume of {n_voxels:,} voxels needs about {need / 2**30:.1f} GiB "
+            f"to process, more than the {limit / 2**30:.1f} GiB available",
+        )
 
 
-def _select_series(folder: Path, series: list[DicomSeries], series_uid: str | None,
-                   warnings: list[str]) -> DicomSeries:
+def _select_series(folder: Path, series: list[DicomSeries], series_uid: str | None, warnings: list[str]) -> DicomSeries:
     if not series:
         raise InputError(folder, "no DICOM image series found")
     if series_uid == "largest":
@@ -155,10 +167,12 @@ def _select_series(folder: Path, series: list[DicomSeries], series_uid: str | No
         if s.n_slices < MIN_SERIES_SLICES:
             warnings.append(f"ignored series {s.uid} ({s.n_slices} slice(s), too few for a volume)")
     if len(volumes) > 1:
-        listing = "; ".join(f"{s.uid} ({s.n_slices} slices{', ' + s.description if s.description else ''})"
-                            for s in volumes)
-        raise InputError(folder, f"{len(volumes)} series found, choose one with --series UID "
-                                 f"(or --series largest): {listing}")
+        listing = "; ".join(
+            f"{s.uid} ({s.n_slices} slices{', ' + s.description if s.description else ''})" for s in volumes
+        )
+        raise InputError(
+            folder, f"{len(volumes)} series found, choose one with --series UID (or --series largest): {listing}"
+        )
     if not volumes:
         raise InputError(folder, f"no series with at least {MIN_SERIES_SLICES} slices")
     return volumes[0]
@@ -219,8 +233,9 @@ def _read_slice_geometry(files: list[Path]) -> tuple[list[Path], SliceGeometry, 
                 raise InputError(f, f"DICOM slice has no {tag}")
         if (ds.Rows, ds.Columns) != (first.Rows, first.Columns):
             raise InputError(f, f"slice is {ds.Rows}x{ds.Columns}, the series is {first.Rows}x{first.Columns}")
-        if not np.allclose(np.asarray(ds.ImageOrientationPatient, float),
-                           np.asarray(first.ImageOrientationPatient, float), atol=1e-4):
+        if not np.allclose(
+            np.asarray(ds.ImageOrientationPatient, float), np.asarray(first.ImageOrientationPatient, float), atol=1e-4
+        ):
             raise InputError(f, "slice orientation differs from the rest of the series")
         if not np.allclose(np.asarray(ds.PixelSpacing, float), np.asarray(first.PixelSpacing, float), atol=1e-5):
             raise InputError(f, "pixel spacing differs from the rest of the series")
@@ -235,8 +250,11 @@ def _read_slice_geometry(files: list[Path]) -> tuple[list[Path], SliceGeometry, 
     dup = np.flatnonzero(np.diff(s_sorted) < POSITION_TOL_MM)
     if len(dup):
         a, b = files[order[dup[0]]], files[order[dup[0] + 1]]
-        raise InputError(b, f"slice at the same position ({s_sorted[dup[0]]:.2f} mm) as {a.name}: "
-                            "two acquisitions or repeated slices in one series")
+        raise InputError(
+            b,
+            f"slice at the same position ({s_sorted[dup[0]]:.2f} mm) as {a.name}: "
+            "two acquisitions or repeated slices in one series",
+        )
     geometry = SliceGeometry(row_cos, col_cos, normal, np.array([col_spacing, row_spacing]), positions[order])
     meta = {
         "series_uid": str(first.SeriesInstanceUID),
@@ -244,7 +262,9 @@ def _read_slice_geometry(files: list[Path]) -> tuple[list[Path], SliceGeometry, 
         "manufacturer": str(first.get("Manufacturer", "")),
         "modality": str(first.get("Modality", "")),
         "slice_thickness_mm": float(first.SliceThickness) if first.get("SliceThickness") not in (None, "") else None,
-        "gantry_tilt_tag_deg": float(first.GantryDetectorTilt) if first.get("GantryDetectorTilt") not in (None, "") else None,
+        "gantry_tilt_tag_deg": float(first.GantryDetectorTilt)
+        if first.get("GantryDetectorTilt") not in (None, "")
+        else None,
         "transfer_syntax": str(getattr(first.file_meta, "TransferSyntaxUID", "")),
     }
     return [files[i] for i in order], geometry, meta
@@ -269,8 +289,9 @@ def _read_pixels(files: list[Path]) -> np.ndarray:
     raise InputError(files[0].parent, "cannot decode the DICOM series")
 
 
-def _resample_to_uniform(stack: np.ndarray, geometry: SliceGeometry, target_step_mm: float,
-                         fill_hu: float) -> tuple[np.ndarray, int]:
+def _resample_to_uniform(
+    stack: np.ndarray, geometry: SliceGeometry, target_step_mm: float, fill_hu: float
+) -> tuple[np.ndarray, int]:
     """Resample slices at uneven, drifting positions onto an orthogonal uniform grid.
 
     Output slice m lies on the plane through ``P0 + (s0 + m * step) * n`` with the
@@ -294,15 +315,17 @@ def _resample_to_uniform(stack: np.ndarray, geometry: SliceGeometry, target_step
             src = stack[kk]
             if has_drift:
                 # Source pixel (i, j) of slice kk sits at target pixel (i, j) + drift.
-                src = ndimage.shift(src, shift=(drift_px[kk, 1], drift_px[kk, 0]), order=1,
-                                    mode="constant", cval=fill_hu)
+                src = ndimage.shift(
+                    src, shift=(drift_px[kk, 1], drift_px[kk, 0]), order=1, mode="constant", cval=fill_hu
+                )
             acc += np.float32(wk) * src
         out[m] = acc
     return out, n_out
 
 
-def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None, strict: bool = False,
-                      max_bytes: int | None = None) -> Volume:
+def read_dicom_series(
+    folder: str | os.PathLike, series_uid: str | None = None, strict: bool = False, max_bytes: int | None = None
+) -> Volume:
     """Read one DICOM series from a folder.
 
     Parameters
@@ -349,8 +372,10 @@ def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None, 
         where = np.flatnonzero(uneven)
         if (missing >= 1).any():
             first = where[np.argmax(missing >= 1)]
-            problems.append(f"{int(missing[missing >= 1].sum())} missing slice(s) (first gap of "
-                            f"{gaps[first]:.2f} mm after {files[first].name}, expected {step:.2f} mm)")
+            problems.append(
+                f"{int(missing[missing >= 1].sum())} missing slice(s) (first gap of "
+                f"{gaps[first]:.2f} mm after {files[first].name}, expected {step:.2f} mm)"
+            )
         else:
             problems.append(f"uneven slice gaps {gaps.min():.3f}..{gaps.max():.3f} mm")
     if drift:
@@ -362,22 +387,32 @@ def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None, 
     fill_hu = float(min(stack.min(), -1024.0))
     if problems:
         stack, n_out = _resample_to_uniform(stack, geometry, step, fill_hu)
-        warnings.append("; ".join(problems) + f": resampled to {n_out} slices at uniform "
-                        f"{(s[-1] - s[0]) / (n_out - 1):.3f} mm on an orthogonal grid")
+        warnings.append(
+            "; ".join(problems) + f": resampled to {n_out} slices at uniform "
+            f"{(s[-1] - s[0]) / (n_out - 1):.3f} mm on an orthogonal grid"
+        )
         step = (s[-1] - s[0]) / (n_out - 1) if n_out > 1 else step
     affine = np.eye(4)
     affine[:3, 0] = geometry.row_cos * geometry.spacing_ij_mm[0]
     affine[:3, 1] = geometry.col_cos * geometry.spacing_ij_mm[1]
     affine[:3, 2] = geometry.normal * step
     affine[:3, 3] = geometry.positions_mm[0]
-    meta.update({
-        "source": str(folder), "format": "dicom", "n_source_slices": len(files),
-        "slice_spacing_mm": step, "gantry_tilt_deg": tilt, "resampled": bool(problems),
-        "warnings": warnings,
-    })
+    meta.update(
+        {
+            "source": str(folder),
+            "format": "dicom",
+            "n_source_slices": len(files),
+            "slice_spacing_mm": step,
+            "gantry_tilt_deg": tilt,
+            "resampled": bool(problems),
+            "warnings": warnings,
+        }
+    )
     if meta["slice_thickness_mm"] is not None and abs(meta["slice_thickness_mm"] - step) > 0.05:
-        warnings.append(f"SliceThickness {meta['slice_thickness_mm']:g} mm differs from the slice "
-                        f"spacing {step:.3f} mm (overlapping or gapped slices); spacing is used")
+        warnings.append(
+            f"SliceThickness {meta['slice_thickness_mm']:g} mm differs from the slice "
+            f"spacing {step:.3f} mm (overlapping or gapped slices); spacing is used"
+        )
     return Volume(hu=_array_to_int16_hu(folder, stack, 1.0, 0.0), affine=affine, meta=meta)
 
 
@@ -415,8 +450,14 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
         spacing, origin, direction = image.GetSpacing(), image.GetOrigin(), image.GetDirection()
         del image
     affine = affine_from_itk(spacing, origin, direction)
-    meta = {"source": str(path), "format": path.name.split(".", 1)[-1].lower(), "gantry_tilt_deg": 0.0,
-            "resampled": False, "slice_spacing_mm": float(spacing[2]), "warnings": []}
+    meta = {
+        "source": str(path),
+        "format": path.name.split(".", 1)[-1].lower(),
+        "gantry_tilt_deg": 0.0,
+        "resampled": False,
+        "slice_spacing_mm": float(spacing[2]),
+        "warnings": [],
+    }
     return Volume(hu=hu, affine=affine, meta=meta)
 
 
@@ -445,7 +486,7 @@ def _read_nifti_hu(path: Path) -> np.ndarray:
         with (gzip.open if path.name.lower().endswith(".gz") else open)(path, "rb") as fh:
             fh.seek(offset)
             filled = 0
-            while filled < len(buffer) and (n := fh.readinto(buffer[filled:filled + (1 << 24)])):
+            while filled < len(buffer) and (n := fh.readinto(buffer[filled : filled + (1 << 24)])):
                 filled += n
     except (OSError, EOFError, ValueError, zlib.error, gzip.BadGzipFile) as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -473,10 +514,10 @@ def _array_to_int16_hu(path, values: np.ndarray, slope: float, inter: float, pla
             raise InputError(path, f"values {lo}..{hi} do not fit Hounsfield units in int16")
     out = np.empty(values.shape, np.int16)
     for z in range(0, values.shape[0], planes):
-        chunk = values[z:z + planes].astype(np.float64) * slope + inter
+        chunk = values[z : z + planes].astype(np.float64) * slope + inter
         if not np.all(np.isfinite(chunk)):
             raise InputError(path, "image contains non-finite values (NaN or infinity)")
-        out[z:z + planes] = np.clip(np.rint(chunk), -32768, 32767)
+        out[z : z + planes] = np.clip(np.rint(chunk), -32768, 32767)
     return out
 
 
@@ -485,8 +526,9 @@ def _itk_reason(exc: Exception) -> str:
     return (lines[-1] if lines else type(exc).__name__)[:200]
 
 
-def read_volume(path: str | os.PathLike, series_uid: str | None = None, strict: bool = False,
-                max_bytes: int | None = None) -> Volume:
+def read_volume(
+    path: str | os.PathLike, series_uid: str | None = None, strict: bool = False, max_bytes: int | None = None
+) -> Volume:
     """Read a CT from a DICOM folder or a NIfTI/NRRD/MHA file.
 
     Parameters

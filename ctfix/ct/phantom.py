@@ -91,17 +91,23 @@ def outer_radius_mm(u: np.ndarray, scale: float = 1.0) -> np.ndarray:
     c = np.where(z > 0, 58.0, 42.0)
     r = 1.0 / np.sqrt((x / 65.0) ** 2 + (y / 80.0) ** 2 + (z / c) ** 2)
     # Occipital bulge (+P), flatter forehead (-P), parietal bosses (lateral, up).
-    bumps = (0.035 * np.exp(-((y - 0.8) ** 2 + (z - 0.2) ** 2) / 0.15)
-             - 0.03 * np.exp(-((y + 0.85) ** 2 + (z - 0.25) ** 2) / 0.1)
-             + 0.025 * np.exp(-((np.abs(x) - 0.7) ** 2 + (z - 0.55) ** 2) / 0.08))
+    bumps = (
+        0.035 * np.exp(-((y - 0.8) ** 2 + (z - 0.2) ** 2) / 0.15)
+        - 0.03 * np.exp(-((y + 0.85) ** 2 + (z - 0.25) ** 2) / 0.1)
+        + 0.025 * np.exp(-((np.abs(x) - 0.7) ** 2 + (z - 0.55) ** 2) / 0.08)
+    )
     return scale * r * (1.0 + bumps)
 
 
 def thickness_mm(u: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """Skull thickness along ``u``: thin temporal squama, thick occiput and vertex."""
     x, y, z = u[..., 0], u[..., 1], u[..., 2]
-    t = (5.5 + 2.0 * np.exp(-((y - 0.9) ** 2 + z ** 2) / 0.2) + 1.0 * z
-         - 2.5 * np.exp(-((np.abs(x) - 0.95) ** 2 + (z + 0.1) ** 2) / 0.06))
+    t = (
+        5.5
+        + 2.0 * np.exp(-((y - 0.9) ** 2 + z**2) / 0.2)
+        + 1.0 * z
+        - 2.5 * np.exp(-((np.abs(x) - 0.95) ** 2 + (z + 0.1) ** 2) / 0.06)
+    )
     return scale * np.clip(t, 3.0, 9.0)
 
 
@@ -149,18 +155,22 @@ def synthesize(params: PhantomParams = PhantomParams()) -> Volume:
         # Edge width: PSF and the voxel's extent along the (radial) edge normal.
         vox_along = np.abs(u @ np.linalg.inv(affine[:3, :3]).T)
         width = 1.0 / np.maximum(np.linalg.norm(vox_along, axis=-1), 1e-9)
-        sigma = np.sqrt(params.blur_mm ** 2 + (width ** 2) / 12.0)
+        sigma = np.sqrt(params.blur_mm**2 + (width**2) / 12.0)
 
         cortical, diploe = _bone_hu(u)
         s_scalp = _inside(r_out + SCALP_MM * params.scale, rho, sigma)
         s_out, s_in = _inside(r_out, rho, sigma), _inside(r_in, rho, sigma)
         s_dip = np.clip(_inside(r_out - table, rho, sigma) - _inside(r_in + table, rho, sigma), 0.0, 1.0)
-        value = (AIR_HU + (SCALP_HU - AIR_HU) * s_scalp + (cortical - SCALP_HU) * s_out
-                 + (BRAIN_HU - cortical) * s_in + (diploe - cortical) * s_dip)
+        value = (
+            AIR_HU
+            + (SCALP_HU - AIR_HU) * s_scalp
+            + (cortical - SCALP_HU) * s_out
+            + (BRAIN_HU - cortical) * s_in
+            + (diploe - cortical) * s_dip
+        )
         value += rng.normal(0.0, params.noise_hu, size=value.shape)
         hu[k] = np.clip(np.rint(value), -1024, 3071)
-    meta = {"format": "phantom", "phantom": {k: v for k, v in params.__dict__.items()},
-            "warnings": []}
+    meta = {"format": "phantom", "phantom": {k: v for k, v in params.__dict__.items()}, "warnings": []}
     return Volume(hu=hu, affine=affine, meta=meta)
 
 

@@ -17,9 +17,9 @@ from ctfix.volume import Volume
 WINDOW_HU = (-300.0, 1500.0)
 # view -> (array axis cut, image row axis, image column axis, flip rows)
 _VIEWS = {
-    "axial": (0, 1, 2, False),     # rows j (anterior up), columns i: radiological
-    "coronal": (1, 0, 2, True),    # rows k (superior up), columns i
-    "sagittal": (2, 0, 1, True),   # rows k (superior up), columns j
+    "axial": (0, 1, 2, False),  # rows j (anterior up), columns i: radiological
+    "coronal": (1, 0, 2, True),  # rows k (superior up), columns i
+    "sagittal": (2, 0, 1, True),  # rows k (superior up), columns j
 }
 
 
@@ -79,8 +79,9 @@ def overlay_slice(qa: QASlices, mesh: Mesh, view: str, min_pixels: int = 512, ma
     # Output pixels per mm: the shorter side gets min_pixels, the longer at most max_pixels.
     per_mm = min(min_pixels / min(h_mm, w_mm), max_pixels / max(h_mm, w_mm))
     sy, sx = spacing_zyx[row_ax] * per_mm, spacing_zyx[col_ax] * per_mm
-    out = cv2.resize(gray, (int(round(gray.shape[1] * sx)), int(round(gray.shape[0] * sy))),
-                     interpolation=cv2.INTER_LINEAR)
+    out = cv2.resize(
+        gray, (int(round(gray.shape[1] * sx)), int(round(gray.shape[0] * sy))), interpolation=cv2.INTER_LINEAR
+    )
     out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
     normal = np.zeros(3)
     normal[axis] = 1.0
@@ -94,8 +95,7 @@ def overlay_slice(qa: QASlices, mesh: Mesh, view: str, min_pixels: int = 512, ma
         cols = (segments[:, :, col_ax] + 0.5) * sx - 0.5
         pts = np.stack([cols, rows], axis=-1)
         pts = np.rint(pts * 16).astype(np.int32)  # 4 fractional bits for sub-pixel lines
-        cv2.polylines(out, list(pts), isClosed=False, color=(0, 200, 255), thickness=1,
-                      lineType=cv2.LINE_AA, shift=4)
+        cv2.polylines(out, list(pts), isClosed=False, color=(0, 200, 255), thickness=1, lineType=cv2.LINE_AA, shift=4)
     if flip:
         out = np.ascontiguousarray(out[::-1])
     label = f"{view} slice {index}  ({len(segments)} contour segments)"

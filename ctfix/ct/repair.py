@@ -61,8 +61,11 @@ class RepairParams:
 
 def to_manifold(mesh: Mesh) -> manifold3d.Manifold:
     """manifold3d's view of the mesh; its status is NoError only for a closed 2-manifold."""
-    return manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
-                                               tri_verts=np.asarray(mesh.faces, np.uint32)))
+    return manifold3d.Manifold(
+        manifold3d.Mesh(
+            vert_properties=np.asarray(mesh.vertices, np.float32), tri_verts=np.asarray(mesh.faces, np.uint32)
+        )
+    )
 
 
 @njit(cache=True)
@@ -123,8 +126,11 @@ def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray
 @njit(cache=True, inline="always")
 def _triple_product(v, a, b, c):
     """a . (b x c) of three vertex rows, without row views (each would cost a refcount)."""
-    return (v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1]) + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
-            + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0]))
+    return (
+        v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1])
+        + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
+        + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0])
+    )
 
 
 @njit(cache=True)
@@ -137,8 +143,12 @@ def _volumes_kernel(vertices, faces, labels, n):
 
 def signed_volumes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     """Enclosed volume of each of ``n`` labelled components (negative when inward-facing)."""
-    return _volumes_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces),
-                           np.ascontiguousarray(labels, np.int64), int(n))
+    return _volumes_kernel(
+        np.ascontiguousarray(vertices, np.float64),
+        np.ascontiguousarray(faces),
+        np.ascontiguousarray(labels, np.int64),
+        int(n),
+    )
 
 
 def _orient_components_outward(mesh: Mesh) -> Mesh:
@@ -163,12 +173,12 @@ def _orient_components_outward(mesh: Mesh) -> Mesh:
     starts = np.searchsorted(labels[order], np.arange(n))
     ends = np.append(starts[1:], len(order))
     for c in range(n):
-        members = order[starts[c]:ends[c]]
+        members = order[starts[c] : ends[c]]
         members = members[lengths[members] > 0]
         pick = members[np.linspace(0, len(members) - 1, num=min(15, len(members))).astype(int)]
         probe = tri[pick].mean(axis=1) + eps * normals[pick] / lengths[pick, None]
         if np.mean(whole.inside(probe)) > 0.5:
-            flip = order[starts[c]:ends[c]]
+            flip = order[starts[c] : ends[c]]
             faces[flip] = faces[flip][:, ::-1]
     return Mesh(mesh.vertices, faces)
 
@@ -215,7 +225,7 @@ def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
     if len(faces) == 0:
         return faces, 0
     n = int(faces.max()) + 1
-    if n >= 2 ** 21:  # the int64 key of a sorted triple would overflow: compare rows
+    if n >= 2**21:  # the int64 key of a sorted triple would overflow: compare rows
         key = np.sort(faces, axis=1)
         _, keys = np.unique(key, axis=0, return_inverse=True)
         _, even = _sorted_face_keys(np.ascontiguousarray(faces), n)
@@ -262,8 +272,7 @@ def _drop_unreferenced(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
     return Mesh(vertices[used], new_index[faces])
 
 
-def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False
-               ) -> tuple[Mesh, dict]:
+def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False) -> tuple[Mesh, dict]:
     """Remove degenerate and duplicate faces and debris, fill small holes, orient outward.
 
     Parameters
@@ -312,8 +321,12 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes
         if not tm.is_winding_consistent:
             trimesh.repair.fix_winding(tm)
         out = _orient_components_outward(Mesh(tm.vertices, tm.faces))
-    return out, {"degenerate_faces_removed": degenerate, "duplicate_faces_removed": int(duplicate),
-                 "components_removed": int((~keep).sum()), "hole_faces_added": int(holes)}
+    return out, {
+        "degenerate_faces_removed": degenerate,
+        "duplicate_faces_removed": int(duplicate),
+        "components_removed": int((~keep).sum()),
+        "hole_faces_added": int(holes),
+    }
 
 
 def _tidy_decimated(mesh: Mesh) -> Mesh:
@@ -353,8 +366,9 @@ def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces:
             sub_v, sub_f = vertices[used], local.reshape(-1, 3)
             count = int(np.ceil(len(sub_f) * keep_ratio))
             if count < len(sub_f) and len(sub_f) >= MIN_DECIMATE_FACES:
-                sub_v, sub_f = fast_simplification.simplify(sub_v, sub_f, target_count=max(count, MIN_COMPONENT_FACES),
-                                                            preserve_border=True)
+                sub_v, sub_f = fast_simplification.simplify(
+                    sub_v, sub_f, target_count=max(count, MIN_COMPONENT_FACES), preserve_border=True
+                )
             pieces_v.append(sub_v)
             pieces_f.append(np.asarray(sub_f) + offset)
             offset += len(sub_v)
@@ -378,7 +392,7 @@ def _decimate(mesh: Mesh, reduction: float, block_faces: int) -> Mesh:
     del labels
     pieces_v, pieces_f, offset = [], [], 0
     for c in range(n):
-        faces = mesh.faces[order[bounds[c]:bounds[c + 1]]]
+        faces = mesh.faces[order[bounds[c] : bounds[c + 1]]]
         used, local = np.unique(faces, return_inverse=True)
         verts, local = mesh.vertices[used], local.reshape(-1, 3)
         target = int(np.ceil(len(faces) * (1.0 - reduction)))
@@ -411,8 +425,9 @@ class _Reference:
         if self.field is None:
             self.field = DistanceField(self.mesh)
             self.samples = reference_points(self.mesh, self.n_samples)
-        return surface_deviation(candidate, self.mesh, self.n_samples, reference_field=self.field,
-                                 reference_samples=self.samples)
+        return surface_deviation(
+            candidate, self.mesh, self.n_samples, reference_field=self.field, reference_samples=self.samples
+        )
 
 
 def _accept(candidate: Mesh, reference: _Reference):
@@ -422,14 +437,18 @@ def _accept(candidate: Mesh, reference: _Reference):
     manifold3d returns an empty mesh when it refuses its input; that is refused here too.
     """
     cleaned = _tidy_decimated(candidate)
-    if (cleaned.n_faces == 0 or not is_closed_manifold(cleaned)
-            or len(self_intersecting_pairs(cleaned.vertices, cleaned.faces))):
+    if (
+        cleaned.n_faces == 0
+        or not is_closed_manifold(cleaned)
+        or len(self_intersecting_pairs(cleaned.vertices, cleaned.faces))
+    ):
         return None, None
     return cleaned, reference.deviation(cleaned)
 
 
-def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False
-                        ) -> tuple[Mesh, dict]:
+def decimate_and_repair(
+    raw: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False
+) -> tuple[Mesh, dict]:
     """Decimate ``raw`` and return a verified closed 2-manifold with measured error.
 
     Without ``target_faces``, the mesh is decimated to 10 % of its faces, then halved
@@ -470,11 +489,16 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         reduction = max(0.0, 1.0 - params.target_faces / n_raw)
         best, best_dev = _accept(_decimate(raw_clean, reduction, params.block_faces), reference)
         if best is not None and best_dev["hausdorff_mm"] > params.max_error_mm:
-            warnings.append(f"decimation to {params.target_faces} faces deviates "
-                            f"{best_dev['hausdorff_mm']:.3f} mm from the raw surface "
-                            f"(bound {params.max_error_mm} mm)")
+            warnings.append(
+                f"decimation to {params.target_faces} faces deviates "
+                f"{best_dev['hausdorff_mm']:.3f} mm from the raw surface "
+                f"(bound {params.max_error_mm} mm)"
+            )
     else:
-        within = lambda cand, dev: cand is not None and dev["hausdorff_mm"] <= params.max_error_mm
+
+        def within(cand, dev):
+            return cand is not None and dev["hausdorff_mm"] <= params.max_error_mm
+
         cand, dev = _accept(_decimate(raw_clean, MIN_REDUCTION, params.block_faces), reference)
         if within(cand, dev):
             best, best_dev = cand, dev
@@ -509,8 +533,9 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
         best = raw_clean
         best_dev = reference.deviation(best)
         method = "none"
-        warnings.append("no decimation stayed a closed 2-manifold without crossing faces; the undecimated "
-                        "surface is kept")
+        warnings.append(
+            "no decimation stayed a closed 2-manifold without crossing faces; the undecimated surface is kept"
+        )
         n_crossing = len(self_intersecting_pairs(best.vertices, best.faces))
     if best_dev["hausdorff_mm"] > params.max_error_mm and params.target_faces is None:
         warnings.append(f"deviation {best_dev['hausdorff_mm']:.3f} mm exceeds the bound {params.max_error_mm} mm")
@@ -522,8 +547,9 @@ def decimate_and_repair(raw: Mesh, params: RepairParams = RepairParams(), marchi
     man = to_manifold(best)
     tm = trimesh.Trimesh(best.vertices, best.faces, process=False)
     if n_crossing:
-        warnings.append(f"{n_crossing} pairs of faces cross each other: signed distances near "
-                        f"them may have the wrong sign")
+        warnings.append(
+            f"{n_crossing} pairs of faces cross each other: signed distances near them may have the wrong sign"
+        )
     report = {
         "method": method,
         "faces_raw": int(raw.n_faces),

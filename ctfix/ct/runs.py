@@ -140,8 +140,9 @@ def _label(row_start, starts, ends, nz, ny, nx):
             if y > 0:
                 _union_rows(parent, starts, ends, row_start[r], row_start[r + 1], row_start[r - 1], row_start[r])
             if z > 0:
-                _union_rows(parent, starts, ends, row_start[r], row_start[r + 1], row_start[r - ny],
-                            row_start[r - ny + 1])
+                _union_rows(
+                    parent, starts, ends, row_start[r], row_start[r + 1], row_start[r - ny], row_start[r - ny + 1]
+                )
     labels, n = root_labels(parent)
     sizes = np.zeros(n, np.int64)
     border = np.zeros(n, np.bool_)
@@ -205,5 +206,12 @@ def paint_components(grid: np.ndarray, components: RunComponents, selected: np.n
         (n,) bool, which components to paint.
     value : bool
     """
-    _paint(grid, components.row_start, components.starts, components.ends, components.labels,
-           np.asarray(selected, np.bool_), bool(value))
+    _paint(
+        grid,
+        components.row_start,
+        components.starts,
+        components.ends,
+        components.labels,
+        np.asarray(selected, np.bool_),
+        bool(value),
+    )

@@ -59,7 +59,7 @@ def _ball(radius_mm: float, spacing_zyx: np.ndarray) -> np.ndarray:
     r = np.maximum(np.floor(radius_mm / spacing_zyx).astype(int), 0)
     grids = np.ogrid[tuple(slice(-n, n + 1) for n in r)]
     dist2 = sum((g * s) ** 2 for g, s in zip(grids, spacing_zyx))
-    return dist2 <= radius_mm ** 2 + 1e-9
+    return dist2 <= radius_mm**2 + 1e-9
 
 
 def roi_mask(volume: Volume, roi_lps_mm) -> np.ndarray:
@@ -78,8 +78,8 @@ def _threshold(hu: np.ndarray, lo: float, hi: float, planes: int = 16) -> np.nda
     """``lo <= hu <= hi`` as bool, a few planes at a time so no temporary is volume-sized."""
     out = np.empty(hu.shape, dtype=bool)
     for z in range(0, hu.shape[0], planes):
-        np.greater_equal(hu[z:z + planes], lo, out=out[z:z + planes])
-        out[z:z + planes] &= hu[z:z + planes] <= hi
+        np.greater_equal(hu[z : z + planes], lo, out=out[z : z + planes])
+        out[z : z + planes] &= hu[z : z + planes] <= hi
     return out
 
 
@@ -118,8 +118,11 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
     if params.roi_lps_mm is not None:
         mask &= roi_mask(volume, params.roi_lps_mm)
     if not mask.any():
-        raise ProcessingError(source, f"HU window {params.hu_min:g}..{params.hu_max:g} selects no voxel "
-                                      f"(volume spans {int(volume.hu.min())}..{int(volume.hu.max())} HU)")
+        raise ProcessingError(
+            source,
+            f"HU window {params.hu_min:g}..{params.hu_max:g} selects no voxel "
+            f"(volume spans {int(volume.hu.min())}..{int(volume.hu.max())} HU)",
+        )
     spacing_zyx = volume.spacing_mm[::-1]
     voxel_mm3 = float(np.prod(spacing_zyx))
     # Morphology on the padded bounding box only: the rest of the volume is empty. The
@@ -129,7 +132,8 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
     sub = mask[box]
     if params.closing_mm > 0:
         sub[...] = ndimage.binary_closing(np.pad(sub, pad), structure=_ball(params.closing_mm, spacing_zyx))[
-            pad:-pad, pad:-pad, pad:-pad]
+            pad:-pad, pad:-pad, pad:-pad
+        ]
     # Small enclosed pockets of background: fill. A pocket touching the box border is outside.
     background = label_runs(sub, False)
     small = (background.sizes * voxel_mm3 < params.max_hole_mm3) & ~background.touches_border
@@ -146,8 +150,11 @@ def segment_bone(volume: Volume, params: SegmentParams = SegmentParams()) -> tup
     else:
         raise ValueError(f"islands must be 'largest' or 'min_volume', not {params.islands!r}")
     if not keep.any():
-        raise ProcessingError(source, f"no bone component of at least {params.min_island_mm3:g} mm^3 "
-                                      f"(largest is {sizes.max() * voxel_mm3:.1f} mm^3)")
+        raise ProcessingError(
+            source,
+            f"no bone component of at least {params.min_island_mm3:g} mm^3 "
+            f"(largest is {sizes.max() * voxel_mm3:.1f} mm^3)",
+        )
     paint_components(sub, islands, ~keep, False)
     voxels = int(np.count_nonzero(mask))
     stats = {

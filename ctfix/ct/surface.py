@@ -12,10 +12,11 @@ inflates the bone by a large fraction of the point-spread width. Vertices move a
 0.45 voxel beyond their edge; where two of them would still meet (a voxel exactly at
 the iso-level puts several crossings on its centre; vertices of two edges on one grid
 line can reach each other across a one-voxel gap), the vertices of the collapsed faces
-go back to their edge midpoints, so the mesh stays a 2-manifold with the mask's topology: thin bone that is dimmer than the iso-level is kept, not
-perforated. Faces that refinement or smoothing made cross other faces (a fold through
-the surface flips the distance's sign) likewise get their vertices back at the edge
-midpoints, where marching cubes' surface crosses nowhere.
+go back to their edge midpoints, so the mesh stays a 2-manifold with the mask's
+topology: thin bone that is dimmer than the iso-level is kept, not perforated. Faces
+that refinement or smoothing made cross other faces (a fold through the surface flips
+the distance's sign) likewise get their vertices back at the edge midpoints, where
+marching cubes' surface crosses nowhere.
 """
 
 from __future__ import annotations
@@ -147,9 +148,15 @@ def _refine_kernel(verts_zyx, hu, bits, offset_zyx, fixed_iso, floor_hu, outside
         levels[n] = iso
 
 
-def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray | PackedMask, iso: float | None,
-                    floor_hu: float = -np.inf, offset_zyx=(0, 0, 0), outside_hu: float | None = None
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def refine_vertices(
+    verts_zyx: np.ndarray,
+    hu: np.ndarray,
+    mask: np.ndarray | PackedMask,
+    iso: float | None,
+    floor_hu: float = -np.inf,
+    offset_zyx=(0, 0, 0),
+    outside_hu: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Move binary marching-cubes vertices to the HU iso-crossing along their grid edge.
 
     Parameters
@@ -186,13 +193,23 @@ def refine_vertices(verts_zyx: np.ndarray, hu: np.ndarray, mask: np.ndarray | Pa
     levels = np.empty(len(verts_zyx))
     outside = float(hu.min()) if outside_hu is None else float(outside_hu)
     bits = mask.bits if isinstance(mask, PackedMask) else np.packbits(mask)
-    _refine_kernel(verts_zyx, hu, bits, np.asarray(offset_zyx, np.int64), np.nan if iso is None else float(iso),
-                   float(floor_hu), outside, out, levels)
+    _refine_kernel(
+        verts_zyx,
+        hu,
+        bits,
+        np.asarray(offset_zyx, np.int64),
+        np.nan if iso is None else float(iso),
+        float(floor_hu),
+        outside,
+        out,
+        levels,
+    )
     return out, levels
 
 
-def _uncollapse(refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, turned_over: bool = False,
-                passes: int = 3) -> np.ndarray:
+def _uncollapse(
+    refined: np.ndarray, midpoints: np.ndarray, faces: np.ndarray, turned_over: bool = False, passes: int = 3
+) -> np.ndarray:
     """Send the vertices of faces that refinement collapsed to zero area (and, with
     ``turned_over``, of faces it turned over) back to their grid-edge midpoints, where
     marching cubes put them: distinct, a valid surface.
@@ -244,8 +261,9 @@ def _box_planes(mask: np.ndarray | PackedMask, box: tuple, z0: int, z1: int) -> 
     return mask[zs, box[1], box[2]]
 
 
-def marching_cubes_binary(mask: np.ndarray | PackedMask, pad: int = 0, box: tuple | None = None
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def marching_cubes_binary(
+    mask: np.ndarray | PackedMask, pad: int = 0, box: tuple | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of a bool ``[z, y, x]`` array at 0.5, slab by slab.
 
     Consecutive slabs share one plane; the vertices on it lie on grid-edge midpoints, so
@@ -284,13 +302,13 @@ def marching_cubes_binary(mask: np.ndarray | PackedMask, pad: int = 0, box: tupl
             continue
         slab = np.zeros((z1 - z0, ny, nx), np.float32)
         dst0 = max(pad - z0, 0)
-        slab[dst0:dst0 + len(src), pad:pad + box_shape[1], pad:pad + box_shape[2]] = src
+        slab[dst0 : dst0 + len(src), pad : pad + box_shape[1], pad : pad + box_shape[2]] = src
         if slab.all():
             continue
         v, f, _, _ = marching_cubes(slab, level=0.5, allow_degenerate=False)
         v[:, 0] += z0
         verts.append(v)
-        faces.append((f + offset).astype(np.int32 if offset + len(v) < 2 ** 31 else np.int64))
+        faces.append((f + offset).astype(np.int32 if offset + len(v) < 2**31 else np.int64))
         offset += len(v)
     if not verts:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
@@ -341,8 +359,9 @@ def _taubin_kernel(vertices, faces, lamb, mu, iterations):
         _umbrella_step(vertices, faces, valence, mu, acc)
 
 
-def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5, lamb: float = 0.5,
-                  mu: float = -0.53) -> np.ndarray:
+def taubin_smooth(
+    vertices: np.ndarray, faces: np.ndarray, iterations: int = 5, lamb: float = 0.5, mu: float = -0.53
+) -> np.ndarray:
     """Taubin's lambda/mu smoothing with the uniform (umbrella) Laplacian.
 
     Each iteration is a shrinking step ``v += lamb L(v)`` and an inflating step
@@ -383,7 +402,7 @@ def _bounding_box(mask: PackedMask, planes: int = 32) -> tuple[slice, ...] | Non
     any_z, any_y, any_x = np.zeros(nz, bool), np.zeros(ny, bool), np.zeros(nx, bool)
     for z0 in range(0, nz, planes):
         block = mask.planes(z0, min(z0 + planes, nz))
-        any_z[z0:z0 + len(block)] = block.any(axis=(1, 2))
+        any_z[z0 : z0 + len(block)] = block.any(axis=(1, 2))
         any_y |= block.any(axis=(0, 2))
         any_x |= block.any(axis=(0, 1))
     if not any_z.any():
@@ -391,8 +410,9 @@ def _bounding_box(mask: PackedMask, planes: int = 32) -> tuple[slice, ...] | Non
     return tuple(slice(int(i[0]), int(i[-1]) + 1) for i in map(np.flatnonzero, (any_z, any_y, any_x)))
 
 
-def extract_surface(volume: Volume, mask: Mask | PackedMask, params: SurfaceParams = SurfaceParams(),
-                    hu_floor: float = 226.0) -> tuple[Mesh, dict]:
+def extract_surface(
+    volume: Volume, mask: Mask | PackedMask, params: SurfaceParams = SurfaceParams(), hu_floor: float = 226.0
+) -> tuple[Mesh, dict]:
     """Marching cubes over the mask's padded bounding box, vertices in LPS mm.
 
     Parameters
@@ -430,7 +450,10 @@ def extract_surface(volume: Volume, mask: Mask | PackedMask, params: SurfacePara
     offset_zyx = np.array([s.start for s in box]) - PAD_VOXELS
     if params.smoothing not in ("none", "taubin"):
         raise ValueError(f"smoothing must be 'none' or 'taubin', not {params.smoothing!r}")
-    to_lps = lambda zyx: volume.index_to_lps(zyx[:, ::-1] + offset_zyx[::-1])
+
+    def to_lps(zyx):
+        return volume.index_to_lps(zyx[:, ::-1] + offset_zyx[::-1])
+
     iso, crossing = None, 0
     midpoints = verts_zyx
     if params.iso_hu != "mask":
@@ -452,6 +475,11 @@ def extract_surface(volume: Volume, mask: Mask | PackedMask, params: SurfacePara
         verts_lps = taubin_smooth(verts_lps, faces, params.smoothing_iterations)
         crossing = _uncross(verts_lps, to_lps(midpoints), faces)
     del midpoints
-    stats = {"iso_hu": iso, "faces": int(len(faces)), "vertices": int(len(verts_lps)), "crossing_pairs": crossing,
-             "box_ijk": [[s.start for s in box[::-1]], [s.stop for s in box[::-1]]]}
+    stats = {
+        "iso_hu": iso,
+        "faces": int(len(faces)),
+        "vertices": int(len(verts_lps)),
+        "crossing_pairs": crossing,
+        "box_ijk": [[s.start for s in box[::-1]], [s.stop for s in box[::-1]]],
+    }
     return Mesh(verts_lps, faces), stats

@@ -22,8 +22,19 @@ from ctfix.atomic import atomic_file
 from ctfix.ct.ingest import is_image_file
 from ctfix.manifest import read_manifest
 
-SUMMARY_FIELDS = ("scan", "status", "error", "seconds", "stages_run", "faces", "hausdorff_mm",
-                  "registration_rms_mm", "penetration_max_mm", "tick_p99_us", "outdir")
+SUMMARY_FIELDS = (
+    "scan",
+    "status",
+    "error",
+    "seconds",
+    "stages_run",
+    "faces",
+    "hausdorff_mm",
+    "registration_rms_mm",
+    "penetration_max_mm",
+    "tick_p99_us",
+    "outdir",
+)
 
 
 def find_scans(root: str | os.PathLike) -> list[Path]:
@@ -78,15 +89,24 @@ def _figures(outdir: Path) -> dict:
         return read_manifest(outdir / stage).get("metrics", {})
 
     seg, reg, ev = metrics("segment").get("mesh", {}), metrics("register"), metrics("evaluate")
-    return {"faces": seg.get("faces"), "hausdorff_mm": seg.get("hausdorff_mm"),
-            "registration_rms_mm": reg.get("residual_rms_mm"),
-            "penetration_max_mm": ev.get("penetration_mm", {}).get("max"),
-            "tick_p99_us": ev.get("tick_us", {}).get("p99")}
+    return {
+        "faces": seg.get("faces"),
+        "hausdorff_mm": seg.get("hausdorff_mm"),
+        "registration_rms_mm": reg.get("residual_rms_mm"),
+        "penetration_max_mm": ev.get("penetration_mm", {}).get("max"),
+        "tick_p99_us": ev.get("tick_us", {}).get("p99"),
+    }
 
 
-def run_batch(pipeline_path: str | os.PathLike, scans_root: str | os.PathLike, outdir: str | os.PathLike,
-              workers: int = 2, scheduler: str | None = None, overrides: list[str] = (),
-              progress: Callable[[dict, int, int], None] | None = None) -> list[dict]:
+def run_batch(
+    pipeline_path: str | os.PathLike,
+    scans_root: str | os.PathLike,
+    outdir: str | os.PathLike,
+    workers: int = 2,
+    scheduler: str | None = None,
+    overrides: list[str] = (),
+    progress: Callable[[dict, int, int], None] | None = None,
+) -> list[dict]:
     """Run a pipeline over every scan below ``scans_root``; write ``summary.json`` and
     ``summary.csv`` into ``outdir`` and return the records (one per scan, sorted).
 
@@ -105,12 +125,20 @@ def run_batch(pipeline_path: str | os.PathLike, scans_root: str | os.PathLike, o
     root, outdir = Path(scans_root), Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     scans = find_scans(root)
-    jobs = [(str(Path(pipeline_path).resolve()), list(overrides), str(s.resolve()),
-             str(_scan_outdir(root, s, outdir).resolve())) for s in scans]
+    jobs = [
+        (
+            str(Path(pipeline_path).resolve()),
+            list(overrides),
+            str(s.resolve()),
+            str(_scan_outdir(root, s, outdir).resolve()),
+        )
+        for s in scans
+    ]
     notify = progress or (lambda record, done, total: None)
     records = []
     if scheduler:
-        from distributed import Client, as_completed as dask_completed
+        from distributed import Client
+        from distributed import as_completed as dask_completed
 
         with Client(scheduler, timeout="30s") as client:
             futures = [client.submit(run_one, *job, pure=False) for job in jobs]
@@ -119,8 +147,9 @@ def run_batch(pipeline_path: str | os.PathLike, scans_root: str | os.PathLike, o
                 notify(records[-1], len(records), len(jobs))
     else:
         # One process per scan (a fresh interpreter each): a crash or leak stays with its scan.
-        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=get_context("spawn"),
-                                 max_tasks_per_child=1) as pool:
+        with ProcessPoolExecutor(
+            max_workers=max(1, workers), mp_context=get_context("spawn"), max_tasks_per_child=1
+        ) as pool:
             futures = [pool.submit(run_one, *job) for job in jobs]
             for future in as_completed(futures):
                 records.append(future.result())

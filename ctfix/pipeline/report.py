@@ -90,9 +90,15 @@ def write_report(outdir: str | os.PathLike, title: str) -> Path:
         mesh_png = seg / "mesh.png"
         render_mesh_png(seg / "bone.ply", mesh_png)
         m = read_manifest(seg)
-        parts.append("<h2>CT to bone mesh</h2><div class='grid'>"
-                     + "".join(_img(seg / "qa" / f"{v}.png", f"{v} QA") for v in ("axial", "coronal", "sagittal")
-                               if (seg / "qa" / f"{v}.png").exists()) + "</div>")
+        parts.append(
+            "<h2>CT to bone mesh</h2><div class='grid'>"
+            + "".join(
+                _img(seg / "qa" / f"{v}.png", f"{v} QA")
+                for v in ("axial", "coronal", "sagittal")
+                if (seg / "qa" / f"{v}.png").exists()
+            )
+            + "</div>"
+        )
         parts.append(_img(mesh_png, "mesh rendering"))
         parts.append(_table(m.get("metrics", {}).get("mesh", {})) + _table(m.get("timings_s", {})))
         if m.get("warnings"):
@@ -110,9 +116,12 @@ def write_report(outdir: str | os.PathLike, title: str) -> Path:
         parts.append(_table({k: v for k, v in m.items() if k != "T_mesh_from_points"}))
     ev = outdir / "evaluate"
     if (ev / "metrics.json").exists():
-        parts.append("<h2>Fixture simulation</h2><div class='grid'>"
-                     + "".join(_img(ev / f"{n}.png", n) for n in ("distance", "ticks", "path") if (ev / f"{n}.png").exists())
-                     + "</div>" + _table(json.loads((ev / "metrics.json").read_text())))
+        parts.append(
+            "<h2>Fixture simulation</h2><div class='grid'>"
+            + "".join(_img(ev / f"{n}.png", n) for n in ("distance", "ticks", "path") if (ev / f"{n}.png").exists())
+            + "</div>"
+            + _table(json.loads((ev / "metrics.json").read_text()))
+        )
     return _write_page(outdir / "report.html", title, "".join(parts))
 
 
@@ -124,17 +133,23 @@ def write_index(outdir: str | os.PathLike, records: list[dict]) -> Path:
         link = Path(r["outdir"]) / "report.html"
         name = html.escape(Path(r["scan"]).name)
         cell = f"<a href='{html.escape(os.path.relpath(link, outdir))}'>{name}</a>" if link.exists() else name
-        rows.append(f"<tr><td>{cell}</td><td class='{r['status']}'>{r['status']}</td>"
-                    f"<td>{_fmt(r.get('seconds'))}</td><td>{_fmt(r.get('faces'))}</td>"
-                    f"<td>{_fmt(r.get('penetration_max_mm'))}</td><td>{html.escape(r.get('error') or '')}</td></tr>")
-    body = ("<h1>ctfix batch</h1><table><tr><th>scan</th><th>status</th><th>s</th><th>faces</th>"
-            "<th>max penetration mm</th><th>error</th></tr>" + "".join(rows) + "</table>")
+        rows.append(
+            f"<tr><td>{cell}</td><td class='{r['status']}'>{r['status']}</td>"
+            f"<td>{_fmt(r.get('seconds'))}</td><td>{_fmt(r.get('faces'))}</td>"
+            f"<td>{_fmt(r.get('penetration_max_mm'))}</td><td>{html.escape(r.get('error') or '')}</td></tr>"
+        )
+    body = (
+        "<h1>ctfix batch</h1><table><tr><th>scan</th><th>status</th><th>s</th><th>faces</th>"
+        "<th>max penetration mm</th><th>error</th></tr>" + "".join(rows) + "</table>"
+    )
     return _write_page(outdir / "index.html", "ctfix batch", body)
 
 
 def _write_page(path: Path, title: str, body: str) -> Path:
-    page = (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{STYLE}</style></head><body>{body}<script>{SCRIPT}</script></body></html>\n")
+    page = (
+        f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{STYLE}</style></head><body>{body}<script>{SCRIPT}</script></body></html>\n"
+    )
     with atomic_file(path) as tmp:
         tmp.write_text(page)
     return path

@@ -47,8 +47,11 @@ def remove_stale_staging(outdir: Path) -> None:
 
 def stage_key(stage: str, params, inputs: dict[str, str]) -> str:
     """Hash of a stage's parameters and its inputs' SHA-256."""
-    blob = json.dumps({"stage": stage, "params": asdict(params) if params is not None else None,
-                       "inputs": inputs}, sort_keys=True, default=str)
+    blob = json.dumps(
+        {"stage": stage, "params": asdict(params) if params is not None else None, "inputs": inputs},
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -72,16 +75,23 @@ def _segment(p: Pipeline, input_path: Path, folder: Path) -> None:
     from ctfix.ct.surface import SurfaceParams
 
     s = p.segment
-    seg = SegmentParams.from_preset(s.preset, islands=s.islands, min_island_mm3=s.min_island_mm3,
-                                    closing_mm=s.closing_mm)
+    seg = SegmentParams.from_preset(
+        s.preset, islands=s.islands, min_island_mm3=s.min_island_mm3, closing_mm=s.closing_mm
+    )
     if s.hu_min is not None:
         seg = replace(seg, hu_min=s.hu_min)
     if s.hu_max is not None:
         seg = replace(seg, hu_max=s.hu_max)
-    run_chain(input_path, folder, ChainConfig(
-        ingest=IngestParams(series_uid=s.series, strict=s.strict), segment=seg,
-        surface=SurfaceParams(smoothing=s.smoothing, smoothing_iterations=s.smoothing_iterations),
-        repair=RepairParams(target_faces=s.target_faces, max_error_mm=s.max_error_mm)))
+    run_chain(
+        input_path,
+        folder,
+        ChainConfig(
+            ingest=IngestParams(series_uid=s.series, strict=s.strict),
+            segment=seg,
+            surface=SurfaceParams(smoothing=s.smoothing, smoothing_iterations=s.smoothing_iterations),
+            repair=RepairParams(target_faces=s.target_faces, max_error_mm=s.max_error_mm),
+        ),
+    )
 
 
 def _build(p: Pipeline, mesh_path: Path, folder: Path) -> None:
@@ -109,8 +119,15 @@ def _register(p: Pipeline, mesh_path: Path, points: Path | None, folder: Path) -
     r = p.register
     if points is None:
         # No digitizer points: register a simulated scan, so the whole chain is exercised.
-        scan = simulate_scan(load_mesh(mesh_path), r.scan_points, r.scan_noise_mm, "cap", r.scan_outliers,
-                             r.scan_rotation_deg, seed=r.scan_seed)
+        scan = simulate_scan(
+            load_mesh(mesh_path),
+            r.scan_points,
+            r.scan_noise_mm,
+            "cap",
+            r.scan_outliers,
+            r.scan_rotation_deg,
+            seed=r.scan_seed,
+        )
         with staged_dir(folder / "scan") as tmp:
             write_ply(scan.points, tmp / "points.ply")
             save_json(np.linalg.inv(scan.T_points_from_mesh), tmp / "points.truth.json")
@@ -137,21 +154,32 @@ def _evaluate(p: Pipeline, tree_path: Path, register_folder: Path, folder: Path)
 
     e = p.evaluate
     tree = CovarianceTree.load(tree_path)
-    result = simulate(tree, SimConfig(scenario=e.scenario, duration_s=e.duration_s, seed=e.seed),
-                      ControlConfig(rate_hz=e.rate_hz, tool_radius_mm=e.tool_radius_mm, solver=e.solver),
-                      T_true_from_registered=_registration_error(register_folder))
+    result = simulate(
+        tree,
+        SimConfig(scenario=e.scenario, duration_s=e.duration_s, seed=e.seed),
+        ControlConfig(rate_hz=e.rate_hz, tool_radius_mm=e.tool_radius_mm, solver=e.solver),
+        T_true_from_registered=_registration_error(register_folder),
+    )
     write_outputs(result, tree.mesh, folder)
     manifest = Manifest(stage="evaluate", parameters=asdict(e), metrics=result.metrics)
     manifest.add_input("tree", tree_path)
-    manifest.outputs = {"metrics": "metrics.json", "trajectory": "trajectory.npz",
-                        "plots": ["distance.png", "ticks.png", "path.png"]}
+    manifest.outputs = {
+        "metrics": "metrics.json",
+        "trajectory": "trajectory.npz",
+        "plots": ["distance.png", "ticks.png", "path.png"],
+    }
     with staged_dir(folder) as tmp:
         manifest.write(tmp / "manifest.json")
 
 
-def run_pipeline(pipeline: Pipeline, input_path: str | os.PathLike, outdir: str | os.PathLike,
-                 points: str | os.PathLike | None = None, force: bool = False,
-                 progress: Callable[[str, str], None] | None = None) -> dict[str, dict]:
+def run_pipeline(
+    pipeline: Pipeline,
+    input_path: str | os.PathLike,
+    outdir: str | os.PathLike,
+    points: str | os.PathLike | None = None,
+    force: bool = False,
+    progress: Callable[[str, str], None] | None = None,
+) -> dict[str, dict]:
     """Run the pipeline's stages on one scan.
 
     Parameters
@@ -192,8 +220,10 @@ def run_pipeline(pipeline: Pipeline, input_path: str | os.PathLike, outdir: str 
             inputs = {"mesh": sha256_path(mesh_path), "points": sha256_path(points) if points else "simulated"}
         else:
             registered = outdir / "register" / "T_mesh_from_points.json"
-            inputs = {"tree": sha256_path(tree_path),
-                      "registration": sha256_path(registered) if registered.exists() else "none"}
+            inputs = {
+                "tree": sha256_path(tree_path),
+                "registration": sha256_path(registered) if registered.exists() else "none",
+            }
         key = stage_key(stage, getattr(pipeline, stage), inputs)
         t0 = time.perf_counter()
         if not force and _is_done(folder, stage, key):

@@ -8,9 +8,10 @@ key, a wrong type or an out-of-range value is an error that names the key and th
 from __future__ import annotations
 
 import os
-import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+
+import tomllib
 
 from ctfix.errors import InputError
 
@@ -79,12 +80,18 @@ CHOICES = {
 }
 # (stage, key) -> (lowest, highest) inclusive; None is open.
 RANGES = {
-    ("segment", "closing_mm"): (0.0, 20.0), ("segment", "min_island_mm3"): (0.0, None),
-    ("segment", "smoothing_iterations"): (0, 1000), ("segment", "max_error_mm"): (0.0, None),
-    ("segment", "target_faces"): (4, None), ("build", "leaf_size"): (1, 1024),
-    ("register", "scan_points"): (3, 1_000_000), ("register", "scan_noise_mm"): (0.0, 10.0),
-    ("register", "scan_outliers"): (0.0, 0.9), ("register", "scan_rotation_deg"): (0.0, 180.0),
-    ("evaluate", "duration_s"): (0.001, 3600.0), ("evaluate", "rate_hz"): (1.0, 100_000.0),
+    ("segment", "closing_mm"): (0.0, 20.0),
+    ("segment", "min_island_mm3"): (0.0, None),
+    ("segment", "smoothing_iterations"): (0, 1000),
+    ("segment", "max_error_mm"): (0.0, None),
+    ("segment", "target_faces"): (4, None),
+    ("build", "leaf_size"): (1, 1024),
+    ("register", "scan_points"): (3, 1_000_000),
+    ("register", "scan_noise_mm"): (0.0, 10.0),
+    ("register", "scan_outliers"): (0.0, 0.9),
+    ("register", "scan_rotation_deg"): (0.0, 180.0),
+    ("evaluate", "duration_s"): (0.001, 3600.0),
+    ("evaluate", "rate_hz"): (1.0, 100_000.0),
     ("evaluate", "tool_radius_mm"): (0.0, 20.0),
 }
 
@@ -94,9 +101,12 @@ def _coerce(path, key: str, value, annotation: str):
     if value is None and optional:
         return None
     base = annotation.replace(" | None", "")
-    ok = {"float": isinstance(value, (int, float)) and not isinstance(value, bool),
-          "int": isinstance(value, int) and not isinstance(value, bool),
-          "bool": isinstance(value, bool), "str": isinstance(value, str)}.get(base)
+    ok = {
+        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "bool": isinstance(value, bool),
+        "str": isinstance(value, str),
+    }.get(base)
     if not ok:
         raise InputError(path, f"{key} must be {base}{' or absent' if optional else ''}, not {value!r}")
     return float(value) if base == "float" else value

@@ -26,9 +26,11 @@ def spread_rotations(n: int) -> np.ndarray:
         r, R = np.sqrt(s / n), np.sqrt(1.0 - s / n)
         a, b = 2 * np.pi * s / PHI, 2 * np.pi * s / PSI
         x, y, z, w = r * np.sin(a), r * np.cos(a), R * np.sin(b), R * np.cos(b)
-        out[i] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+        out[i] = [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
     return out
 
 
@@ -36,7 +38,7 @@ def robust_score(tree: CovarianceTree, points: np.ndarray, T: np.ndarray, scale_
     """Mean of the truncated squared residuals: small for a good fit, outliers capped."""
     _, _, r = signed_residuals(tree, apply(T, points))
     cap = (3.0 * scale_mm) ** 2
-    return float(np.mean(np.minimum(r ** 2, cap)))
+    return float(np.mean(np.minimum(r**2, cap)))
 
 
 def fpfh_candidate(tree: CovarianceTree, points: np.ndarray, seed: int = 0) -> np.ndarray | None:
@@ -56,7 +58,8 @@ def fpfh_candidate(tree: CovarianceTree, points: np.ndarray, seed: int = 0) -> n
         pc = pc.voxel_down_sample(voxel)
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
         feat = o3d.pipelines.registration.compute_fpfh_feature(
-            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=6 * voxel, max_nn=100))
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=6 * voxel, max_nn=100)
+        )
         return pc, feat
 
     src, src_f = cloud(points)
@@ -66,13 +69,29 @@ def fpfh_candidate(tree: CovarianceTree, points: np.ndarray, seed: int = 0) -> n
     o3d.utility.random.seed(seed)
     reg = o3d.pipelines.registration
     result = reg.registration_ransac_based_on_feature_matching(
-        src, dst, src_f, dst_f, True, 3 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnDistance(3 * voxel)], reg.RANSACConvergenceCriteria(20000, 0.999))
+        src,
+        dst,
+        src_f,
+        dst_f,
+        True,
+        3 * voxel,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
+        [reg.CorrespondenceCheckerBasedOnDistance(3 * voxel)],
+        reg.RANSACConvergenceCriteria(20000, 0.999),
+    )
     return np.asarray(result.transformation) if result.fitness > 0 else None
 
 
-def candidates(tree: CovarianceTree, points: np.ndarray, n_rotations: int = 72, subsample: int = 80,
-               use_fpfh: bool = True, seed: int = 0, scale_mm: float = 0.5) -> list[tuple[float, np.ndarray]]:
+def candidates(
+    tree: CovarianceTree,
+    points: np.ndarray,
+    n_rotations: int = 72,
+    subsample: int = 80,
+    use_fpfh: bool = True,
+    seed: int = 0,
+    scale_mm: float = 0.5,
+) -> list[tuple[float, np.ndarray]]:
     """Scored candidate ``T_mesh_from_points`` from every start, best first."""
     rng = np.random.default_rng(seed)
     sub = points if len(points) <= subsample else points[rng.choice(len(points), subsample, replace=False)]

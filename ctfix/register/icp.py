@@ -67,7 +67,7 @@ class ICPResult:
 def _robust_weights(r: np.ndarray, params: ICPParams) -> np.ndarray:
     scale = max(1.4826 * float(np.median(np.abs(r))), params.min_scale_mm)
     u = r / (params.tukey_c * scale)
-    return np.where(np.abs(u) < 1.0, (1.0 - u ** 2) ** 2, 0.0)
+    return np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
 
 
 def signed_residuals(tree: CovarianceTree, x: np.ndarray, warm: np.ndarray | None = None):
@@ -110,7 +110,7 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
         w = _robust_weights(r, params)
         if w.sum() < 3:
             break
-        cost = float(w @ r ** 2)
+        cost = float(w @ r**2)
         if gauss_newton > 2:
             if abs(costs[-1] - cost) <= 1e-9 * max(cost, 1e-12):
                 converged = True  # a fixed point
@@ -153,8 +153,9 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
     if not converged and len(recent) == recent.maxlen:
         # Still cycling at the iteration limit (points trading faces across edges): the
         # answer is settled if the last poses all lie within CYCLE_MM of each other.
-        spread = max(float(np.linalg.norm(apply(a, points) - apply(b, points), axis=1).max())
-                     for a in recent for b in recent)
+        spread = max(
+            float(np.linalg.norm(apply(a, points) - apply(b, points), axis=1).max()) for a in recent for b in recent
+        )
         converged = spread < CYCLE_MM
     # A last step that moves no point by more than SETTLED_MM (well inside the noise) is
     # settled too: the verdict's residual checks judge the rest.

@@ -76,14 +76,22 @@ def read_points(path: str | os.PathLike) -> PointCloud:
         if table.shape[1] >= 6:
             normals = table[:, 3:6]
     if not np.isfinite(points).all():
-        raise InputError(path, f"{int((~np.isfinite(points).all(axis=1)).sum())} points have NaN or infinite coordinates")
+        raise InputError(
+            path, f"{int((~np.isfinite(points).all(axis=1)).sum())} points have NaN or infinite coordinates"
+        )
     return PointCloud(points, normals)
 
 
 def write_ply(points: np.ndarray, path: str | os.PathLike, normals: np.ndarray | None = None) -> None:
     """Write an ASCII PLY point cloud atomically (float64 precision kept)."""
-    header = ["ply", "format ascii 1.0", f"element vertex {len(points)}", "property double x",
-              "property double y", "property double z"]
+    header = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(points)}",
+        "property double x",
+        "property double y",
+        "property double z",
+    ]
     cols = [np.asarray(points, float)]
     if normals is not None:
         header += ["property double nx", "property double ny", "property double nz"]

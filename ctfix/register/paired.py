@@ -63,7 +63,7 @@ def fre(fixed: np.ndarray, moving: np.ndarray, T: np.ndarray) -> float:
 def _axis_distance2(points: np.ndarray, center: np.ndarray, axis: np.ndarray) -> np.ndarray:
     """Squared distances of points from the line through ``center`` along unit ``axis``."""
     q = points - center
-    return np.sum(q ** 2, axis=1) - (q @ axis) ** 2
+    return np.sum(q**2, axis=1) - (q @ axis) ** 2
 
 
 def predicted_tre(fiducials: np.ndarray, targets: np.ndarray, fle_mm: float) -> np.ndarray:
@@ -76,7 +76,7 @@ def predicted_tre(fiducials: np.ndarray, targets: np.ndarray, fle_mm: float) -> 
     for axis in Vt:
         f2 = np.mean(_axis_distance2(fiducials, c, axis))
         ratio += _axis_distance2(targets, c, axis) / f2
-    return np.sqrt(fle_mm ** 2 / n * (1.0 + ratio / 3.0))
+    return np.sqrt(fle_mm**2 / n * (1.0 + ratio / 3.0))
 
 
 def fle_from_fre(fre_mm: float, n: int) -> float:

@@ -74,11 +74,20 @@ class Registration:
     timings_s: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
-        return {"method": self.method, "passed": self.passed, "reasons": self.reasons,
-                "residual_rms_mm": self.rms_mm, "inlier_fraction": self.inlier_fraction,
-                "iterations": self.iterations, "converged": self.converged, "ambiguous": self.ambiguous,
-                "fre_mm": self.fre_mm, "predicted_tre_mm": self.predicted_tre_mm, "timings_s": self.timings_s,
-                "T_mesh_from_points": self.T_mesh_from_points.tolist()}
+        return {
+            "method": self.method,
+            "passed": self.passed,
+            "reasons": self.reasons,
+            "residual_rms_mm": self.rms_mm,
+            "inlier_fraction": self.inlier_fraction,
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "ambiguous": self.ambiguous,
+            "fre_mm": self.fre_mm,
+            "predicted_tre_mm": self.predicted_tre_mm,
+            "timings_s": self.timings_s,
+            "T_mesh_from_points": self.T_mesh_from_points.tolist(),
+        }
 
 
 def check_points(points: np.ndarray, tree: CovarianceTree, source=None) -> None:
@@ -102,8 +111,11 @@ def check_points(points: np.ndarray, tree: CovarianceTree, source=None) -> None:
     # Metres against millimetres shrink a cloud a thousandfold; a real partial scan covers
     # far more than 1 % of the mesh.
     if extent * 100 < mesh_extent and extent * 2000 > mesh_extent * 0.5:
-        raise InputError(source, f"the cloud spans {extent:.3g} units, the mesh {mesh_extent:.3g} mm: the points "
-                                 "look like metres; multiply them by 1000")
+        raise InputError(
+            source,
+            f"the cloud spans {extent:.3g} units, the mesh {mesh_extent:.3g} mm: the points "
+            "look like metres; multiply them by 1000",
+        )
 
 
 def _verdict(tree, points, T, params: VerdictParams, converged, ambiguous_with=None):
@@ -114,15 +126,19 @@ def _verdict(tree, points, T, params: VerdictParams, converged, ambiguous_with=N
     rms = float(np.sqrt(np.mean(r[inlier] ** 2))) if inlier.any() else float("inf")
     reasons = []
     if frac < params.min_inlier_fraction:
-        reasons.append(f"only {100 * frac:.0f}% of points within {params.inlier_mm} mm of the mesh "
-                       f"(need {100 * params.min_inlier_fraction:.0f}%): no overlap or a wrong pose")
+        reasons.append(
+            f"only {100 * frac:.0f}% of points within {params.inlier_mm} mm of the mesh "
+            f"(need {100 * params.min_inlier_fraction:.0f}%): no overlap or a wrong pose"
+        )
     if rms > params.max_rms_mm:
         reasons.append(f"inlier residual RMS {rms:.3f} mm exceeds {params.max_rms_mm} mm")
     if not converged:
         reasons.append("ICP did not converge")
     if ambiguous_with is not None:
-        reasons.append(f"ambiguous: another pose {ambiguous_with[0]:.1f} deg / {ambiguous_with[1]:.1f} mm away "
-                       "fits almost as well (symmetric phantom?); add fiducials")
+        reasons.append(
+            f"ambiguous: another pose {ambiguous_with[0]:.1f} deg / {ambiguous_with[1]:.1f} mm away "
+            "fits almost as well (symmetric phantom?); add fiducials"
+        )
     return r, inlier, frac, rms, reasons
 
 
@@ -146,12 +162,19 @@ def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.nd
     vmap = VoxelHashMap(voxel_size=voxel, max_distance=1e6, max_points_per_voxel=20)
     vmap.add_points(samples)
     reg = KissRegistration(max_num_iterations=500, convergence_criterion=1e-5, max_num_threads=2)
-    return np.asarray(reg.align_points_to_map(points, vmap, T0, max_correspondance_distance=3 * voxel,
-                                              kernel=voxel / 3))
+    return np.asarray(
+        reg.align_points_to_map(points, vmap, T0, max_correspondance_distance=3 * voxel, kernel=voxel / 3)
+    )
 
 
-def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, reasons: list, icp_params: ICPParams,
-                    verdict: VerdictParams) -> tuple[ICPResult, list]:
+def _local_restarts(
+    tree: CovarianceTree,
+    points: np.ndarray,
+    local: ICPResult,
+    reasons: list,
+    icp_params: ICPParams,
+    verdict: VerdictParams,
+) -> tuple[ICPResult, list]:
     """Basin hopping from a failed local answer (``reasons``: its verdict's): full ICP
     restarted from the best pose so far turned by :data:`RESTART_DEG` about +-x, +-y,
     +-z through the registered points' centroid, for up to :data:`RESTART_ROUNDS`
@@ -182,14 +205,30 @@ def _local_restarts(tree: CovarianceTree, points: np.ndarray, local: ICPResult, 
     return best, reasons
 
 
-def _global_check(tree, points, local: ICPResult, quick: bool, icp_params: ICPParams, verdict: VerdictParams,
-                  n_rotations: int, use_fpfh: bool, seed: int) -> tuple[ICPResult, tuple | None]:
+def _global_check(
+    tree,
+    points,
+    local: ICPResult,
+    quick: bool,
+    icp_params: ICPParams,
+    verdict: VerdictParams,
+    n_rotations: int,
+    use_fpfh: bool,
+    seed: int,
+) -> tuple[ICPResult, tuple | None]:
     """Best of the local answer and the refined global candidates, and an ambiguity."""
     scale = max(icp_params.min_scale_mm, 0.5)
-    scored = candidates(tree, points, n_rotations=24 if quick else n_rotations, use_fpfh=use_fpfh, seed=seed,
-                        scale_mm=scale, subsample=60 if quick else 80)
+    scored = candidates(
+        tree,
+        points,
+        n_rotations=24 if quick else n_rotations,
+        use_fpfh=use_fpfh,
+        seed=seed,
+        scale_mm=scale,
+        subsample=60 if quick else 80,
+    )
     pool = [(robust_score(tree, points, local.T, scale), local)]
-    for _, T in scored[:3 if quick else 5]:
+    for _, T in scored[: 3 if quick else 5]:
         refined = icp(tree, points, T, icp_params)
         pool.append((robust_score(tree, points, refined.T, scale), refined))
     pool.sort(key=lambda s: s[0])
@@ -206,11 +245,20 @@ def _global_check(tree, points, local: ICPResult, quick: bool, icp_params: ICPPa
     return best, None
 
 
-def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
-             fiducials_mesh: dict | None = None, fiducials_points: dict | None = None,
-             T_init: np.ndarray | None = None, targets_mesh: np.ndarray | None = None,
-             icp_params: ICPParams = ICPParams(), verdict: VerdictParams = VerdictParams(),
-             n_rotations: int = 72, use_fpfh: bool = True, seed: int = 0) -> Registration:
+def register(
+    tree: CovarianceTree,
+    points: np.ndarray,
+    method: str = "auto",
+    fiducials_mesh: dict | None = None,
+    fiducials_points: dict | None = None,
+    T_init: np.ndarray | None = None,
+    targets_mesh: np.ndarray | None = None,
+    icp_params: ICPParams = ICPParams(),
+    verdict: VerdictParams = VerdictParams(),
+    n_rotations: int = 72,
+    use_fpfh: bool = True,
+    seed: int = 0,
+) -> Registration:
     """Register ``points`` (their own frame, mm) to the mesh of ``tree``.
 
     Parameters
@@ -275,11 +323,25 @@ def register(tree: CovarianceTree, points: np.ndarray, method: str = "auto",
         if restarted:
             result, reasons = _local_restarts(tree, points, result, reasons, icp_params, verdict)
         quick = not reasons
-        result, ambiguous_with = _global_check(tree, points, result, quick, icp_params, verdict, n_rotations,
-                                               use_fpfh and not quick, seed)
+        result, ambiguous_with = _global_check(
+            tree, points, result, quick, icp_params, verdict, n_rotations, use_fpfh and not quick, seed
+        )
         timings["global_s"] = time.perf_counter() - t0
         used = ("icp+restarts+global-check" if restarted else "icp+global-check") if quick else "global+icp"
-        r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.converged,
-                                                 ambiguous_with)
-    return Registration(result.T, used, not reasons, reasons, r, inlier, rms, frac, result.iterations,
-                        result.converged, ambiguous_with is not None, fre_mm, tre_pred, timings)
+        r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.converged, ambiguous_with)
+    return Registration(
+        result.T,
+        used,
+        not reasons,
+        reasons,
+        r,
+        inlier,
+        rms,
+        frac,
+        result.iterations,
+        result.converged,
+        ambiguous_with is not None,
+        fre_mm,
+        tre_pred,
+        timings,
+    )

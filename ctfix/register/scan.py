@@ -62,16 +62,29 @@ def random_rotation(rng, angle_deg: float | None = None) -> np.ndarray:
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         w, x, y, z = q
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
     axis = rng.normal(size=3)
     return rotation_about(axis / np.linalg.norm(axis), np.deg2rad(angle_deg))
 
 
-def simulate_scan(mesh: Mesh, n_points: int = 200, noise_mm: float = 0.25, region: str = "cap",
-                  outliers: float = 0.0, rotation_deg: float | None = None, offset_mm: float = 10.0,
-                  n_fiducials: int = 6, seed: int = 0, reachable: np.ndarray | None = None) -> Scan:
+def simulate_scan(
+    mesh: Mesh,
+    n_points: int = 200,
+    noise_mm: float = 0.25,
+    region: str = "cap",
+    outliers: float = 0.0,
+    rotation_deg: float | None = None,
+    offset_mm: float = 10.0,
+    n_fiducials: int = 6,
+    seed: int = 0,
+    reachable: np.ndarray | None = None,
+) -> Scan:
     """Sample a digitizer scan of ``mesh`` in a random pose (see the module notes).
 
     Points and fiducials lie on faces a probe can reach: ``reachable`` (M,) bool, by
@@ -112,7 +125,9 @@ def simulate_scan(mesh: Mesh, n_points: int = 200, noise_mm: float = 0.25, regio
     return Scan(apply(T, p_noisy), T, is_out, fid_mesh, fid_points, targets)
 
 
-def tre(T_est_mesh_from_points: np.ndarray, T_true_points_from_mesh: np.ndarray, targets_mesh: np.ndarray) -> np.ndarray:
+def tre(
+    T_est_mesh_from_points: np.ndarray, T_true_points_from_mesh: np.ndarray, targets_mesh: np.ndarray
+) -> np.ndarray:
     """Target registration error (mm) at mesh-frame targets."""
     # A target at x in the mesh is at T_true x in the points frame; the estimate maps it back.
     back = apply(T_est_mesh_from_points, apply(T_true_points_from_mesh, targets_mesh))
@@ -139,8 +154,9 @@ def outer_faces(mesh: Mesh) -> np.ndarray:
     center = mesh.vertices.mean(axis=0)
     eps = 1e-4 * float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor((mesh.vertices - center).astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor((mesh.vertices - center).astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
     rays = np.hstack([tri.mean(axis=1) - center + eps * unit, unit]).astype(np.float32)
     hits = scene.count_intersections(o3d.core.Tensor(rays)).numpy()
     keep = ok & (hits == 0)

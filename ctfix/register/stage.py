@@ -40,10 +40,17 @@ def write_residual_plot(reg: Registration, path: Path) -> None:
     plt.close(fig)
 
 
-def run_register(mesh_path: str | os.PathLike, points_path: str | os.PathLike, outdir: str | os.PathLike,
-                 method: str = "auto", fiducials_mesh: str | os.PathLike | None = None,
-                 fiducials_points: str | os.PathLike | None = None, targets: str | os.PathLike | None = None,
-                 whole_mesh: bool = False, allow_poor: bool = False) -> tuple[Registration, Manifest]:
+def run_register(
+    mesh_path: str | os.PathLike,
+    points_path: str | os.PathLike,
+    outdir: str | os.PathLike,
+    method: str = "auto",
+    fiducials_mesh: str | os.PathLike | None = None,
+    fiducials_points: str | os.PathLike | None = None,
+    targets: str | os.PathLike | None = None,
+    whole_mesh: bool = False,
+    allow_poor: bool = False,
+) -> tuple[Registration, Manifest]:
     """Register a point file to a mesh file and write every output into ``outdir``.
 
     Writes ``T_mesh_from_points.json``, ``T_mesh_from_points.tfm`` (ITK, for 3D Slicer),
@@ -90,7 +97,11 @@ def run_register(mesh_path: str | os.PathLike, points_path: str | os.PathLike, o
             save_json(reg.T_mesh_from_points, tmp / "T_mesh_from_points.json", extra=extra)
             save_itk_tfm(reg.T_mesh_from_points, tmp / "T_mesh_from_points.tfm")
             write_ply(apply(reg.T_mesh_from_points, cloud.points), tmp / "registered_points.ply")
-            manifest.outputs = {"transform": "T_mesh_from_points.json", "itk": "T_mesh_from_points.tfm",
-                                "points": "registered_points.ply", "residuals": "residuals.png"}
+            manifest.outputs = {
+                "transform": "T_mesh_from_points.json",
+                "itk": "T_mesh_from_points.tfm",
+                "points": "registered_points.ply",
+                "residuals": "residuals.png",
+            }
         manifest.write(tmp / "manifest.json")
     return reg, manifest

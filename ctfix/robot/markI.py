@@ -45,7 +45,7 @@ def _platform_kernel(q_delta, rail_xy, arm):
     ex = (p2 - p1) / d
     i = np.sum(ex * (p3 - p1))
     ey = p3 - p1 - i * ex
-    ey = ey / np.sqrt(np.sum(ey ** 2))
+    ey = ey / np.sqrt(np.sum(ey**2))
     ez = _cross(ex, ey)
     j = np.sum(ey * (p3 - p1))
     x = d / 2.0
@@ -87,8 +87,11 @@ def _jacobian_kernel(q, rail_xy, arm, wrist, tool):
         u[k, 1] = c[1] - rail_xy[k, 1]
         u[k, 2] = c[2] - q[k]
     # U^-1 by cofactors (3x3, no LAPACK call), then scale column k by u_kz.
-    det = (u[0, 0] * (u[1, 1] * u[2, 2] - u[1, 2] * u[2, 1]) - u[0, 1] * (u[1, 0] * u[2, 2] - u[1, 2] * u[2, 0])
-           + u[0, 2] * (u[1, 0] * u[2, 1] - u[1, 1] * u[2, 0]))
+    det = (
+        u[0, 0] * (u[1, 1] * u[2, 2] - u[1, 2] * u[2, 1])
+        - u[0, 1] * (u[1, 0] * u[2, 2] - u[1, 2] * u[2, 0])
+        + u[0, 2] * (u[1, 0] * u[2, 1] - u[1, 1] * u[2, 0])
+    )
     if det == 0.0:
         return J, False
     for r in range(3):
@@ -139,9 +142,14 @@ class MarkIGeometry:
         """A copy with calibration errors of about ``error_mm`` on the lengths."""
         rng = np.random.default_rng(seed)
         e = rng.normal(0.0, error_mm, 5)
-        return replace(self, rail_radius_mm=self.rail_radius_mm + e[0],
-                       platform_radius_mm=self.platform_radius_mm + e[1], arm_mm=self.arm_mm + e[2],
-                       wrist_mm=self.wrist_mm + e[3], tool_mm=self.tool_mm + e[4])
+        return replace(
+            self,
+            rail_radius_mm=self.rail_radius_mm + e[0],
+            platform_radius_mm=self.platform_radius_mm + e[1],
+            arm_mm=self.arm_mm + e[2],
+            wrist_mm=self.wrist_mm + e[3],
+            tool_mm=self.tool_mm + e[4],
+        )
 
 
 class MarkI:
@@ -178,7 +186,7 @@ class MarkI:
     def delta_ik(self, platform: np.ndarray) -> np.ndarray:
         """Carriage positions (3,) mm placing the platform centre at ``platform``."""
         r2 = np.sum((platform[:2] - self.rail_xy) ** 2, axis=1)
-        L2 = self.geometry.arm_mm ** 2
+        L2 = self.geometry.arm_mm**2
         if np.any(r2 >= L2):
             raise ValueError("platform position outside the workspace")
         return platform[2] + np.sqrt(L2 - r2)

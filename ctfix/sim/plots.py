@@ -52,8 +52,15 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
     if len(faces) > 20000:
         faces = faces[np.random.default_rng(0).choice(len(faces), 20000, replace=False)]
     if len(faces):
-        ax.plot_trisurf(mesh.vertices[:, 0], mesh.vertices[:, 1], mesh.vertices[:, 2], triangles=faces,
-                        color="wheat", alpha=0.35, linewidth=0)
+        ax.plot_trisurf(
+            mesh.vertices[:, 0],
+            mesh.vertices[:, 1],
+            mesh.vertices[:, 2],
+            triangles=faces,
+            color="wheat",
+            alpha=0.35,
+            linewidth=0,
+        )
     ax.plot(tip[:, 0], tip[:, 1], tip[:, 2], color="navy", lw=1.2)
     ax.scatter(*tip[0], color="green", s=20, label="start")
     center, half = (lo + hi) / 2, float((hi - lo).max()) / 2

@@ -61,14 +61,27 @@ class SimResult:
     switches: list
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {"t": self.t, "q": self.q, "tip_mm": self.tip_mm, "signed_distance_mm": self.signed_distance_mm,
-                "mode": self.mode, "active_rows": self.active_rows, "tick_us": self.tick_us,
-                "fail_safe": self.fail_safe, "lateral_mm": self.lateral_mm}
+        return {
+            "t": self.t,
+            "q": self.q,
+            "tip_mm": self.tip_mm,
+            "signed_distance_mm": self.signed_distance_mm,
+            "mode": self.mode,
+            "active_rows": self.active_rows,
+            "tick_us": self.tick_us,
+            "fail_safe": self.fail_safe,
+            "lateral_mm": self.lateral_mm,
+        }
 
 
-def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: ControlConfig = ControlConfig(),
-             geometry: MarkIGeometry = MarkIGeometry(), scenario: Scenario | None = None,
-             T_true_from_registered: np.ndarray | None = None) -> SimResult:
+def simulate(
+    tree: CovarianceTree,
+    config: SimConfig = SimConfig(),
+    control: ControlConfig = ControlConfig(),
+    geometry: MarkIGeometry = MarkIGeometry(),
+    scenario: Scenario | None = None,
+    T_true_from_registered: np.ndarray | None = None,
+) -> SimResult:
     """Simulate ``config.scenario`` (or the given ``scenario``) against the mesh of ``tree``.
 
     With ``T_true_from_registered`` (the registration's error: the true mesh pose from
@@ -88,8 +101,9 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
     if scenario is None:
         scenario = make_scenario(config.scenario, tree, config.duration_s, rng, config.max_speed_mm_s)
     model = MarkI(geometry)
-    real = MarkI(geometry.perturbed(config.calibration_error_mm, config.seed) if config.calibration_error_mm
-                 else geometry)
+    real = MarkI(
+        geometry.perturbed(config.calibration_error_mm, config.seed) if config.calibration_error_mm else geometry
+    )
     q = model.home()
     home_tip = real.tip(q)
     T_robot_from_mesh = np.eye(4)
@@ -101,8 +115,14 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
         axis = InsertionAxis(model.tip(q), model.tool_axis(q))
         fixtures.append(axis)
     elif scenario.name == "plane":
-        fixtures.append(Plane(home_tip - np.array([0.0, 0.0, 5.0]), [0.0, 0.0, 1.0], lock_orientation=True,
-                              engage_mm=config.travel_box_mm))
+        fixtures.append(
+            Plane(
+                home_tip - np.array([0.0, 0.0, 5.0]),
+                [0.0, 0.0, 1.0],
+                lock_orientation=True,
+                engage_mm=config.travel_box_mm,
+            )
+        )
     controller = FixtureController(model, fixtures, control)
     dt = control.dt
     n = int(round(config.duration_s / dt))
@@ -124,8 +144,9 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
         speed = segment.speed * min(1.0, dist / 2.0)  # the hand eases off near its goal
         force = np.zeros(6)
         force[:3] = (T_robot_from_mesh[:3, :3] @ pull) / max(dist, 1e-9) * speed / control.admittance_mm_s_per_n
-        res = controller.tick(q, controller.desired_from_wrench(force),
-                              tip_measured=tip_true if config.tracked else None)
+        res = controller.tick(
+            q, controller.desired_from_wrench(force), tip_measured=tip_true if config.tracked else None
+        )
         q = np.clip(q + res.dq, real.q_min, real.q_max)
         tip_true = real.tip(q)
         tip_mesh = T_mesh_from_robot[:3, :3] @ tip_true + T_mesh_from_robot[:3, 3]
@@ -143,16 +164,32 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
     penetration = np.maximum(r - out["sd"], 0.0)
     penetration_true = np.maximum(r - out["sd_true"], 0.0)
     metrics = {
-        "scenario": scenario.name, "ticks": n, "rate_hz": control.rate_hz, "solver": control.solver,
-        "tool_radius_mm": r, "faces": tree.topology.n_faces,
-        "tick_us": {"median": float(np.median(out["tick_us"])), "p99": float(np.percentile(out["tick_us"], 99)),
-                    "max": float(out["tick_us"].max())},
-        **({} if T_true_from_registered is None else {"penetration_true_mm": {
-            "max": float(penetration_true.max()), "mean": float(penetration_true.mean())},
-            "registration_error_mm_at_tip": float(np.linalg.norm(
-                (E[:3, :3] - np.eye(3)) @ tip_log.mean(axis=0) + E[:3, 3]))}),
-        "penetration_mm": {"max": float(penetration.max()), "mean": float(penetration.mean()),
-                           "ticks_penetrating": int((penetration > 0).sum())},
+        "scenario": scenario.name,
+        "ticks": n,
+        "rate_hz": control.rate_hz,
+        "solver": control.solver,
+        "tool_radius_mm": r,
+        "faces": tree.topology.n_faces,
+        "tick_us": {
+            "median": float(np.median(out["tick_us"])),
+            "p99": float(np.percentile(out["tick_us"], 99)),
+            "max": float(out["tick_us"].max()),
+        },
+        **(
+            {}
+            if T_true_from_registered is None
+            else {
+                "penetration_true_mm": {"max": float(penetration_true.max()), "mean": float(penetration_true.mean())},
+                "registration_error_mm_at_tip": float(
+                    np.linalg.norm((E[:3, :3] - np.eye(3)) @ tip_log.mean(axis=0) + E[:3, 3])
+                ),
+            }
+        ),
+        "penetration_mm": {
+            "max": float(penetration.max()),
+            "mean": float(penetration.mean()),
+            "ticks_penetrating": int((penetration > 0).sum()),
+        },
         "min_signed_distance_mm": float(out["sd"].min()),
         "deadline_misses": int((out["tick_us"] > dt * 1e6).sum()),
         "fail_safe_stops": int(out["fail"].sum()),
@@ -160,13 +197,24 @@ def simulate(tree: CovarianceTree, config: SimConfig = SimConfig(), control: Con
         "fixture_fraction": float(out["mode"].mean()),
         "max_active_rows": int(out["rows"].max()),
         "path_length_mm": float(np.linalg.norm(np.diff(tip_log, axis=0), axis=1).sum()),
-        "config": asdict(config), "control": asdict(control),
+        "config": asdict(config),
+        "control": asdict(control),
     }
     if axis is not None:
         metrics["lateral_deviation_mm"] = float(out["lateral"].max())
-    return SimResult(out["t"], q_log, tip_log, out["sd"], out["mode"].astype(np.int8), out["rows"].astype(np.int32),
-                     out["tick_us"], out["fail"].astype(bool), out["lateral"], metrics,
-                     [asdict(s) for s in controller.switches])
+    return SimResult(
+        out["t"],
+        q_log,
+        tip_log,
+        out["sd"],
+        out["mode"].astype(np.int8),
+        out["rows"].astype(np.int32),
+        out["tick_us"],
+        out["fail"].astype(bool),
+        out["lateral"],
+        metrics,
+        [asdict(s) for s in controller.switches],
+    )
 
 
 __all__ = ["SimConfig", "SimResult", "simulate"]

@@ -77,8 +77,9 @@ def _sharpest_vertex(tree: CovarianceTree) -> int:
     return int(np.argmax(deficit))
 
 
-def make_scenario(name: str, tree: CovarianceTree, duration_s: float, rng: np.random.Generator,
-                  max_speed_mm_s: float = 50.0) -> Scenario:
+def make_scenario(
+    name: str, tree: CovarianceTree, duration_s: float, rng: np.random.Generator, max_speed_mm_s: float = 50.0
+) -> Scenario:
     """Build one of :data:`SCENARIOS` on the mesh of ``tree``.
 
     Raises
