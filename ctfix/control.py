@@ -72,7 +72,23 @@ class ControlConfig:
 
 @dataclass
 class TickResult:
-    """Attributes: ``dq``, ``mode``, ``rows``, ``status``, ``fail_safe``, ``elapsed_s``."""
+    """One tick's command and what the fixtures saw.
+
+    Attributes
+    ----------
+    dq : numpy.ndarray
+        (5,) joint increment to command (zeros on a fail-safe stop).
+    mode : str
+        ``"free"`` or ``"fixture"``.
+    rows, status, fail_safe, elapsed_s, recovering
+        Constraint rows solved, the solver's status, whether ``dq`` was zeroed, the
+        tick's compute time, whether any fixture is pushing the tool back out.
+    clearance_mm : float
+        Smallest clearance (distance beyond tool radius and margin) over the fixtures
+        that saw a feature near the tool, ``inf`` when none did.
+    nearest_fixture : int
+        Index in the controller's fixture list of that fixture, -1 when none.
+    """
 
     dq: np.ndarray
     mode: str
@@ -81,6 +97,8 @@ class TickResult:
     fail_safe: bool
     elapsed_s: float
     recovering: bool = False
+    clearance_mm: float = np.inf
+    nearest_fixture: int = -1
 
 
 @dataclass
@@ -172,6 +190,9 @@ class FixtureController:
             qdot_max=self.robot.qdot_max,
         )
         parts = [f.rows(state) for f in self.fixtures]
+        clearances = [p.clearance for p in parts]
+        nearest = int(np.argmin(clearances)) if parts and min(clearances) < np.inf else -1
+        clearance = clearances[nearest] if nearest >= 0 else np.inf
         engaged = any(p.engaged for p in parts)
         recovering = any(p.recovering for p in parts)
         mode = FIXTURE if engaged else FREE
@@ -181,17 +202,20 @@ class FixtureController:
         rows = Rows.stack([self.limits.rows(state)] + parts)
         self.ticks += 1
         if len(rows) > c.max_rows:
-            return self._stop(t0, f"{len(rows)} constraint rows exceed max_rows={c.max_rows}", len(rows))
+            reason = f"{len(rows)} constraint rows exceed max_rows={c.max_rows}"
+            return self._stop(t0, reason, len(rows), clearance, nearest)
         H, f = quadratic_cost(J, np.asarray(dx_desired, float), self.W, self.E)
         result = self.solver.solve(H, f, rows.A, rows.lower, rows.upper)
         if not result.ok:
-            return self._stop(t0, result.status, len(rows))
+            return self._stop(t0, result.status, len(rows), clearance, nearest)
         dq = result.dq
         for fixture in self.fixtures:
             refine = getattr(fixture, "refine", None)
             if refine is not None:
                 dq = refine(self.robot, q, dq)
-        return TickResult(dq, mode, len(rows), result.status, False, time.perf_counter() - t0, recovering)
+        elapsed = time.perf_counter() - t0
+        return TickResult(dq, mode, len(rows), result.status, False, elapsed, recovering, clearance, nearest)
 
-    def _stop(self, t0: float, reason: str, n_rows: int) -> TickResult:
-        return TickResult(np.zeros(N_JOINTS), self.mode, n_rows, reason, True, time.perf_counter() - t0)
+    def _stop(self, t0: float, reason: str, n_rows: int, clearance: float = np.inf, nearest: int = -1) -> TickResult:
+        elapsed = time.perf_counter() - t0
+        return TickResult(np.zeros(N_JOINTS), self.mode, n_rows, reason, True, elapsed, False, clearance, nearest)
