@@ -1,0 +1,224 @@
+"""The structures stage: a segmentation in, one closed mesh per structure out.
+
+Writes ``<name>.stl``, ``<name>.ply``, ``qa/<name>.png``, ``structures.json`` and
+``manifest.json`` into the output folder, all staged and moved into place only when every
+structure succeeded. With a CT, the segmentation's patient geometry is checked against
+it first: disjoint extents are refused; the meshes are made on the segmentation's own
+grid either way, and the manifest records whether the two grids are the same.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+from typing import Callable
+
+import numpy as np
+
+from ctfix.atomic import staged_dir
+from ctfix.errors import InputError
+from ctfix.manifest import Manifest, jsonable
+from ctfix.mesh import Mesh, save_mesh
+from ctfix.structures.meshing import MeshParams, structure_mesh
+from ctfix.structures.model import Segmentation, file_stems, grid_corners_lps_mm
+from ctfix.structures.qa import write_structure_qa
+from ctfix.structures.readers import read_segmentation
+
+GRID_MATCH_MM = 1e-3  # affines equal within this (mm per index step and origin): the same grid
+
+
+def _grid_edges(affine: np.ndarray, shape_zyx) -> np.ndarray:
+    """(3, 3) rows: the grid's full edge vectors along i, j, k in LPS mm."""
+    return (np.asarray(affine)[:3, :3] * np.asarray(shape_zyx[::-1], np.float64)).T
+
+
+def boxes_overlap(corners_a, edges_a, corners_b, edges_b, tol_mm: float = 1e-6) -> bool:
+    """Whether two parallelepipeds share interior (separating-axis test, exact).
+
+    Parameters
+    ----------
+    corners_a, corners_b : numpy.ndarray
+        (8, 3) corners in LPS mm.
+    edges_a, edges_b : numpy.ndarray
+        (3, 3) edge vectors (rows) of each.
+    tol_mm : float
+        Intervals overlapping by less than this count as touching, not overlapping.
+    """
+    axes = [np.cross(e[i], e[j]) for e in (edges_a, edges_b) for i, j in ((0, 1), (1, 2), (2, 0))]
+    axes += [np.cross(u, v) for u in edges_a for v in edges_b]
+    for axis in axes:
+        length = np.linalg.norm(axis)
+        if length < 1e-12:
+            continue  # parallel edges: the face normals already cover this direction
+        pa, pb = corners_a @ (axis / length), corners_b @ (axis / length)
+        if min(pa.max(), pb.max()) - max(pa.min(), pb.min()) <= tol_mm:
+            return False
+    return True
+
+
+def compare_geometry(seg: Segmentation, ct_affine: np.ndarray, ct_shape_zyx, seg_path, ct_path) -> dict:
+    """How a segmentation's grid lies against a CT's.
+
+    Returns
+    -------
+    dict
+        ``ct``, ``grids_match`` (same shape, affines within ``GRID_MATCH_MM``),
+        ``segmentation_inside_ct``, ``segmentation_extent_lps_mm`` and ``ct_extent_lps_mm``
+        (axis-aligned ``[min, max]`` of the voxel-face corners), and
+        ``structures_outside_ct`` (names whose crop reaches beyond the CT).
+
+    Raises
+    ------
+    InputError
+        When the two extents do not overlap at all.
+    """
+    seg_corners = seg.corners_lps_mm()
+    ct_corners = grid_corners_lps_mm(ct_affine, ct_shape_zyx)
+    seg_box = [seg_corners.min(axis=0).tolist(), seg_corners.max(axis=0).tolist()]
+    ct_box = [ct_corners.min(axis=0).tolist(), ct_corners.max(axis=0).tolist()]
+    if not boxes_overlap(
+        seg_corners, _grid_edges(seg.affine, seg.shape_zyx), ct_corners, _grid_edges(ct_affine, ct_shape_zyx)
+    ):
+        raise InputError(
+            seg_path,
+            f"the segmentation (LPS {np.round(seg_box, 1).tolist()} mm) does not overlap the CT {ct_path} "
+            f"(LPS {np.round(ct_box, 1).tolist()} mm): it belongs to another scan or another frame",
+        )
+    inv = np.linalg.inv(ct_affine)
+    n_ijk = np.asarray(ct_shape_zyx[::-1], np.float64)
+
+    def inside_ct(corners):
+        ijk = corners @ inv[:3, :3].T + inv[:3, 3]
+        return bool(np.all((ijk >= -0.5 - 1e-6) & (ijk <= n_ijk - 0.5 + 1e-6)))
+
+    outside = [s.name for s in seg.structures if not inside_ct(grid_corners_lps_mm(s.affine, s.mask.shape))]
+    return {
+        "ct": str(ct_path),
+        "grids_match": tuple(seg.shape_zyx) == tuple(ct_shape_zyx)
+        and bool(np.allclose(seg.affine, ct_affine, rtol=0.0, atol=GRID_MATCH_MM)),
+        "segmentation_inside_ct": inside_ct(seg_corners),
+        "segmentation_extent_lps_mm": seg_box,
+        "ct_extent_lps_mm": ct_box,
+        "structures_outside_ct": outside,
+    }
+
+
+def _record(structure, stem: str, stats: dict, mesh: Mesh) -> dict:
+    return {
+        "name": structure.name,
+        "file_stem": stem,
+        "label": structure.label,
+        "layer": structure.layer,
+        "source": structure.source,
+        "voxels": stats["voxels"],
+        "mask_volume_mm3": stats["mask_volume_mm3"],
+        "mesh_volume_mm3": stats["mesh_volume_mm3"],
+        "faces": stats["faces"],
+        "components": stats["components"],
+        "hausdorff_to_raw_mm": stats["hausdorff_to_raw_mm"],
+        "watertight": stats["watertight"],
+        "stl": f"{stem}.stl",
+        "ply": f"{stem}.ply",
+        "qa": f"qa/{stem}.png",
+        "mesh_sha256": mesh.sha256(),
+    }
+
+
+def run_structures(
+    seg_path: str | os.PathLike,
+    outdir: str | os.PathLike,
+    select=None,
+    ct_path: str | os.PathLike | None = None,
+    params: MeshParams = MeshParams(),
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Mesh every (or every selected) structure of a segmentation and write the results.
+
+    Parameters
+    ----------
+    seg_path : str or os.PathLike
+        Any input :func:`ctfix.structures.readers.read_segmentation` reads.
+    outdir : str or os.PathLike
+        Output folder, created (or filled) only on success.
+    select : list of str, optional
+        Structure names (default: every non-empty structure).
+    ct_path : str or os.PathLike, optional
+        The CT the segmentation belongs to, for the geometry check.
+    params : MeshParams
+    progress : callable, optional
+        Called with each structure's name as its meshing starts.
+
+    Returns
+    -------
+    dict
+        The content of ``structures.json`` (``frame``, ``segmentation``, ``geometry``,
+        ``structures``: one record per structure) plus ``manifest``: the written manifest.
+
+    Raises
+    ------
+    ctfix.errors.CtfixError
+        Any input or meshing problem; nothing is written into ``outdir`` then.
+    """
+    notify = progress or (lambda name: None)
+    parameters = {"select": None if select is None else list(select), "ct": None if ct_path is None else str(ct_path)}
+    manifest = Manifest(stage="structures", parameters={**parameters, "meshing": asdict(params)})
+    with manifest.timer("read"):
+        seg = read_segmentation(seg_path, select)
+    manifest.add_input("segmentation", seg_path)
+    if seg.table is not None:
+        manifest.add_input("label_table", seg.table)
+    manifest.warnings.extend(seg.warnings)
+    geometry = {"ct": None, "grids_match": None}
+    if ct_path is not None:
+        from ctfix.ct.ingest import read_volume
+
+        with manifest.timer("ct_geometry"):
+            ct = read_volume(ct_path)
+            geometry = compare_geometry(seg, ct.affine, ct.hu.shape, seg_path, ct_path)
+            del ct
+        manifest.add_input("ct", ct_path)
+        if geometry["structures_outside_ct"]:
+            manifest.warnings.append(
+                f"structures reaching beyond the CT: {', '.join(geometry['structures_outside_ct'])}"
+            )
+    stems = file_stems(seg.names)
+    records, stats_by_name = [], {}
+    with staged_dir(outdir) as tmp:
+        (tmp / "qa").mkdir()
+        for structure, stem in zip(seg.structures, stems):
+            notify(structure.name)
+            with manifest.timer("mesh"):
+                mesh, stats = structure_mesh(structure, params)
+            # STL and PLY store float32: round once so the files and the recorded hash agree.
+            mesh = Mesh(mesh.vertices.astype(np.float32).astype(np.float64), mesh.faces)
+            with manifest.timer("write"):
+                save_mesh(mesh, tmp / f"{stem}.stl")
+                save_mesh(mesh, tmp / f"{stem}.ply")
+            with manifest.timer("qa"):
+                write_structure_qa(structure, mesh, tmp / "qa" / f"{stem}.png")
+            records.append(_record(structure, stem, stats, mesh))
+            stats_by_name[structure.name] = stats
+            if stats["decimation"] is not None:
+                manifest.warnings.extend(f"{structure.name}: {w}" for w in stats["decimation"]["warnings"])
+        summary = {
+            "frame": manifest.frame,
+            "segmentation": {
+                "path": str(seg_path),
+                "format": seg.format,
+                "table": seg.table,
+                "shape_ijk": list(seg.shape_zyx[::-1]),
+                "affine_ijk_to_lps": seg.affine.tolist(),
+            },
+            "geometry": geometry,
+            "structures": records,
+        }
+        (tmp / "structures.json").write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False) + "\n")
+        manifest.metrics = {"segmentation": summary["segmentation"], "geometry": geometry, "structures": stats_by_name}
+        manifest.outputs = {
+            "structures_json": "structures.json",
+            "meshes": {r["name"]: {"stl": r["stl"], "ply": r["ply"], "sha256": r["mesh_sha256"]} for r in records},
+            "qa": [r["qa"] for r in records],
+        }
+        manifest.write(tmp / "manifest.json")
+    return {**jsonable(summary), "manifest": manifest.to_dict()}
