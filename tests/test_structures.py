@@ -439,11 +439,11 @@ def test_a_nerve_two_voxels_across_stays_one_closed_tube():
     assert np.abs(d_vox).mean() < 0.25  # measured 0.12 voxel
     assert stats["mesh_volume_mm3"] == pytest.approx(structure.mask_volume_mm3, rel=0.01)
     assert stats["mesh_volume_mm3"] == pytest.approx(nerve.volume_mm3, rel=0.1)
-    # Plain (unconstrained) smoothing would have thinned it: the constrained one without
-    # volume matching keeps it one tube, just thinner.
+    # Smoothing alone (edge-constrained, no volume matching) keeps it one closed tube but
+    # encloses only 55 % of the mask's volume (measured): the volume matching puts it back.
     thin, thin_stats = structure_mesh(structure, MeshParams(match_volume=False))
     assert thin_stats["components"] == 1 and thin_stats["watertight"]
-    assert thin_stats["mesh_volume_mm3"] < stats["mesh_volume_mm3"]
+    assert thin_stats["mesh_volume_mm3"] < 0.8 * stats["mesh_volume_mm3"]
 
 
 def test_a_large_structure_keeps_its_volume_on_an_anisotropic_grid():
@@ -457,6 +457,28 @@ def test_a_large_structure_keeps_its_volume_on_an_anisotropic_grid():
     assert stats["mesh_volume_mm3"] == pytest.approx(ball.volume_mm3, rel=0.02)
     d_mm = ball.sdf(surface_samples(mesh, 20_000))
     assert np.abs(d_mm).mean() < 0.25 * np.mean(spacing)
+
+
+def test_a_thin_branch_on_a_large_body_is_not_thinned():
+    # One volume for the whole structure must not swell the body and leave the branch thin.
+    spacing = 0.5
+    affine, centres = _rotated_grid(spacing, (60, 60, 60), np.zeros(3))
+    middle = centres[30, 30, 30]
+    body = Capsule(middle - [6.0, 0.0, 0.0], middle - [5.0, 0.0, 0.0], 7.0)
+    branch = Capsule(middle - [5.0, 0.0, 0.0], middle + [9.0, 5.0, 6.0], 0.6)
+
+    def sdf(p):
+        return np.minimum(body.sdf(p), branch.sdf(p))
+
+    structure = Structure("sinus_with_vein", 1, "synthetic", sdf(centres) < 0, affine)
+    mesh, stats = structure_mesh(structure)
+    assert stats["components"] == 1 and stats["watertight"]
+    samples = surface_samples(mesh, 50_000)
+    d_vox = sdf(samples) / spacing
+    on_branch = branch.sdf(samples) < body.sdf(samples)
+    assert abs(d_vox[on_branch].mean()) < 0.05  # measured +0.017 voxel (one uniform shift left it at -0.136)
+    assert abs(d_vox[~on_branch].mean()) < 0.05
+    assert np.abs(d_vox).mean() < 0.25
 
 
 @settings(max_examples=40, deadline=None)

@@ -12,8 +12,10 @@
    topology: a nerve two voxels across cannot vanish or break into pieces, and no vertex
    moves more than half an edge from the raw (midpoint) surface.
 3. Volume matching: smoothing a tube a few voxels across still shrinks it (its
-   cross-section is high-frequency on the mesh). One shift of every vertex along its
-   edge restores the enclosed volume to the mask's voxel volume, which is an unbiased
+   cross-section is high-frequency on the mesh), and the midpoint surface already cuts
+   its corners. Each vertex moves back out along its edge in proportion to the local
+   shrinkage (smoothing's displacement averaged over a few rings), one factor for the
+   whole structure, until the enclosed volume is the mask's voxel volume: an unbiased
    estimate of the true volume.
 4. Faces that the moves made degenerate or crossing get their vertices back at the edge
    midpoints (marching cubes' own surface, which crosses nowhere) until none are left.
@@ -39,6 +41,8 @@ from ctfix.structures.model import Structure
 LEVEL = 0.5 - 1e-3
 SLAB_PLANES = 32  # marching cubes runs on float32 slabs this thick, not on the whole crop
 PAD_VOXELS = 1
+SHRINK_RINGS = 10
+MAX_RESTORE_SCALE = 8.0
 CONNECTIVITY_18 = ndimage.generate_binary_structure(3, 2)
 
 
@@ -187,23 +191,47 @@ def _positions(a: np.ndarray, e: np.ndarray, t: np.ndarray) -> np.ndarray:
     return a + t[:, None] * e
 
 
-def _match_volume(t, a, e, faces, target_mm3, t_min, t_max, steps: int = 60) -> tuple[np.ndarray, float]:
-    """``t + s`` (clamped) with the one shift ``s`` whose surface encloses ``target_mm3``.
+@njit(cache=True)
+def _ring_average(values, faces, iterations):
+    """``values`` per vertex averaged over the mesh: each pass takes half a vertex's own
+    value and half its neighbours' mean, so ``iterations`` passes reach that many rings."""
+    n = values.shape[0]
+    out = values.copy()
+    valence = np.zeros(n)
+    for f in range(faces.shape[0]):
+        for k in range(3):
+            valence[faces[f, k]] += 1.0
+    acc = np.empty(n)
+    for _ in range(iterations):
+        acc[:] = 0.0
+        for f in range(faces.shape[0]):
+            for k in range(3):
+                acc[faces[f, k]] += out[faces[f, (k + 1) % 3]]
+        for i in range(n):
+            if valence[i] > 0.0:
+                out[i] = 0.5 * out[i] + 0.5 * acc[i] / valence[i]
+    return out
 
-    Moving a vertex from its inside voxel towards its outside one never decreases the
-    enclosed volume, so the volume is monotone in ``s`` and bisection finds it.
+
+def _match_volume(t, a, e, faces, target_mm3, t_min, t_max, weights, bound, steps: int = 60):
+    """``t + s * weights`` (clamped) with the ``s`` in ``[-bound, bound]`` whose surface
+    encloses ``target_mm3`` (or the bound nearest to it).
+
+    With ``weights >= 0`` each vertex moves only from its inside voxel towards its outside
+    one as ``s`` grows, which never decreases the enclosed volume: the volume is monotone
+    in ``s`` and bisection finds it.
     """
-    lo, hi = -1.0, 1.0
+    lo, hi = -bound, bound
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        if signed_volume(_positions(a, e, np.clip(t + mid, t_min, t_max)), faces) < target_mm3:
+        if signed_volume(_positions(a, e, np.clip(t + mid * weights, t_min, t_max)), faces) < target_mm3:
             lo = mid
         else:
             hi = mid
-        if hi - lo < 1e-9:
+        if hi - lo < 1e-9 * bound:
             break
     s = 0.5 * (lo + hi)
-    return np.clip(t + s, t_min, t_max), s
+    return np.clip(t + s * weights, t_min, t_max), s
 
 
 def _restore_invalid(t: np.ndarray, a, e, faces, passes: int = 20) -> tuple[int, int]:
@@ -250,8 +278,9 @@ def structure_mesh(structure: Structure, params: MeshParams = MeshParams()) -> t
         mesh: ``mask_components``, the mask's 18-connected pieces, plus ``mask_cavities``,
         its enclosed 6-connected background pockets), ``hausdorff_to_raw_mm`` and
         ``mean_to_raw_mm`` (sampled, to the unsmoothed marching-cubes surface),
-        ``max_vertex_shift_mm`` (exact, the same bound per vertex), ``volume_shift_edges``
-        (the volume-matching shift as a fraction of an edge), ``restored_vertices``,
+        ``max_vertex_shift_mm`` (exact, the same bound per vertex), ``volume_restore_scale``
+        (the factor on the local shrinkage that restored the volume), ``volume_shift_edges``
+        (a uniform remainder, as a fraction of an edge), ``restored_vertices``,
         ``self_intersecting_pairs``, ``watertight``, ``decimation`` (or None), ``seconds``.
 
     Raises
@@ -274,9 +303,18 @@ def structure_mesh(structure: Structure, params: MeshParams = MeshParams()) -> t
     t_min, t_max = params.edge_margin, 1.0 - params.edge_margin
     if params.smoothing_iterations > 0:
         _constrained_taubin(t, a, e, faces, int(params.smoothing_iterations), params.lamb, params.mu, t_min, t_max)
-    shift = 0.0
+    scale = shift = 0.0
     if params.match_volume:
-        t, shift = _match_volume(t, a, e, faces, structure.mask_volume_mm3, t_min, t_max)
+        target = structure.mask_volume_mm3
+        # Put back what smoothing took where it took it: a thin branch shrinks, the large
+        # body it hangs on does not, so one uniform shift would swell the body and leave the
+        # branch thin. The local shrinkage (averaged over a few rings, so the staircase's
+        # own ins and outs cancel) is scaled by one factor until the volume is the mask's.
+        shrink = np.maximum(-_ring_average(t - 0.5, faces, SHRINK_RINGS), 0.0)
+        if shrink.max() > 1e-6:
+            t, scale = _match_volume(t, a, e, faces, target, t_min, t_max, shrink, MAX_RESTORE_SCALE)
+        # Whatever that could not reach (no smoothing, or a clamped edge), uniformly.
+        t, shift = _match_volume(t, a, e, faces, target, t_min, t_max, np.ones_like(t), 1.0)
     restored, crossing = _restore_invalid(t, a, e, faces)
     mesh = Mesh(_positions(a, e, t), faces)
     decimation = None
@@ -315,6 +353,7 @@ def structure_mesh(structure: Structure, params: MeshParams = MeshParams()) -> t
         "max_vertex_shift_mm": float(np.max(np.abs(t - 0.5) * np.linalg.norm(e, axis=1)))
         if decimation is None
         else None,
+        "volume_restore_scale": float(scale),
         "volume_shift_edges": float(shift),
         "restored_vertices": restored,
         "self_intersecting_pairs": int(crossing),

@@ -64,6 +64,9 @@ def read_seg_nrrd(path: str | os.PathLike, select=None) -> Segmentation:
     """
     path = Path(path)
     try:
+        import nrrd
+
+        has_space = "space" in nrrd.read_header(str(path))
         seg = slicerio.read_segmentation(str(path))
     except Exception as exc:  # slicerio and pynrrd raise OSError, ValueError, KeyError, NRRDError...
         raise InputError(path, f"not a readable 3D Slicer segmentation ({_reason(exc)})") from None
@@ -80,6 +83,8 @@ def read_seg_nrrd(path: str | os.PathLike, select=None) -> Segmentation:
     names = [str(s.get("name", s.get("id", f"Segment_{i}"))) for i, s in enumerate(segments)]
     chosen = select_names(names, select, path)
     warnings: list[str] = []
+    if not has_space:
+        warnings.append("the NRRD header names no space (LPS or RAS); its axes were taken as LPS")
     if len(set(names)) < len(names):
         warnings.append("several segments share a name; their files get numbered suffixes")
     by_layer: dict[int, list] = {}
