@@ -1,0 +1,460 @@
+"""The robot endpoint: a ZeroMQ REP socket answering each tick request with a safe ``dq``.
+
+:class:`TickService` is the policy, without sockets: it validates a request, resets the
+controller after a pause, follows the request's ``dt``, runs the tick and maps the result
+to a reply; it also swaps the registration when asked (:meth:`TickService.replace_registration`).
+:class:`RobotEndpoint` is the transport: it binds the REP socket and answers every message
+it receives, bounded in count and time.
+
+Choices (docs/service.md explains them to a robot programmer):
+
+- **dt**: each request's ``dt`` is honoured. When it differs from the dt the controller
+  was built for, the controller is rebuilt for it (tens of microseconds: the fixtures and
+  their trees are kept), which scales the admittance, the joint increment limits and the
+  recovery step to the period the robot really runs at. The change is counted.
+- **pause**: when no tick was served for ``gap_s`` (100 ms), the next one starts from a
+  fresh controller (free mode, no warm start), the pause is logged and counted.
+- **bad request**: status 4, ``dq = 0``; the controller does not see it.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import Callable
+from urllib.parse import urlsplit
+
+import numpy as np
+import zmq
+
+from ctfix.control import FIXTURE, FREE, FixtureController
+from ctfix.fixtures.mesh import MeshFixture
+from ctfix.service.protocol import (
+    DEFAULT_ROBOT_ADDRESS,
+    BadRequest,
+    Request,
+    Status,
+    bad_request_reply,
+    decode_request,
+    encode_reply,
+)
+from ctfix.service.source import registration_problem, rigid
+
+logger = logging.getLogger("ctfix.service")
+
+GAP_RESET_S = 0.1
+DT_MAX_S = 0.1
+# How far past its joint limits a reported position may be (mm, mm, mm, rad, rad): after
+# a calibration jump the robot may sit slightly outside, and the joint-limit rows only
+# let it move back; farther out, the numbers are not a pose of this robot.
+Q_TOLERANCE = np.array([1.0, 1.0, 1.0, 0.02, 0.02])
+# A handle force/torque sensor reads a few hundred newtons at most (an ATI Mini45 saturates
+# at 580 N); beyond these the wrench is a unit error or garbage, not a push.
+MAX_FORCE_N = 1000.0
+MAX_TORQUE_NMM = 1.0e5
+# A registration this close to the current one (any entry, mm or rotation) is the same
+# one come back through OpenIGTLink's float32.
+UNCHANGED_TOLERANCE = 1e-4
+_LOGGED_BAD = 20  # bad requests logged one by one; after that every 1000th
+
+
+@dataclass
+class ServiceCounts:
+    """What the service has seen since it started."""
+
+    ticks: int = 0
+    bad_requests: int = 0
+    gaps: int = 0
+    dt_changes: int = 0
+    deadline_misses: int = 0
+    fail_safe_stops: int = 0
+    registrations_taken: int = 0
+    registrations_refused: int = 0
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The latest served tick, for observers in other threads (published whole, so a
+    reader never sees half of one tick and half of the next).
+
+    Attributes
+    ----------
+    seq : int
+        The tick's sequence number.
+    time_s : float
+        When it was served (the service's clock).
+    q : numpy.ndarray or None
+        (5,) joint positions it was served at; None before the first tick.
+    status : Status
+    mode : str
+        ``"free"`` or ``"fixture"``.
+    clearance_mm : float
+        Smallest clearance, ``inf`` when no fixture is near.
+    nearest : int
+        Index of the nearest fixture, -1 when none.
+    engaged : tuple of int
+        Indices of the fixtures that saw a feature near the tool.
+    reason : str
+        The solver's status, or why the tick was a fail-safe stop.
+    ticks_since_reset : int
+        Ticks served by the current controller (1 on the first tick after a reset).
+    T_mesh_from_robot : numpy.ndarray
+        The registration the tick used.
+    """
+
+    seq: int
+    time_s: float
+    q: np.ndarray | None
+    status: Status
+    mode: str
+    clearance_mm: float
+    nearest: int
+    engaged: tuple
+    reason: str
+    ticks_since_reset: int
+    T_mesh_from_robot: np.ndarray
+
+
+class _Observed:
+    """A fixture that remembers whether its last rows engaged it: the controller reports
+    only the nearest fixture, the status stream lists every engaged one."""
+
+    def __init__(self, fixture):
+        self.fixture = fixture
+        self.engaged = False
+
+    def rows(self, state):
+        rows = self.fixture.rows(state)
+        self.engaged = rows.engaged
+        return rows
+
+    def __getattr__(self, name):
+        # Everything else (e.g. ``refine``) is the fixture's own.
+        return getattr(self.fixture, name)
+
+
+class TickService:
+    """Turns tick requests into replies with a :class:`FixtureController`.
+
+    Parameters
+    ----------
+    controller : FixtureController
+        Built for the configured rate (e.g. by :func:`controller_from_source`); its
+        robot, fixtures and configuration are used, not its state.
+    fixture_names : list of str
+        One name per fixture, in the controller's order.
+    T_mesh_from_robot : numpy.ndarray
+        The registration the controller's fixtures were built with.
+    rebuild : callable, optional
+        ``rebuild(T_mesh_from_robot) -> FixtureController`` with the same fixtures under
+        another registration; without it :meth:`replace_registration` refuses.
+    gap_s : float
+        A pause longer than this resets the controller.
+    clock : callable
+        Monotonic time in seconds (tests pass their own).
+    """
+
+    def __init__(
+        self,
+        controller: FixtureController,
+        fixture_names: list[str],
+        T_mesh_from_robot: np.ndarray,
+        rebuild: Callable[[np.ndarray], FixtureController] | None = None,
+        gap_s: float = GAP_RESET_S,
+        clock: Callable[[], float] = time.perf_counter,
+    ):
+        self.robot = controller.robot
+        self.config = controller.config
+        self.fixture_names = list(fixture_names)
+        self.counts = ServiceCounts()
+        self.gap_s = gap_s
+        self.clock = clock
+        self._rebuild = rebuild
+        # The tick loop and a registration swap from the Slicer link's thread take turns here.
+        self._lock = threading.Lock()
+        self._fixtures = [_Observed(f) for f in controller.fixtures]
+        self._dt_s = self.config.dt
+        self._last_tick_s: float | None = None
+        self._engaged_before = False
+        self.controller = self._fresh_controller()
+        self.snapshot = Snapshot(
+            0, clock(), None, Status.FREE, FREE, math.inf, -1, (), "no tick yet", 0, np.array(T_mesh_from_robot, float)
+        )
+
+    def warm_up(self) -> float:
+        """Run one throwaway tick at the robot's home pose, so the first real tick does not
+        pay for loading the compiled kernels (tens of ms); returns its time in seconds."""
+        t0 = time.perf_counter()
+        FixtureController(self.robot, self._fixtures, self.config).tick(self.robot.home(), np.zeros(6))
+        return time.perf_counter() - t0
+
+    # -- requests --------------------------------------------------------------------------
+    def handle(self, data: bytes) -> bytes:
+        """Answer one request message with one reply message (never raises on bad input)."""
+        try:
+            request = decode_request(data)
+            self._check(request)
+        except BadRequest as exc:
+            return self.refuse(exc.reason, exc.seq)
+        with self._lock:
+            return self._serve(request)
+
+    def refuse(self, reason: str, seq: int = 0) -> bytes:
+        """Count and log a bad request; its reply (status 4, ``dq = 0``)."""
+        self.counts.bad_requests += 1
+        n = self.counts.bad_requests
+        if n <= _LOGGED_BAD or n % 1000 == 0:
+            more = " (from now on every 1000th is logged)" if n == _LOGGED_BAD else ""
+            logger.warning("bad request %d (seq %d): %s%s", n, seq, reason, more)
+        return bad_request_reply(seq)
+
+    def _check(self, r: Request) -> None:
+        if not 0.0 < r.dt_s <= DT_MAX_S:
+            raise BadRequest(f"dt {r.dt_s:g} s is outside (0, {DT_MAX_S:g}]", r.seq)
+        outside = np.maximum(self.robot.q_min - r.q, r.q - self.robot.q_max) > Q_TOLERANCE
+        if outside.any():
+            j = int(np.flatnonzero(outside)[0])
+            raise BadRequest(
+                f"q[{j}] = {r.q[j]:g} is outside the joint limits [{self.robot.q_min[j]:g}, "
+                f"{self.robot.q_max[j]:g}] by more than {Q_TOLERANCE[j]:g}",
+                r.seq,
+            )
+        if np.abs(r.wrench[:3]).max() > MAX_FORCE_N or np.abs(r.wrench[3:]).max() > MAX_TORQUE_NMM:
+            raise BadRequest(
+                f"wrench {np.round(r.wrench, 3).tolist()} exceeds {MAX_FORCE_N:g} N or {MAX_TORQUE_NMM:g} N mm",
+                r.seq,
+            )
+
+    def _serve(self, r: Request) -> bytes:
+        now = self.clock()
+        if self._last_tick_s is not None and now - self._last_tick_s > self.gap_s:
+            self.counts.gaps += 1
+            logger.info(
+                "no tick for %.0f ms (> %.0f ms): seq %d starts from a clean controller",
+                1e3 * (now - self._last_tick_s),
+                1e3 * self.gap_s,
+                r.seq,
+            )
+            self.controller = self._fresh_controller()
+        if r.dt_s != self._dt_s:
+            self.counts.dt_changes += 1
+            logger.debug("dt %.6g s -> %.6g s: controller rebuilt for it", self._dt_s, r.dt_s)
+            self._dt_s = r.dt_s
+            self.controller = self._fresh_controller()
+        for f in self._fixtures:
+            f.engaged = False
+        c = self.controller
+        result = c.tick(r.q, c.desired_from_wrench(r.wrench))
+        if result.fail_safe:
+            status = Status.FAIL_SAFE
+            self.counts.fail_safe_stops += 1
+            logger.warning("seq %d: fail-safe stop: %s", r.seq, result.status)
+        elif result.recovering:
+            status = Status.RECOVERING
+        elif result.mode == FIXTURE:
+            status = Status.ENGAGED
+        else:
+            status = Status.FREE
+        engaged = tuple(i for i, f in enumerate(self._fixtures) if f.engaged)
+        if bool(engaged) != self._engaged_before:
+            self._engaged_before = bool(engaged)
+            logger.debug("seq %d: %s", r.seq, "fixture engaged" if engaged else "free")
+        self.counts.ticks += 1
+        self._since_reset += 1
+        done = self.clock()
+        if done - now > r.dt_s:
+            self.counts.deadline_misses += 1
+        self._last_tick_s = done
+        self.snapshot = Snapshot(
+            r.seq,
+            done,
+            r.q,
+            status,
+            result.mode,
+            result.clearance_mm,
+            result.nearest_fixture,
+            engaged,
+            result.status,
+            self._since_reset,
+            self.snapshot.T_mesh_from_robot,
+        )
+        return encode_reply(
+            status,
+            r.seq,
+            result.dq,
+            result.clearance_mm,
+            result.nearest_fixture,
+            result.rows,
+            result.elapsed_s * 1e6,
+        )
+
+    def _fresh_controller(self) -> FixtureController:
+        """A controller with no history, for the current fixtures and dt."""
+        self._since_reset = 0
+        config = self.config if self._dt_s == self.config.dt else replace(self.config, rate_hz=1.0 / self._dt_s)
+        return FixtureController(self.robot, self._fixtures, config)
+
+    # -- registration ----------------------------------------------------------------------
+    def replace_registration(self, T_mesh_from_robot: np.ndarray) -> tuple[bool, str]:
+        """Guard the same structures under a new registration, if no fixture is engaged.
+
+        Refused while the last tick had a fixture engaged (or was pushing the tool out),
+        and when the new registration would engage one at the last served pose: a
+        registration must not move a structure onto the tool. Called from another thread
+        than the tick loop; the new fixtures are built first, then swapped in between two
+        ticks (holding the tick loop for one probe tick at most).
+
+        Returns
+        -------
+        taken : bool
+            False also for a registration equal to the current one (to float32), which
+            is answered ``"registration unchanged"``.
+        message : str
+            Why, in one line.
+        """
+        problem = registration_problem(T_mesh_from_robot)
+        if problem is None and self._rebuild is None:
+            problem = "this server has no way to rebuild its fixtures"
+        if problem is not None:
+            return self._registration_refused(problem)
+        T = rigid(T_mesh_from_robot)
+        if np.abs(T - self.snapshot.T_mesh_from_robot).max() < UNCHANGED_TOLERANCE:
+            # A viewer echoing the transform it was sent back to us (float32 and all) must
+            # not start a ping-pong of broadcasts.
+            return False, "registration unchanged"
+        fixtures = [_Observed(f) for f in self._rebuild(T).fixtures]
+        with self._lock:
+            snap = self.snapshot
+            if snap.mode == FIXTURE or snap.status == Status.RECOVERING:
+                names = ", ".join(self.fixture_names[i] for i in snap.engaged) or "a fixture"
+                return self._registration_refused(
+                    f"{names} engaged (clearance {snap.clearance_mm:.3f} mm); move the tool clear first"
+                )
+            problem = None if snap.q is None else self._would_engage(fixtures, snap.q)
+            if problem:
+                return self._registration_refused(problem)
+            self._fixtures = fixtures
+            self.controller = self._fresh_controller()
+            self.snapshot = replace(snap, T_mesh_from_robot=T)
+            self.counts.registrations_taken += 1
+        logger.info("registration replaced (translation %s mm)", np.round(T[:3, 3], 3).tolist())
+        return True, "registration taken"
+
+    def _would_engage(self, fixtures: list, q: np.ndarray) -> str | None:
+        """Why ``fixtures`` would hold the tool at ``q``, or None (called holding the lock:
+        the trees' query buffers are shared with the fixtures in use)."""
+        probe = FixtureController(self.robot, fixtures, self.controller.config)
+        res = probe.tick(q, np.zeros(6))
+        if res.mode == FIXTURE or res.recovering:
+            name = self.fixture_names[res.nearest_fixture] if res.nearest_fixture >= 0 else "a fixture"
+            return f"it would put {name} {res.clearance_mm:.3f} mm from the tool at its current pose"
+        # Deeper inside than the travel box, a mesh fixture sees no feature and does not
+        # engage: the tool would be free inside the structure.
+        tip = self.robot.tip(q)
+        for name, f in zip(self.fixture_names, fixtures):
+            if isinstance(f.fixture, MeshFixture):
+                p = f.fixture.to_mesh(tip)
+                depth = self.config.tool_radius_mm - f.fixture.tree.closest_point(p, warm_start=False).signed_distance
+                if depth > 0:
+                    return f"it would put the tool {depth:.3f} mm inside {name} at its current pose"
+        return None
+
+    def _registration_refused(self, why: str) -> tuple[bool, str]:
+        self.counts.registrations_refused += 1
+        logger.warning("registration refused: %s", why)
+        return False, f"registration refused: {why}"
+
+
+def is_loopback_host(host: str) -> bool:
+    """Whether ``host`` (a name or an IP address) only reaches this machine."""
+    if host in ("localhost", "ip6-localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def is_loopback_address(address: str) -> bool:
+    """Whether a ZeroMQ address (``tcp://host:port``, ``ipc://``, ``inproc://``) is local."""
+    parts = urlsplit(address)
+    if parts.scheme in ("ipc", "inproc"):
+        return True
+    return parts.scheme == "tcp" and is_loopback_host(parts.hostname or "")
+
+
+class RobotEndpoint:
+    """The ZeroMQ REP socket a robot's control loop sends its ticks to.
+
+    Parameters
+    ----------
+    service : TickService
+    address : str
+        Where to bind, e.g. ``tcp://127.0.0.1:5555`` (``tcp://127.0.0.1:*``: any free port;
+        :attr:`address` is the one bound).
+
+    Raises
+    ------
+    zmq.ZMQError
+        The address cannot be bound (in use, malformed, not an interface of this machine).
+    """
+
+    # Larger messages make ZeroMQ drop the sender's connection instead of handing Python
+    # an arbitrary buffer: a request is 108 bytes.
+    MAX_MESSAGE_BYTES = 4096
+
+    def __init__(self, service: TickService, address: str = DEFAULT_ROBOT_ADDRESS):
+        self.service = service
+        self._context = zmq.Context()
+        self._socket = self._context.socket(zmq.REP)
+        self._socket.linger = 0
+        self._socket.setsockopt(zmq.MAXMSGSIZE, self.MAX_MESSAGE_BYTES)
+        try:
+            self._socket.bind(address)
+        except zmq.ZMQError:
+            self.close()
+            raise
+        self.address = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.answered = 0
+
+    def run(
+        self,
+        stop: threading.Event,
+        max_requests: int | None = None,
+        duration_s: float | None = None,
+        poll_ms: int = 50,
+    ) -> int:
+        """Answer requests until ``stop`` is set, ``max_requests`` were answered or
+        ``duration_s`` has passed; the stop is seen within ``poll_ms``.
+
+        Returns
+        -------
+        int
+            Requests answered in this call.
+        """
+        deadline = math.inf if duration_s is None else time.monotonic() + duration_s
+        limit = math.inf if max_requests is None else max_requests
+        answered = 0
+        sock = self._socket
+        sock.rcvtimeo = poll_ms  # a receive timeout costs less per request than a poll before it
+        while answered < limit and not stop.is_set() and time.monotonic() < deadline:
+            try:
+                frames = sock.recv_multipart()
+            except zmq.Again:
+                continue
+            if len(frames) == 1:
+                reply = self.service.handle(frames[0])
+            else:
+                reply = self.service.refuse(f"{len(frames)}-part message, not one {len(frames[0])}-byte frame")
+            sock.send(reply)
+            answered += 1
+        self.answered += answered
+        return answered
+
+    def close(self) -> None:
+        self._socket.close(linger=0)
+        self._context.term()

@@ -1,0 +1,134 @@
+"""What ``ctfix serve`` guards: the fixture controller built from its SOURCE argument."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ctfix.control import ControlConfig, FixtureController
+from ctfix.covtree import CovarianceTree
+from ctfix.errors import InputError
+from ctfix.fixtures.mesh import MeshFixture, fixture_refusal
+from ctfix.mesh import load_mesh
+from ctfix.register.transform import load_json
+from ctfix.robot.markI import MarkI
+
+
+def controller_from_source(
+    source: str | os.PathLike,
+    T_mesh_from_robot: np.ndarray,
+    tool_radius_mm: float = 0.0,
+    rate_hz: float = 1000.0,
+    trees: dict[str, CovarianceTree] | None = None,
+) -> tuple[FixtureController, list[str], dict[str, CovarianceTree]]:
+    """Build the controller that guards ``source`` for a robot registered by ``T_mesh_from_robot``.
+
+    A mesh file (.stl, .ply, .obj, .off) or a tree ``.npz`` from ``ctfix build`` is one
+    keep-out fixture at margin 0, named after the file's stem, as ``ctfix simulate``
+    uses it.
+
+    Parameters
+    ----------
+    source : path
+        Mesh file or tree ``.npz``.
+    T_mesh_from_robot : numpy.ndarray
+        4x4 transform from the robot base frame to the mesh frame (the registration).
+    tool_radius_mm : float
+        Burr radius kept clear of every surface.
+    rate_hz : float
+        The control rate the controller is configured for.
+    trees : dict, optional
+        Trees by fixture name from an earlier call for the same source: a new
+        registration reuses them instead of loading and building them again.
+
+    Returns
+    -------
+    controller : FixtureController
+    fixture_names : list of str
+        One name per fixture, in the controller's fixture order.
+    trees : dict of str to CovarianceTree
+        The trees by fixture name (their meshes are in the mesh frame).
+
+    Raises
+    ------
+    InputError
+        Unknown or unreadable source, or a mesh a fixture cannot guard (not watertight,
+        inside out).
+    """
+    path = Path(source)
+    name = path.name.split(".")[0]
+    if trees is None or name not in trees:
+        trees = {name: _load_tree(path)}
+    fixtures = [MeshFixture(trees[name], np.asarray(T_mesh_from_robot, float))]
+    config = ControlConfig(rate_hz=rate_hz, tool_radius_mm=tool_radius_mm)
+    return FixtureController(MarkI(), fixtures, config), [name], trees
+
+
+def _load_tree(path: Path) -> CovarianceTree:
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        raise InputError(path, "fixture sets (.toml) are not served yet; give a mesh file or a tree .npz")
+    tree = CovarianceTree.load(path) if suffix == ".npz" else CovarianceTree.build(load_mesh(path), source=path)
+    refusal = fixture_refusal(tree)
+    if refusal:
+        raise InputError(path, refusal)
+    return tree
+
+
+def registration_problem(T_mesh_from_robot: np.ndarray, tolerance: float = 1e-4) -> str | None:
+    """Why ``T_mesh_from_robot`` cannot be a registration, or None: it must be a finite
+    rigid transform (orthonormal rotation, determinant +1, last row 0 0 0 1); the
+    tolerance admits float32 round-off, as OpenIGTLink carries transforms in float32."""
+    T = np.asarray(T_mesh_from_robot, float)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return "transform must be a finite 4x4 matrix"
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > tolerance:
+        return f"last row is {T[3].tolist()}, not [0, 0, 0, 1]"
+    R = T[:3, :3]
+    error = float(np.abs(R.T @ R - np.eye(3)).max())
+    if error > tolerance or np.linalg.det(R) < 0:
+        return (
+            f"rotation is not a proper rotation (|R'R - I| = {error:.2g}, det {np.linalg.det(R):.4g}); "
+            "scaling, shear and reflection are refused"
+        )
+    return None
+
+
+def rigid(T_mesh_from_robot: np.ndarray) -> np.ndarray:
+    """The nearest exact rigid transform (rotation by SVD), for a matrix that passed
+    :func:`registration_problem` within its float32 tolerance. A matrix already rigid to
+    rounding is returned as it is, so a registration file means the same bits everywhere."""
+    T = np.array(T_mesh_from_robot, float)
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-12 or (T[3] != [0.0, 0.0, 0.0, 1.0]).any():
+        U, _, Vt = np.linalg.svd(R)
+        T[:3, :3] = U @ Vt
+        T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
+
+
+def load_registration(path: str | os.PathLike) -> np.ndarray:
+    """Read ``T_mesh_from_robot`` from a transform JSON (``ctfix register`` writes one).
+
+    A JSON named ``T_<to>_from_<from>`` with ``<to>`` other than ``mesh`` maps the other
+    way (e.g. ``T_robot_from_mesh``) and is refused rather than silently inverted.
+
+    Raises
+    ------
+    InputError
+        Unreadable, not a 4x4 transform, named for the other direction, or not rigid.
+    """
+    T = load_json(path)
+    try:
+        name = str(json.loads(Path(path).read_text()).get("name", ""))
+    except (OSError, ValueError, AttributeError):
+        name = ""
+    if name.startswith("T_") and "_from_" in name and not name.startswith("T_mesh_from_"):
+        raise InputError(path, f"transform is {name}; ctfix serve needs T_mesh_from_robot (robot base to mesh)")
+    problem = registration_problem(T)
+    if problem:
+        raise InputError(path, problem)
+    return rigid(T)
