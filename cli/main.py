@@ -10,6 +10,7 @@ import typer
 from rich.table import Table
 
 from ctfix_cli.report import err_console, fail, out_console, print_json, quiet_libraries, step_progress, user_errors
+from ctfix_cli.serve import serve
 
 app = typer.Typer(
     add_completion=False,
@@ -492,6 +493,9 @@ def batch(
         out_console.print(f"summary: {outdir}/summary.csv, {outdir}/summary.json")
     if failed:
         raise typer.Exit(1)
+
+
+app.command()(serve)
 
 
 if __name__ == "__main__":
