@@ -85,9 +85,9 @@ def forms(tmp_path_factory):
     labels_xyz = np.asarray(label_img.dataobj)
     table = {int(k): v for k, v in json.loads(paths["json"].read_text()).items()}
     # Label map with only a colour table beside it, as .ctbl and as .txt.
-    for suffix in (".ctbl", ".txt"):
-        shutil.copy(paths["label_map"], root / f"ctbl{suffix}.nii.gz")
-        shutil.copy(paths["ctbl"], root / f"ctbl{suffix}{suffix}")
+    for suffix in ("ctbl", "txt"):
+        shutil.copy(paths["label_map"], root / f"slicer_{suffix}.nii.gz")
+        shutil.copy(paths["ctbl"], root / f"slicer_{suffix}.{suffix}")
     # The same label map as NRRD (with the colour table) and MHA (with the JSON table).
     seg = read_segmentation(paths["label_map"])
     labels_zyx = np.ascontiguousarray(labels_xyz.T)
@@ -110,8 +110,8 @@ def forms(tmp_path_factory):
     return {
         "seg_nrrd": paths["seg_nrrd"],
         "label_json": paths["label_map"],
-        "label_ctbl": root / "ctbl.ctbl.nii.gz",
-        "label_txt": root / "ctbl.txt.nii.gz",
+        "label_ctbl": root / "slicer_ctbl.nii.gz",
+        "label_txt": root / "slicer_txt.nii.gz",
         "label_nrrd": root / "nrrdmap.nrrd",
         "label_mha": root / "mhamap.mha",
         "ml_nifti": root / "ml.nii.gz",
@@ -370,6 +370,14 @@ def test_bad_inputs_name_the_file(forms, tmp_path):
     write_image(np.ones((4, 4, 5), bool), np.eye(4), folder / "b.nii.gz")
     with pytest.raises(InputError, match=r"b\.nii\.gz: its grid differs"):
         read_segmentation(folder)
+    # A mask stored as float is thresholded at 0.5; a fractional label map is refused.
+    soft = tmp_path / "soft"
+    soft.mkdir()
+    write_image(np.full((4, 4, 4), 0.7, np.float32), np.eye(4), soft / "nerve.nii.gz")
+    assert read_segmentation(soft).get("nerve").voxels == 64
+    write_image(np.full((4, 4, 4), 0.7, np.float32), np.eye(4), tmp_path / "soft.nii.gz")
+    (tmp_path / "soft.json").write_text('{"1": "nerve"}')
+    refuses(tmp_path / "soft.nii.gz", "non-integer")
     (tmp_path / "nomasks").mkdir()
     refuses(tmp_path / "nomasks", "no <name>.nii.gz masks")
 

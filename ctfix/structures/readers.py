@@ -82,14 +82,21 @@ def image_stem(path: str | os.PathLike) -> str:
     return Path(name).stem
 
 
-def read_label_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+def read_label_image(path: str | os.PathLike, fractions: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """An integer label array ``[z, y, x]`` and its index-to-LPS affine.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    fractions : bool
+        Return floating-point values as they are (a binary mask stored as float, to be
+        thresholded by the caller) instead of refusing non-integer ones.
 
     Raises
     ------
     InputError
-        Unreadable, not a 3D scalar image, non-integer or non-finite values, degenerate
-        geometry.
+        Unreadable, not a 3D scalar image, non-integer (unless ``fractions``) or non-finite
+        values, degenerate geometry.
     """
     try:
         image = sitk.ReadImage(str(path))
@@ -106,6 +113,8 @@ def read_label_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if labels.dtype.kind == "f":
         if not np.all(np.isfinite(labels)):
             raise InputError(path, "the label map holds non-finite values (NaN or infinity)")
+        if fractions:
+            return labels, affine
         rounded = np.rint(labels)
         if not np.array_equal(rounded, labels):
             raise InputError(path, "the label map holds non-integer values (a probability map is not a label map)")
@@ -304,7 +313,7 @@ def read_mask_folder(folder: str | os.PathLike, select=None) -> Segmentation:
     shape = affine = first = None
     for name in chosen:
         file = by_name[name]
-        labels, file_affine = read_label_image(file)
+        labels, file_affine = read_label_image(file, fractions=True)
         if shape is None:
             shape, affine, first = labels.shape, file_affine, file
         elif labels.shape != shape or not np.allclose(file_affine, affine, atol=1e-4):
