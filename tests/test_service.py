@@ -1,0 +1,661 @@
+"""``ctfix serve`` as a real subprocess on loopback: the robot endpoint and the Slicer link.
+
+The robot side is spoken here with raw ZeroMQ and :mod:`struct`, not with ctfix's own
+client, so the wire layout is checked against its documentation rather than against
+itself. Penetration is measured with Open3D, the replies against an in-process controller
+built independently from the same mesh, registration and tool.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import crcmod
+import numpy as np
+import open3d as o3d
+import pyigtl
+import pytest
+import trimesh
+import zmq
+
+from ctfix.control import FIXTURE, ControlConfig, FixtureController
+from ctfix.covtree import CovarianceTree
+from ctfix.fixtures.mesh import MeshFixture
+from ctfix.mesh import load_mesh
+from ctfix.register.transform import rotation_about
+from ctfix.robot.markI import MarkI
+
+# The documented layout (docs/service.md), written out again rather than imported.
+REQUEST = struct.Struct("<4sHHId5d6d")
+REPLY = struct.Struct("<4sHHI5ddiid")
+DT_S = 0.001
+TOOL_RADIUS_MM = 1.0
+SPHERE_RADIUS_MM = 20.0
+START_CLEARANCE_MM = 4.0
+TOLERANCE_MM = 0.05
+RAS_FROM_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
+CRC64 = crcmod.mkCrcFun(0x142F0E1EBA9EA3693, rev=False, initCrc=0, xorOut=0)
+
+ROBOT = MarkI()
+
+
+def request(seq, q, wrench, dt=DT_S, magic=b"CTFX", version=1, kind=1) -> bytes:
+    return REQUEST.pack(magic, version, kind, seq, dt, *q, *wrench)
+
+
+def exchange(sock: zmq.Socket, payload: bytes, timeout_ms: int = 5000) -> tuple:
+    sock.send(payload)
+    assert sock.poll(timeout_ms), "no reply from ctfix serve"
+    data = sock.recv()
+    assert len(data) == REPLY.size == 76
+    return REPLY.unpack(data)
+
+
+def dq_of(reply) -> np.ndarray:
+    return np.array(reply[4:9])
+
+
+def registration_for_sphere(offset_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """T_mesh_from_robot putting the sphere (centred on the mesh origin) below the home tip,
+    START_CLEARANCE_MM beyond the tool, turned so every axis of the frames differs."""
+    centre = ROBOT.tip(ROBOT.home()) - [0.0, 0.0, SPHERE_RADIUS_MM + TOOL_RADIUS_MM + START_CLEARANCE_MM]
+    T_robot_from_mesh = np.eye(4)
+    T_robot_from_mesh[:3, :3] = rotation_about([1.0, 2.0, 3.0], 0.7)
+    T_robot_from_mesh[:3, 3] = centre + np.asarray(offset_mm)
+    return np.linalg.inv(T_robot_from_mesh)
+
+
+def save_registration(T: np.ndarray, path: Path, name: str = "T_mesh_from_robot") -> Path:
+    path.write_text(json.dumps({"name": name, "matrix": T.tolist(), "units": "mm", "frame": "LPS"}))
+    return path
+
+
+class Server:
+    """``ctfix serve`` on free loopback ports, read until it says it is ready."""
+
+    def __init__(self, *args, timeout_s: float = 60.0):
+        exe = Path(sys.executable).with_name("ctfix")
+        command = [str(exe), "serve", *map(str, args), "--robot", "tcp://127.0.0.1:*", "--igtl-port", "0"]
+        env = {**os.environ, "COLUMNS": "200", "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        self.stdout: list[str] = []
+        self.stderr: list[str] = []
+        lines: queue.Queue = queue.Queue()
+        self._readers = [
+            threading.Thread(target=self._drain, args=(self.proc.stdout, self.stdout, lines), daemon=True),
+            threading.Thread(target=self._drain, args=(self.proc.stderr, self.stderr, None), daemon=True),
+        ]
+        for r in self._readers:
+            r.start()
+        deadline = time.monotonic() + timeout_s
+        while not any(s.startswith("ready") for s in self.stdout):
+            try:
+                lines.get(timeout=0.1)
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    raise AssertionError(f"ctfix serve exited {self.proc.returncode}: {''.join(self.stderr)}") from None
+                if time.monotonic() > deadline:
+                    self.kill()
+                    raise AssertionError(f"ctfix serve not ready in {timeout_s} s: {self.stdout}") from None
+        text = "".join(self.stdout)
+        self.robot_address = re.search(r"^robot: (tcp://\S+)", text, re.M).group(1)
+        self.igtl_port = int(re.search(r"^slicer: OpenIGTLink 127\.0\.0\.1:(\d+)", text, re.M).group(1))
+
+    @staticmethod
+    def _drain(stream, sink, lines):
+        for line in stream:
+            sink.append(line)
+            if lines is not None:
+                lines.put(line)
+
+    def socket(self, context: zmq.Context) -> zmq.Socket:
+        sock = context.socket(zmq.REQ)
+        sock.linger = 0
+        sock.connect(self.robot_address)
+        return sock
+
+    def stop(self, signum=signal.SIGTERM, timeout_s: float = 10.0) -> int:
+        self.proc.send_signal(signum)
+        rc = self.proc.wait(timeout=timeout_s)
+        for r in self._readers:
+            r.join(timeout=5.0)
+        return rc
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+
+class Recorder(dict):
+    """pyigtl's per-device inbox, keeping every message it is handed with its arrival time."""
+
+    def __init__(self):
+        super().__init__()
+        self.log: list[tuple[float, str, object]] = []
+
+    def __setitem__(self, name, message):
+        self.log.append((time.monotonic(), name, message))
+        super().__setitem__(name, message)
+
+
+def igtl_client(port: int) -> pyigtl.OpenIGTLinkClient:
+    client = pyigtl.OpenIGTLinkClient("127.0.0.1", port, start_now=False)
+    client.incoming_messages = Recorder()
+    client.start()
+    return client
+
+
+def wait_message(client, name, since=0.0, until=lambda m: True, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for t, n, m in list(client.incoming_messages.log):
+            if n == name and t >= since and until(m):
+                return m
+        time.sleep(0.005)
+    raise AssertionError(f"no {name} message within {timeout_s} s")
+
+
+def status_after(client, seq, since=0.0) -> dict:
+    """The first FixtureStatus that reports tick ``seq``."""
+    message = wait_message(client, "FixtureStatus", since, lambda m: json.loads(m.string)["seq"] == seq)
+    return json.loads(message.string)
+
+
+def paced_ticks(sock, q, wrench_at, n, first_seq):
+    """``n`` ticks at 1 kHz; the tip integrated from the replies (q += dq, clipped)."""
+    log = []
+    start = time.perf_counter()
+    for i in range(n):
+        wrench = wrench_at(i, q)
+        reply = exchange(sock, request(first_seq + i, q, wrench))
+        assert reply[3] == first_seq + i
+        log.append((q.copy(), np.asarray(wrench, float), reply))
+        q = np.clip(q + dq_of(reply), ROBOT.q_min, ROBOT.q_max)
+        delay = start + (i + 1) * DT_S - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+    return q, log
+
+
+def toward_sphere(T_mesh_from_robot, force_n):
+    """A hand pushing the tip toward the sphere's centre with ``force_n``."""
+    centre = np.linalg.inv(T_mesh_from_robot)[:3, 3]
+
+    def wrench(i, q):
+        d = centre - ROBOT.tip(q)
+        return np.concatenate([force_n * d / np.linalg.norm(d), np.zeros(3)])
+
+    return wrench
+
+
+@pytest.fixture(scope="module")
+def sphere_path(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("service") / "sphere.stl"
+    trimesh.creation.icosphere(subdivisions=4, radius=SPHERE_RADIUS_MM).export(str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def registration() -> np.ndarray:
+    return registration_for_sphere()
+
+
+@pytest.fixture(scope="module")
+def server(sphere_path, registration):
+    reg = save_registration(registration, sphere_path.with_name("T_mesh_from_robot.json"))
+    srv = Server(sphere_path, "--registration", reg, "--tool-radius", TOOL_RADIUS_MM)
+    yield srv
+    srv.kill()
+
+
+@pytest.fixture(scope="module")
+def context():
+    ctx = zmq.Context()
+    yield ctx
+    ctx.term()
+
+
+def in_process_controller(sphere_path, T_mesh_from_robot) -> FixtureController:
+    tree = CovarianceTree.build(load_mesh(sphere_path))
+    return FixtureController(
+        MarkI(),
+        [MeshFixture(tree, T_mesh_from_robot)],
+        ControlConfig(rate_hz=1.0 / DT_S, tool_radius_mm=TOOL_RADIUS_MM),
+    )
+
+
+def test_push_never_crosses_the_surface_and_matches_the_in_process_controller(
+    server, context, sphere_path, registration
+):
+    push = toward_sphere(registration, 5.0)  # 50 mm/s at the default admittance
+
+    def wrench(i, q):
+        w = push(i, q)
+        if 1000 <= i < 2000:  # slide sideways while pushing in
+            w[:3] += [3.0, 1.0, 0.0]
+        elif i >= 2000:  # and tilt the tool while pushing (0.6 rad/s)
+            w[3:] = [0.0, 300.0, 100.0]
+        return w
+
+    with server.socket(context) as sock:
+        _, log = paced_ticks(sock, ROBOT.home(), wrench, 3000, first_seq=1)
+
+    # The tip after each reply, in the mesh frame, against Open3D's signed distance.
+    tips = np.array([ROBOT.tip(np.clip(q + dq_of(r), ROBOT.q_min, ROBOT.q_max)) for q, _, r in log])
+    tips_mesh = tips @ registration[:3, :3].T + registration[:3, 3]
+    mesh = load_mesh(sphere_path)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
+    sd = scene.compute_signed_distance(o3d.core.Tensor(tips_mesh.astype(np.float32))).numpy()
+    statuses = np.array([r[2] for _, _, r in log])
+    assert np.isin(statuses, (1, 2)).sum() > 2000, np.bincount(statuses)
+    assert sd.min() < TOOL_RADIUS_MM + 0.05, "the push never reached the surface"
+    assert sd.min() >= TOOL_RADIUS_MM - TOLERANCE_MM, f"tip crossed by {TOOL_RADIUS_MM - sd.min():.4f} mm"
+
+    controller = in_process_controller(sphere_path, registration)
+    for q, w, reply in log:
+        res = controller.tick(q, controller.desired_from_wrench(w))
+        expected = 3 if res.fail_safe else 2 if res.recovering else 1 if res.mode == FIXTURE else 0
+        assert np.abs(dq_of(reply) - res.dq).max() <= 1e-12
+        assert reply[2] == expected
+        assert reply[9] == res.clearance_mm and reply[10] == res.nearest_fixture and reply[11] == res.rows
+        assert reply[12] > 0.0
+
+
+def test_bad_requests_get_status_4_and_the_next_good_one_is_served(server, context):
+    q, w = ROBOT.home(), np.zeros(6)
+    good = request(77, q, w)
+    nan_q = q.copy()
+    nan_q[3] = np.nan
+    far_q = q.copy()
+    far_q[0] = ROBOT.q_max[0] + 10.0
+    garbage = bytes(np.random.default_rng(3).integers(0, 256, 108, dtype=np.uint8))
+    cases = {  # payload, the seq the reply must carry
+        "garbage": (b"XXXX" + garbage[4:], 0),
+        "truncated": (good[:60], 0),
+        "empty": (b"", 0),
+        "too long": (good + b"\0" * 8, 0),
+        "wrong version": (request(5, q, w, version=2), 0),
+        "wrong kind": (request(6, q, w, kind=9), 6),
+        "NaN q": (request(7, nan_q, w), 7),
+        "infinite wrench": (request(8, q, [np.inf, 0, 0, 0, 0, 0]), 8),
+        "dt zero": (request(9, q, w, dt=0.0), 9),
+        "dt negative": (request(10, q, w, dt=-0.001), 10),
+        "dt too long": (request(11, q, w, dt=0.5), 11),
+        "q outside the joint limits": (request(12, far_q, w), 12),
+        "absurd wrench": (request(13, q, [1e7, 0, 0, 0, 0, 0]), 13),
+    }
+    with server.socket(context) as sock:
+        for name, (payload, seq) in cases.items():
+            reply = exchange(sock, payload)
+            assert reply[:4] == (b"CTFX", 1, 4, seq), name
+            assert (dq_of(reply) == 0).all(), name
+            ok = exchange(sock, good)
+            assert ok[2] in (0, 1, 2) and ok[3] == 77, f"after {name}: {ok}"
+        sock.send_multipart([good, good])
+        assert sock.poll(5000)
+        assert REPLY.unpack(sock.recv())[2] == 4
+        assert exchange(sock, good)[3] == 77
+
+
+def test_a_client_that_disappears_and_reconnects_is_served(server, context):
+    q, w = ROBOT.home(), np.zeros(6)
+    gone = server.socket(context)
+    gone.send(request(1, q, w))
+    gone.close(linger=0)  # before its reply: the server's answer goes nowhere
+    with server.socket(context) as other:
+        assert exchange(other, request(2, q, w))[3] == 2
+    with server.socket(context) as again:
+        assert exchange(again, request(3, q, w))[3] == 3
+
+
+def test_ctfix_client_times_out_recreates_its_socket_and_ticks(server):
+    from ctfix.service import Client, Status
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        dead = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    with Client(dead, timeout_s=0.05) as client:
+        for _ in range(2):  # a REQ socket that timed out could not send again
+            with pytest.raises(TimeoutError):
+                client.tick(1, DT_S, ROBOT.home(), np.zeros(6))
+        assert client.timeouts == 2
+    with Client(server.robot_address, timeout_s=5.0) as client:
+        reply = client.tick(41, DT_S, ROBOT.home(), np.zeros(6))
+    assert reply.seq == 41 and reply.status == Status.FREE and reply.clearance_mm == np.inf
+
+
+def test_a_100_ms_pause_starts_the_next_tick_from_a_clean_controller(server, context):
+    q, w = ROBOT.home(), np.zeros(6)
+    viewer = igtl_client(server.igtl_port)
+    try:
+        with server.socket(context) as sock:
+            q, _ = paced_ticks(sock, q, lambda i, q: w, 20, first_seq=100)  # after the last test's pause
+            for seq in (120, 121, 122):  # 70 ms apart: more than two status frames, less than a gap
+                time.sleep(0.07)
+                exchange(sock, request(seq, q, w))
+            time.sleep(0.07)
+            status = {seq: status_after(viewer, seq) for seq in (120, 122)}
+            time.sleep(0.15 - 0.07)
+            exchange(sock, request(123, q, w))
+            status[123] = status_after(viewer, 123)
+    finally:
+        viewer.stop()
+    assert status[122]["gaps"] == status[120]["gaps"]
+    assert status[122]["ticks_since_reset"] == status[120]["ticks_since_reset"] + 2
+    assert status[123]["gaps"] == status[122]["gaps"] + 1
+    assert status[123]["ticks_since_reset"] == 1
+
+
+def test_slicer_receives_the_tool_at_25_hz_and_the_registration_and_meshes_on_connect(
+    server, context, sphere_path, registration
+):
+    raw = socket.create_connection(("127.0.0.1", server.igtl_port), timeout=5.0)
+    viewer = igtl_client(server.igtl_port)
+    try:
+        on_connect = read_igtl(raw, {"MeshToRobot", "sphere"})
+        mesh_to_robot = wait_message(viewer, "MeshToRobot")
+        with server.socket(context) as sock:
+            t0 = time.monotonic()
+            _, log = paced_ticks(sock, ROBOT.home(), toward_sphere(registration, 2.0), 2000, first_seq=1000)
+            t1 = time.monotonic()
+        q = log[-1][0]  # the pose the server last saw
+        time.sleep(0.15)
+        tips = [m for t, n, m in viewer.incoming_messages.log if n == "ToolTipToMesh" and t0 <= t <= t1]
+        latest = wait_message(viewer, "ToolTipToMesh", since=time.monotonic())
+        status = json.loads(wait_message(viewer, "FixtureStatus", since=time.monotonic()).string)
+    finally:
+        viewer.stop()
+        raw.close()
+    assert len(tips) / (t1 - t0) >= 25.0, f"{len(tips)} ToolTipToMesh in {t1 - t0:.2f} s"
+    expected = RAS_FROM_LPS @ registration @ ROBOT.pose(q)
+    np.testing.assert_allclose(latest.matrix, expected, atol=1e-3)
+    np.testing.assert_allclose(mesh_to_robot.matrix, np.linalg.inv(registration) @ RAS_FROM_LPS, atol=1e-3)
+    np.testing.assert_allclose(parse_transform(on_connect["MeshToRobot"]), mesh_to_robot.matrix, atol=0)
+    assert status["mode"] == "fixture" and status["nearest"] == "sphere" and status["engaged"] == ["sphere"]
+    assert abs(status["clearance_mm"]) < 0.05
+    points, triangles = parse_polydata(on_connect["sphere"])
+    mesh = load_mesh(sphere_path)
+    np.testing.assert_array_equal(triangles, mesh.faces)
+    np.testing.assert_allclose(points, mesh.vertices * [-1.0, -1.0, 1.0], atol=1e-5)
+
+
+def test_slicer_registration_is_refused_while_engaged_and_taken_while_free(sphere_path, registration, context):
+    reg = save_registration(registration, sphere_path.with_name("r.json"))
+    srv = Server(sphere_path, "--registration", reg, "--tool-radius", TOOL_RADIUS_MM)
+    viewer = igtl_client(srv.igtl_port)
+    try:
+        wait_message(viewer, "MeshToRobot")
+        moved = registration_for_sphere(offset_mm=(0.0, 0.0, -10.0))  # the sphere 10 mm lower
+
+        def ask(T_mesh_from_robot) -> str:
+            sent = time.monotonic()
+            message = pyigtl.TransformMessage(
+                np.linalg.inv(T_mesh_from_robot) @ RAS_FROM_LPS, device_name="MeshToRobot"
+            )
+            viewer.send_message(message, wait=True)
+            return wait_message(viewer, "RegistrationStatus", since=sent).string
+
+        with srv.socket(context) as sock:
+            q, log = paced_ticks(sock, ROBOT.home(), toward_sphere(registration, 3.0), 400, first_seq=1)
+            assert log[-1][2][2] == 1, "the tool should rest on the sphere"
+            unchanged = ask(registration)
+            refused_engaged = ask(moved)
+            up = lambda i, q: [0.0, 0.0, 3.0, 0.0, 0.0, 0.0]  # noqa: E731
+            q, log = paced_ticks(sock, q, up, 300, first_seq=401)
+            assert log[-1][2][2] == 0, "the tool should be free"
+            onto_tool = registration_for_sphere(offset_mm=(0.0, 0.0, 40.0))  # would swallow the tip
+            refused_onto = ask(onto_tool)
+            taken = ask(moved)
+            z_moved = np.linalg.inv(moved)[2, 3]
+            broadcast = wait_message(
+                viewer,
+                "MeshToRobot",
+                since=time.monotonic() - 0.5,
+                until=lambda m: abs(m.matrix[2, 3] - z_moved) < 1e-3,
+            )
+            reply = exchange(sock, request(701, q, np.zeros(6)))
+    finally:
+        viewer.stop()
+        rc = srv.stop(signal.SIGINT)
+        srv.kill()
+    assert unchanged == "registration unchanged", unchanged
+    assert refused_engaged.startswith("registration refused: sphere engaged"), refused_engaged
+    assert refused_onto.startswith("registration refused: it would put the tool 1"), refused_onto
+    assert "mm inside sphere" in refused_onto
+    assert taken == "registration taken", taken
+    np.testing.assert_allclose(broadcast.matrix, np.linalg.inv(moved) @ RAS_FROM_LPS, atol=1e-3)
+    # The tick after the swap guards the moved sphere (to float32, as OpenIGTLink carries it).
+    tip_mesh = moved[:3, :3] @ ROBOT.tip(q) + moved[:3, 3]
+    assert reply[2] == 0 and reply[3] == 701
+    clearance = np.linalg.norm(tip_mesh) - SPHERE_RADIUS_MM - TOOL_RADIUS_MM
+    assert clearance > 1.0 and (reply[9] == np.inf or abs(reply[9] - clearance) < 0.5)
+    assert rc == 0
+    assert "registrations 1 taken, 2 refused" in "".join(srv.stdout)
+
+
+def test_sigterm_stops_cleanly_and_reports_what_it_served(server, context):
+    with server.socket(context) as sock:  # one tick of its own, so the counts are never all zero
+        exchange(sock, request(1, ROBOT.home(), np.zeros(6)))
+    assert server.stop(signal.SIGTERM) == 0
+    out = "".join(server.stdout)
+    summary = re.search(r"^stopped: ([\d,]+) ticks served, ([\d,]+) bad requests", out, re.M)
+    assert summary and int(summary.group(1).replace(",", "")) >= 1, out
+    assert "Traceback" not in "".join(server.stderr)
+
+
+def test_startup_problems_are_one_line_errors(tmp_path, sphere_path, registration):
+    open_mesh = tmp_path / "open.stl"
+    box = trimesh.creation.box()
+    trimesh.Trimesh(box.vertices, box.faces[:-1]).export(str(open_mesh))
+    cases = [
+        ((tmp_path / "missing.stl",), "missing.stl: no such file"),
+        ((open_mesh,), "open.stl: mesh is not watertight"),
+        (
+            (sphere_path, "--registration", save_registration(registration, tmp_path / "a.json", "T_robot_from_mesh")),
+            "a.json: transform is T_robot_from_mesh",
+        ),
+    ]
+    exe = Path(sys.executable).with_name("ctfix")
+    procs = [
+        subprocess.Popen(
+            [str(exe), "serve", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for args, _ in cases
+    ]
+    for proc, (_, expected) in zip(procs, cases):
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode != 0
+        assert len(err.strip().splitlines()) == 1 and err.startswith("ctfix: error: ") and expected in err, err
+
+
+def test_a_busy_port_is_a_one_line_error(sphere_path, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        exe = Path(sys.executable).with_name("ctfix")
+        proc = subprocess.run(
+            [str(exe), "serve", sphere_path, "--robot", f"tcp://127.0.0.1:{port}", "--igtl-port", "0"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert proc.returncode != 0
+    assert proc.stderr.startswith(f"ctfix: error: tcp://127.0.0.1:{port}: cannot bind")
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_protocol_module_packs_the_documented_offsets():
+    from ctfix.service.protocol import decode_request, encode_reply, encode_request
+
+    q, w = np.arange(1.0, 6.0), np.arange(10.0, 16.0)
+    message = encode_request(0xDEADBEEF, 0.002, q, w)
+    assert message == request(0xDEADBEEF, q, w, dt=0.002) and len(message) == 108
+    assert struct.unpack_from("<4sHHI", message) == (b"CTFX", 1, 1, 0xDEADBEEF)
+    assert struct.unpack_from("<d", message, 12) == (0.002,)
+    assert struct.unpack_from("<5d", message, 20) == tuple(q) and struct.unpack_from("<6d", message, 60) == tuple(w)
+    decoded = decode_request(message)
+    assert decoded.seq == 0xDEADBEEF and decoded.dt_s == 0.002
+    assert (decoded.q == q).all() and (decoded.wrench == w).all() and decoded.q.flags.writeable
+    reply = encode_reply(2, 9, q / 10, 0.25, 3, 17, 42.5)
+    assert len(reply) == 76 and REPLY.unpack(reply) == (b"CTFX", 1, 2, 9, *(q / 10), 0.25, 3, 17, 42.5)
+    assert struct.unpack_from("<d", reply, 52) == (0.25,) and struct.unpack_from("<iid", reply, 60) == (3, 17, 42.5)
+
+
+def test_the_service_follows_dt_and_resets_after_a_pause(sphere_path, registration):
+    from ctfix.service.protocol import decode_reply, encode_request
+    from ctfix.service.server import TickService
+    from ctfix.service.source import controller_from_source
+
+    now = [0.0]
+    controller, names, trees = controller_from_source(sphere_path, registration, TOOL_RADIUS_MM, 1000.0)
+    service = TickService(controller, names, registration, clock=lambda: now[0])
+    q, push = ROBOT.home(), toward_sphere(registration, 5.0)
+    for dt in (0.001, 0.002, 0.0005):  # each served as if the controller ran at 1/dt
+        reference = FixtureController(
+            MarkI(),
+            [MeshFixture(trees["sphere"], registration)],
+            ControlConfig(rate_hz=1.0 / dt, tool_radius_mm=TOOL_RADIUS_MM),
+        )
+        for i in range(100):
+            now[0] += dt
+            w = push(i, q)
+            reply = decode_reply(service.handle(encode_request(i, dt, q, w)))
+            res = reference.tick(q, reference.desired_from_wrench(w))
+            assert (reply.dq == res.dq).all() and reply.status in (0, 1, 2)
+            q = np.clip(q + reply.dq, ROBOT.q_min, ROBOT.q_max)
+    assert service.counts.dt_changes == 2 and service.counts.gaps == 0
+    kept = service.controller
+    now[0] += 0.099
+    service.handle(encode_request(1, 0.0005, q, np.zeros(6)))
+    assert service.controller is kept and service.snapshot.ticks_since_reset == 101  # since the dt change
+    now[0] += 0.101
+    service.handle(encode_request(2, 0.0005, q, np.zeros(6)))
+    assert service.controller is not kept and service.counts.gaps == 1
+    assert service.snapshot.ticks_since_reset == 1 and service.snapshot.seq == 2
+
+
+def test_registrations_must_be_rigid_and_point_the_right_way(tmp_path, registration):
+    from ctfix.errors import InputError
+    from ctfix.service.source import load_registration, registration_problem
+
+    assert (load_registration(save_registration(registration, tmp_path / "ok.json")) == registration).all()
+    scaled = registration.copy()
+    scaled[:3, :3] *= 1.01
+    assert "not a proper rotation" in registration_problem(scaled)
+    mirrored = registration @ np.diag([1.0, 1.0, -1.0, 1.0])
+    assert "not a proper rotation" in registration_problem(mirrored)
+    with pytest.raises(InputError, match="b.json: rotation is not"):
+        load_registration(save_registration(scaled, tmp_path / "b.json"))
+    f32 = registration.astype(np.float32).astype(float)  # as OpenIGTLink carries it
+    assert registration_problem(f32) is None
+
+
+C_PROGRAM = r"""
+#include <stddef.h>
+#include <stdio.h>
+#include <string.h>
+#include "ctfix_service.h"
+
+int main(int argc, char **argv) {
+    ctfix_reply_t rp;
+    FILE *f = fopen(argv[1], "rb");
+    if (argc < 2 || !f || fread(&rp, sizeof rp, 1, f) != 1) return 1;
+    fclose(f);
+    printf("%zu %zu %zu %zu %zu %zu %zu\n", sizeof(ctfix_request_t), offsetof(ctfix_request_t, version),
+           offsetof(ctfix_request_t, kind), offsetof(ctfix_request_t, seq), offsetof(ctfix_request_t, dt_s),
+           offsetof(ctfix_request_t, q), offsetof(ctfix_request_t, wrench));
+    printf("%zu %zu %zu %zu %zu %zu %zu %zu\n", sizeof(ctfix_reply_t), offsetof(ctfix_reply_t, status),
+           offsetof(ctfix_reply_t, seq), offsetof(ctfix_reply_t, dq), offsetof(ctfix_reply_t, clearance_mm),
+           offsetof(ctfix_reply_t, nearest_fixture), offsetof(ctfix_reply_t, active_rows),
+           offsetof(ctfix_reply_t, solve_us));
+    printf("%.4s %u %u %u %.17g %.17g %d %d %.17g\n", rp.magic, rp.version, rp.status, rp.seq, rp.dq[4],
+           rp.clearance_mm, rp.nearest_fixture, rp.active_rows, rp.solve_us);
+    ctfix_request_t rq;
+    memcpy(rq.magic, "CTFX", 4);
+    rq.version = 1; rq.kind = 1; rq.seq = 7; rq.dt_s = 0.001;
+    for (int i = 0; i < 5; i++) rq.q[i] = i + 1;
+    for (int i = 0; i < 6; i++) rq.wrench[i] = 10 + i;
+    const unsigned char *b = (const unsigned char *)&rq;
+    for (size_t i = 0; i < sizeof rq; i++) printf("%02x", b[i]);
+    printf("\n");
+    return 0;
+}
+"""
+
+
+@pytest.mark.parametrize("compiler,std", [("gcc", "-std=c11"), ("g++", "-std=c++11")])
+def test_the_documented_c_structs_match_the_protocol(tmp_path, compiler, std):
+    import shutil
+
+    from ctfix.service.protocol import encode_reply, encode_request
+
+    if shutil.which(compiler) is None:
+        pytest.skip(f"no {compiler}")
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "service.md").read_text()
+    (tmp_path / "ctfix_service.h").write_text(re.search(r"```c\n(/\* ctfix_service\.h.*?)```", doc, re.S).group(1))
+    source = tmp_path / ("check.cpp" if compiler == "g++" else "check.c")
+    source.write_text(C_PROGRAM)
+    exe = tmp_path / "check"
+    build = subprocess.run([compiler, std, "-Wall", "-Werror", "-o", exe, source], capture_output=True, text=True)
+    assert build.returncode == 0, build.stderr
+    (tmp_path / "reply.bin").write_bytes(encode_reply(1, 99, [0, 0, 0, 0, -0.125], 0.5, 2, 31, 17.25))
+    lines = subprocess.run([exe, tmp_path / "reply.bin"], capture_output=True, text=True, check=True).stdout.split()
+    assert [int(v) for v in lines[0:7]] == [108, 4, 6, 8, 12, 20, 60]
+    assert [int(v) for v in lines[7:15]] == [76, 6, 8, 12, 52, 60, 64, 68]
+    assert lines[15:24] == ["CTFX", "1", "1", "99", "-0.125", "0.5", "2", "31", "17.25"]
+    assert bytes.fromhex(lines[24]) == encode_request(7, 0.001, [1, 2, 3, 4, 5], [10, 11, 12, 13, 14, 15])
+
+
+# -- an independent reading of OpenIGTLink (the spec's layout, not pyigtl's code) ----------
+def read_igtl(sock: socket.socket, names: set, timeout_s: float = 10.0) -> dict:
+    """Read messages until one of each device name has come; their bodies by name."""
+    found, buffer = {}, b""
+    deadline = time.monotonic() + timeout_s
+    while set(found) < names:
+        assert time.monotonic() < deadline, f"only {sorted(found)} of {sorted(names)}"
+        buffer += sock.recv(1 << 16)
+        while len(buffer) >= 58:
+            _, kind, device, _, _, size, crc = struct.unpack_from(">H12s20sIIQQ", buffer)
+            if len(buffer) < 58 + size:
+                break
+            body, buffer = buffer[58 : 58 + size], buffer[58 + size :]
+            assert CRC64(body) == crc
+            found.setdefault(device.rstrip(b"\0").decode(), (kind.rstrip(b"\0").decode(), body))
+    return {name: body for name, (kind, body) in found.items()}
+
+
+def parse_transform(body: bytes) -> np.ndarray:
+    v = struct.unpack(">12f", body)
+    T = np.eye(4)
+    T[:3, :3] = np.array(v[:9]).reshape(3, 3).T  # column-major rotation
+    T[:3, 3] = v[9:]
+    return T
+
+
+def parse_polydata(body: bytes) -> tuple[np.ndarray, np.ndarray]:
+    n_points, _, size_vertices, _, size_lines, n_polygons, size_polygons, _, size_strips, n_attributes = (
+        struct.unpack_from(">10I", body)
+    )
+    assert n_attributes == 0 and size_vertices == size_lines == size_strips == 0
+    at = 40
+    points = np.frombuffer(body, ">f4", 3 * n_points, at).reshape(-1, 3)
+    at += 12 * n_points
+    cells = np.frombuffer(body, ">u4", size_polygons // 4, at).reshape(n_polygons, 4)
+    assert (cells[:, 0] == 3).all()
+    return points.astype(float), cells[:, 1:].astype(np.int64)
