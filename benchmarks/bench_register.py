@@ -26,8 +26,8 @@ import open3d as o3d
 
 from ctfix.covtree import CovarianceTree
 from ctfix.ct.chain import run_chain
-from ctfix.ct.deviation import surface_samples
 from ctfix.mesh import load_mesh
+from ctfix.mesh.sampling import surface_samples
 from ctfix.register.register import _kiss_icp, register
 from ctfix.register.scan import outer_faces, outer_surface, simulate_scan, tre
 

@@ -35,6 +35,12 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def warn(messages: list[str]) -> None:
+    """Each warning on its own ``ctfix: warning:`` line on stderr."""
+    for message in messages:
+        err_console.print(f"ctfix: warning: {message}", markup=False, highlight=False, soft_wrap=True)
+
+
 @contextlib.contextmanager
 def user_errors() -> Iterator[None]:
     """Turn library errors into one-line messages; CTFIX_DEBUG=1 shows tracebacks instead."""
@@ -44,7 +50,7 @@ def user_errors() -> Iterator[None]:
     try:
         yield
     except CtfixError as exc:
-        fail(str(exc))
+        fail(str(exc), code=exc.exit_code)
     except OSError as exc:
         # "path: reason", not "[Errno 20] Not a directory: 'path'".
         fail(f"{exc.filename}: {exc.strerror}" if exc.filename and exc.strerror else str(exc) or type(exc).__name__)

@@ -8,6 +8,8 @@ import os
 class CtfixError(Exception):
     """An error the user can act on: a file and what is wrong with it.
 
+    ``exit_code`` is the command line's exit status for it (2 unless a subclass says).
+
     Parameters
     ----------
     path : str or os.PathLike or None
@@ -15,6 +17,8 @@ class CtfixError(Exception):
     message : str
         What is wrong, in one sentence, without the path.
     """
+
+    exit_code = 2
 
     def __init__(self, path: str | os.PathLike | None, message: str):
         self.path = None if path is None else os.fspath(path)

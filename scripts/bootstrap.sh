@@ -7,9 +7,9 @@ cd "$(dirname "$0")/.."
 die() { echo "bootstrap: $*" >&2; exit 1; }
 
 PYTHON=${PYTHON:-python3}
-command -v "$PYTHON" >/dev/null || die "python3 not found; install Python >= 3.10"
-"$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 10))' \
-    || die "Python >= 3.10 required, found $("$PYTHON" --version 2>&1)"
+command -v "$PYTHON" >/dev/null || die "python3 not found; install Python >= 3.11"
+"$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
+    || die "Python >= 3.11 required, found $("$PYTHON" --version 2>&1)"
 
 # Open3D's wheel links against libusb-1.0 but does not ship it.
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then

@@ -15,7 +15,13 @@ def test_build_query_simulate(tmp_path, segmented_phantom):
     assert report["watertight"] and report["nodes"] > 0 and report["depth"] > 0
     proc = run_cli("query", tree, out / "bone.ply", "0", "0", "80", "--radius", "6", "--json", check=True)
     q = json.loads(proc.stdout)
-    assert q["closest"]["distance_mm"] > 0 and len(q["features_within"]) >= 0
+    assert q["closest"]["distance_mm"] > 0
+    # From the closest point itself every feature within 6 mm is listed, the nearest at 0.
+    x, y, z = (f"{v:.9f}" for v in q["closest"]["point_mm"])
+    near = json.loads(run_cli("query", tree, out / "bone.ply", x, y, z, "--radius", "6", "--json", check=True).stdout)
+    distances = [f["distance_mm"] for f in near["features_within"]]
+    assert len(distances) > 3 and max(distances) <= 6.0 + 1e-9 and min(distances) < 1e-6
+    assert len({(f["feature"], f["id"]) for f in near["features_within"]}) == len(distances)  # each once
     proc = run_cli("query", tree, out / "bone.stl", "0", "0", "80")  # STL merges vertices in another order
     assert proc.returncode != 0 and "built for mesh" in proc.stderr
     sim = tmp_path / "sim"

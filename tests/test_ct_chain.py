@@ -9,8 +9,8 @@ import SimpleITK as sitk
 from ctfix.ct.deviation import surface_deviation
 from ctfix.ct.ingest import read_volume
 from ctfix.ct.phantom import PhantomParams, synthesize, true_surface_mesh
-from ctfix.ct.repair import is_closed_manifold
 from ctfix.mesh import load_mesh
+from ctfix.mesh.topology import is_closed_manifold
 
 
 def test_bundled_phantom_is_what_the_generator_makes(phantom_path):

@@ -16,21 +16,19 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ctfix.ct.deviation import surface_deviation
-from ctfix.ct.repair import (
-    RepairParams,
-    _accept,
-    _decimate,
-    _drop_duplicate_faces,
-    _half_edges_paired,
-    _Reference,
-    _tidy_decimated,
-    face_components,
-    is_closed_manifold,
-)
+from ctfix.ct.repair import RepairParams, SurfaceReference, accept_candidate, decimate, tidy_decimated
 from ctfix.ct.runs import label_runs, paint_components
-from ctfix.ct.surface import _uncross, marching_cubes_binary, refine_vertices, signed_volume, taubin_smooth
+from ctfix.ct.surface import marching_cubes_binary, refine_vertices, uncross_faces
 from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh
+from ctfix.mesh.smoothing import taubin_smooth
+from ctfix.mesh.topology import (
+    drop_duplicate_faces,
+    face_components,
+    half_edges_paired,
+    is_closed_manifold,
+    signed_volume,
+)
 
 grids = st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)).flatmap(
     lambda shape: arrays(np.bool_, shape)
@@ -77,7 +75,7 @@ def test_half_edge_test_matches_trimesh(seed, n_drop, n_flip):
     flip = rng.choice(len(faces), n_flip, replace=False)
     faces[flip] = faces[flip][:, ::-1]
     ref = trimesh.Trimesh(tm.vertices, faces, process=False)
-    assert _half_edges_paired(faces, len(tm.vertices)) == (ref.is_watertight and ref.is_winding_consistent)
+    assert half_edges_paired(faces, len(tm.vertices)) == (ref.is_watertight and ref.is_winding_consistent)
 
 
 @settings(max_examples=60, deadline=None)
@@ -97,7 +95,7 @@ def test_face_components_match_scipy(seed, n_faces, n_vertices):
 
 def test_duplicates_and_fins():
     faces = np.array([[0, 1, 2], [1, 2, 0], [0, 2, 3], [3, 2, 0], [1, 3, 2]])
-    kept, dropped = _drop_duplicate_faces(faces)
+    kept, dropped = drop_duplicate_faces(faces)
     # [0, 1, 2] twice (same winding): one kept; [0, 2, 3] and [3, 2, 0] form a fin: both go.
     np.testing.assert_array_equal(kept, [[0, 1, 2], [1, 3, 2]])
     assert dropped == 3
@@ -149,8 +147,8 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
     rng = np.random.default_rng(1)
     bumps = 1 + 0.05 * np.sin(3 * tm.vertices[:, 0] / 30) * np.cos(2 * tm.vertices[:, 1] / 30)
     raw = Mesh(tm.vertices * bumps[:, None] + rng.normal(scale=0.01, size=tm.vertices.shape), tm.faces)
-    whole = _tidy_decimated(_decimate(raw, 0.9, block_faces=10**9))
-    slabs = _tidy_decimated(_decimate(raw, 0.9, block_faces=15_000))
+    whole = tidy_decimated(decimate(raw, 0.9, block_faces=10**9))
+    slabs = tidy_decimated(decimate(raw, 0.9, block_faces=15_000))
     assert is_closed_manifold(slabs)
     assert 0.09 * raw.n_faces <= slabs.n_faces <= 0.12 * raw.n_faces
     dev_whole = surface_deviation(whole, raw, 50_000)["hausdorff_mm"]
@@ -159,7 +157,7 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
     assert RepairParams().block_faces >= 100_000
     # At 98 % the strips left along the first cuts are many times the target: the second,
     # shifted pass must take the whole mesh to the target, not below it.
-    deep = _tidy_decimated(_decimate(raw, 0.98, block_faces=15_000))
+    deep = tidy_decimated(decimate(raw, 0.98, block_faces=15_000))
     assert is_closed_manifold(deep)
     assert 0.018 * raw.n_faces <= deep.n_faces <= 0.025 * raw.n_faces
 
@@ -167,8 +165,9 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
 def test_voxels_exactly_at_the_iso_level_give_no_zero_area_faces():
     # Bone at exactly the threshold puts each edge's crossing on the bone voxel's centre:
     # without care the vertices of several edges of one voxel coincide.
-    from ctfix.ct.repair import decimate_and_repair, nondegenerate_faces
+    from ctfix.ct.repair import decimate_and_repair
     from ctfix.ct.surface import SurfaceParams, extract_surface
+    from ctfix.mesh.topology import nondegenerate_faces
     from ctfix.volume import Mask, Volume
 
     hu = np.full((20, 22, 24), -1000, np.int16)
@@ -214,16 +213,16 @@ def test_candidates_with_crossing_faces_are_refused():
     b = trimesh.creation.icosphere(subdivisions=3, radius=15.0).apply_translation([25.0, 0.0, 0.0])
     apart = trimesh.util.concatenate([a, b.copy().apply_translation([40.0, 0.0, 0.0])])
     overlapping = trimesh.util.concatenate([a, b])  # each sphere closed, the two cross
-    reference = _Reference(Mesh(apart.vertices, apart.faces), 2000)
-    assert _accept(Mesh(apart.vertices, apart.faces), reference)[0] is not None
-    assert _accept(Mesh(overlapping.vertices, overlapping.faces), reference) == (None, None)
+    reference = SurfaceReference(Mesh(apart.vertices, apart.faces), 2000)
+    assert accept_candidate(Mesh(apart.vertices, apart.faces), reference)[0] is not None
+    assert accept_candidate(Mesh(overlapping.vertices, overlapping.faces), reference) == (None, None)
 
 
 def test_surface_undoes_crossings_back_to_the_midpoints():
     s = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
     folded = s.vertices + np.random.default_rng(5).normal(0, 1.5, s.vertices.shape)
     assert len(self_intersecting_pairs(folded, s.faces)) > 0
-    left = _uncross(folded, s.vertices, s.faces)
+    left = uncross_faces(folded, s.vertices, s.faces)
     assert left == 0 and len(self_intersecting_pairs(folded, s.faces)) == 0
     kept = np.any(folded != s.vertices, axis=1)
     assert kept.any()  # only the crossing faces' vertices went back, not all

@@ -110,11 +110,11 @@ def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path):
     time.sleep(2.0)  # somewhere in the first stages
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    from ctfix.pipeline.run import OUTPUTS
+    from ctfix.pipeline.stages import STAGES
 
-    for stage, names in OUTPUTS.items():  # whatever is visible is complete
-        if (out / stage / "manifest.json").exists():
-            assert all((out / stage / n).exists() for n in names), stage
+    for name, stage in STAGES.items():  # whatever is visible is complete
+        if (out / name / "manifest.json").exists():
+            assert all((out / name / n).exists() for n in stage.outputs.values()), name
     done = json.loads(
         run_cli(
             "run",

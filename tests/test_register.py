@@ -8,12 +8,12 @@ from conftest import run_cli
 
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
-from ctfix.mesh import load_mesh
+from ctfix.mesh import apply_transform, load_mesh
 from ctfix.register.io import read_fiducials, read_points
 from ctfix.register.paired import check_fiducials, paired_point, predicted_tre
 from ctfix.register.register import register
 from ctfix.register.scan import outer_surface, random_rotation, simulate_scan, tre
-from ctfix.register.transform import apply, from_rt, load_itk_tfm, load_json, save_itk_tfm
+from ctfix.register.transform import from_rt, load_itk_tfm, load_json, save_itk_tfm
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def test_paired_point_recovers_pose_and_fixes_reflection():
     R = random_rotation(rng)
     fixed = moving @ R.T + [5.0, -3.0, 2.0]
     T = paired_point(fixed, moving)
-    np.testing.assert_allclose(apply(T, moving), fixed, atol=1e-9)
+    np.testing.assert_allclose(apply_transform(T, moving), fixed, atol=1e-9)
     assert np.linalg.det(T[:3, :3]) > 0
     mirrored = fixed * [-1, 1, 1]  # no proper rotation fits: still a rotation, never a reflection
     assert np.linalg.det(paired_point(mirrored, moving)[:3, :3]) == pytest.approx(1.0)
@@ -44,7 +44,7 @@ def test_predicted_tre_matches_monte_carlo():
     for _ in range(3000):
         noisy = fid + rng.normal(0, fle / np.sqrt(3), fid.shape)
         T = paired_point(fid, noisy)
-        errs.append(np.linalg.norm(apply(T, target) - target))
+        errs.append(np.linalg.norm(apply_transform(T, target) - target))
     mc = np.sqrt(np.mean(np.square(errs)))
     assert predicted_tre(fid, target, fle)[0] == pytest.approx(mc, rel=0.08)
 
@@ -215,7 +215,7 @@ def test_itk_transform_round_trip(tmp_path):
     # ITK maps fixed (mesh) to moving (points): the file holds T_points_from_mesh.
     itk = sitk.ReadTransform(str(tmp_path / "t.tfm"))
     p = np.array([10.0, 20.0, 30.0])
-    np.testing.assert_allclose(itk.TransformPoint(p.tolist()), apply(np.linalg.inv(T), p[None])[0], atol=1e-9)
+    np.testing.assert_allclose(itk.TransformPoint(p.tolist()), apply_transform(np.linalg.inv(T), p[None])[0], atol=1e-9)
 
 
 def test_cli_phantom_scan_and_register(tmp_path, segmented_phantom):
@@ -248,7 +248,7 @@ def test_cli_phantom_scan_and_register(tmp_path, segmented_phantom):
     truth = load_json(tmp_path / "scan" / "points.truth.json")
     mesh = load_mesh(out / "bone.ply")
     targets = mesh.vertices.mean(axis=0)[None]
-    assert np.linalg.norm(apply(T, apply(np.linalg.inv(truth), targets)) - targets) < 0.3
+    assert np.linalg.norm(apply_transform(T, apply_transform(np.linalg.inv(truth), targets)) - targets) < 0.3
     m = json.loads((reg_dir / "manifest.json").read_text())["metrics"]
     assert m["passed"] and m["inlier_fraction"] > 0.9
     # A failed registration exits non-zero and writes no transform, unless --allow-poor.
@@ -274,7 +274,7 @@ def test_simulated_scans_touch_only_the_outer_surface():
     both = trimesh.util.concatenate([outer, insert])
     mesh = Mesh(both.vertices, both.faces)
     scan = simulate_scan(mesh, n_points=300, noise_mm=0.0, seed=4)
-    radius = np.linalg.norm(apply(np.linalg.inv(scan.T_points_from_mesh), scan.points), axis=1)
+    radius = np.linalg.norm(apply_transform(np.linalg.inv(scan.T_points_from_mesh), scan.points), axis=1)
     assert np.all(radius > 49.0), radius.min()
     fiducials = np.array(list(scan.fiducials_mesh.values()))
     assert np.all(np.linalg.norm(fiducials, axis=1) > 49.0)

@@ -6,8 +6,8 @@ import json
 import pytest
 from conftest import ROOT, run_cli
 
-from ctfix.ct.repair import is_closed_manifold
 from ctfix.mesh import load_mesh
+from ctfix.mesh.topology import is_closed_manifold
 
 
 @pytest.mark.parametrize(

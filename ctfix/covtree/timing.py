@@ -1,4 +1,4 @@
-"""Build a tree and time a few queries on it (what ``ctfix build`` reports)."""
+"""Query timings on a built tree (``ctfix build --time-queries``)."""
 
 from __future__ import annotations
 
@@ -33,21 +33,16 @@ def surface_trajectory(mesh: Mesh, n: int, offset_mm: float = 1.0, seed: int = 0
     return (1 - w) * anchors[i] + w * anchors[i + 1]
 
 
-def build_and_time(mesh: Mesh, leaf_size: int = 4, n_queries: int = 2000, source=None):
-    """Build the tree and time closest-point and 5 mm feature queries on a surface path.
+def time_queries(tree: CovarianceTree, n_queries: int = 2000) -> dict:
+    """Time closest-point and 5 mm feature queries along a path over the surface.
 
     Returns
     -------
-    tree : CovarianceTree
-    report : dict
-        ``build_s``, ``nodes``, ``depth``, ``faces``, ``watertight``, ``inside_out``,
-        ``signed_volume_mm3``, ``closest_us`` and ``features_us`` (median, p99, max),
+    dict
+        ``closest_us`` and ``features_us`` (median, p99, max) and
         ``features_median_count``.
     """
-    t0 = time.perf_counter()
-    tree = CovarianceTree.build(mesh, leaf_size=leaf_size, source=source)
-    build_s = time.perf_counter() - t0
-    path = surface_trajectory(mesh, n_queries)
+    path = surface_trajectory(tree.mesh, n_queries)
     tree.closest_point(path[0])  # compile outside the timed loop
     tree.features_within(path[0], 5.0)
     closest, feats, counts = [], [], []
@@ -60,17 +55,8 @@ def build_and_time(mesh: Mesh, leaf_size: int = 4, n_queries: int = 2000, source
         f = tree.features_within(p, 5.0)
         feats.append(time.perf_counter() - t)
         counts.append(len(f))
-    report = {
-        "faces": mesh.n_faces,
-        "nodes": tree.n_nodes,
-        "depth": tree.depth,
-        "build_s": build_s,
-        "leaf_size": leaf_size,
-        "watertight": tree.watertight,
-        "inside_out": tree.inside_out,
-        "signed_volume_mm3": tree.topology.signed_volume_mm3,
+    return {
         "closest_us": _stats_us(closest),
         "features_us": _stats_us(feats),
         "features_median_count": float(np.median(counts)),
     }
-    return tree, report

@@ -8,41 +8,59 @@ when everything succeeded.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
 import numpy as np
 
 from ctfix.atomic import staged_dir
+from ctfix.config import Config, option
 from ctfix.ct.ingest import read_volume
 from ctfix.ct.qa import cut_slices, write_overlays
 from ctfix.ct.repair import RepairParams, decimate_and_repair
-from ctfix.ct.segment import SegmentParams, segment_bone
-from ctfix.ct.surface import SurfaceParams, extract_surface
+from ctfix.ct.segment import ISLANDS, PRESETS, SegmentParams, segment_bone
+from ctfix.ct.surface import SMOOTHING, SurfaceParams, extract_surface
 from ctfix.manifest import Manifest
 from ctfix.mesh import Mesh, save_mesh
+from ctfix.stage import Stage
 from ctfix.volume import PackedMask, write_image
 
 Progress = Callable[[str], None]
 
 
 @dataclass(frozen=True)
-class IngestParams:
-    """Attributes: ``series_uid`` (or ``"largest"``), ``strict``, ``max_bytes``."""
+class SegmentConfig(Config):
+    """The CT chain's knobs: ``ctfix segment`` options and the ``[segment]`` table."""
 
-    series_uid: str | None = None
-    strict: bool = False
-    max_bytes: int | None = None
+    preset: str = option("bone", "Threshold preset: bone (226..3071 HU) or cortical (662..1988 HU).", choices=PRESETS)
+    hu_min: float | None = option(None, "Lower HU threshold (overrides the preset).", ge=-32768, le=32767)
+    hu_max: float | None = option(None, "Upper HU threshold (overrides the preset).", ge=-32768, le=32767)
+    closing_mm: float = option(0.0, "Morphological closing radius in mm.", ge=0.0, le=20.0)
+    islands: str = option("min_volume", "Components kept: 'largest' or 'min_volume'.", choices=ISLANDS)
+    min_island_mm3: float = option(500.0, "Smallest component kept with islands = min_volume, mm^3.", ge=0.0)
+    smoothing: str = option("taubin", "Surface smoothing: 'taubin' or 'none'.", choices=SMOOTHING)
+    smoothing_iterations: int = option(10, "Taubin lambda/mu pairs.", ge=0, le=1000)
+    max_error_mm: float = option(0.2, "Hausdorff bound of the decimated mesh to the raw surface, mm.", gt=0.0, le=100.0)
+    target_faces: int | None = option(None, "Decimate to this many faces (the error is then measured).", ge=4)
+    series: str | None = option(None, "DICOM SeriesInstanceUID, or 'largest'.")
+    strict: bool = option(False, "Refuse missing slices, uneven gaps and gantry tilt instead of resampling.")
+    max_memory_gb: float | None = option(None, "Refuse volumes needing more memory (default: available RAM).", gt=0.0)
 
+    def params(self) -> tuple[SegmentParams, SurfaceParams, RepairParams]:
+        """The library parameters of the segment, surface and repair steps."""
+        seg = SegmentParams.from_preset(
+            self.preset, islands=self.islands, min_island_mm3=self.min_island_mm3, closing_mm=self.closing_mm
+        )
+        if self.hu_min is not None:
+            seg = replace(seg, hu_min=self.hu_min)
+        if self.hu_max is not None:
+            seg = replace(seg, hu_max=self.hu_max)
+        surface = SurfaceParams(smoothing=self.smoothing, smoothing_iterations=self.smoothing_iterations)
+        return seg, surface, RepairParams(target_faces=self.target_faces, max_error_mm=self.max_error_mm)
 
-@dataclass(frozen=True)
-class ChainConfig:
-    """Typed configuration of the whole CT chain."""
-
-    ingest: IngestParams = field(default_factory=IngestParams)
-    segment: SegmentParams = field(default_factory=SegmentParams)
-    surface: SurfaceParams = field(default_factory=SurfaceParams)
-    repair: RepairParams = field(default_factory=RepairParams)
+    @property
+    def max_bytes(self) -> int | None:
+        return None if self.max_memory_gb is None else int(self.max_memory_gb * 2**30)
 
 
 STEPS = ("ingest", "segment", "surface", "repair", "qa", "write")
@@ -51,7 +69,7 @@ STEPS = ("ingest", "segment", "surface", "repair", "qa", "write")
 def run_chain(
     input_path: str | os.PathLike,
     outdir: str | os.PathLike,
-    config: ChainConfig = ChainConfig(),
+    config: SegmentConfig = SegmentConfig(),
     progress: Progress | None = None,
 ) -> Manifest:
     """Run CT to repaired bone mesh and write every output into ``outdir``.
@@ -65,7 +83,7 @@ def run_chain(
         DICOM folder or NIfTI/NRRD/MHA file.
     outdir : str or os.PathLike
         Output folder, created on success only.
-    config : ChainConfig
+    config : SegmentConfig
     progress : callable, optional
         Called with each step's name (see :data:`STEPS`) as it starts.
 
@@ -81,9 +99,10 @@ def run_chain(
     """
     notify = progress or (lambda step: None)
     manifest = Manifest(stage="segment", parameters=asdict(config))
+    seg_params, surface_params, repair_params = config.params()
     notify("ingest")
     with manifest.timer("ingest"):
-        volume = read_volume(input_path, config.ingest.series_uid, config.ingest.strict, config.ingest.max_bytes)
+        volume = read_volume(input_path, config.series, config.strict, config.max_bytes)
     manifest.add_input("ct", input_path)
     manifest.warnings.extend(volume.warnings)
     manifest.metrics["volume"] = {
@@ -97,7 +116,7 @@ def run_chain(
     }
     notify("segment")
     with manifest.timer("segment"):
-        mask, seg_stats = segment_bone(volume, config.segment)
+        mask, seg_stats = segment_bone(volume, seg_params)
     manifest.metrics["segment"] = seg_stats
     # From here on the mask is kept as bits (1/8 of its bytes): marching cubes unpacks a
     # slab at a time, and after it the CT goes too (the QA slices are cut first), so the
@@ -105,13 +124,13 @@ def run_chain(
     mask = PackedMask.pack(mask)
     notify("surface")
     with manifest.timer("surface"):
-        raw, surf_stats = extract_surface(volume, mask, config.surface, hu_floor=config.segment.hu_min)
+        raw, surf_stats = extract_surface(volume, mask, surface_params, hu_floor=seg_params.hu_min)
         qa = cut_slices(volume, raw)
     manifest.metrics["surface"] = surf_stats
     del volume
     notify("repair")
     with manifest.timer("repair"):
-        mesh, report = decimate_and_repair(raw, config.repair, marching_cubes=True)
+        mesh, report = decimate_and_repair(raw, repair_params, marching_cubes=True)
     del raw
     # STL and PLY store float32: round once here so every written file, and the hash that
     # later stages check, hold the same coordinates (the rounding is ~1e-5 mm).
@@ -136,3 +155,22 @@ def run_chain(
         }
         manifest.write(tmp / "manifest.json")
     return manifest
+
+
+def run_stage(config: SegmentConfig, inputs: dict, folder, progress: Progress | None = None) -> Manifest:
+    """The registered stage: :func:`run_chain` on the ``ct`` input."""
+    return run_chain(inputs["ct"], folder, config, progress)
+
+
+STAGE = Stage(
+    name="segment",
+    command="segment",
+    title="CT to bone mesh",
+    config=SegmentConfig,
+    run=run_stage,
+    inputs=("ct",),
+    outputs={"mesh": "bone.ply", "mesh_stl": "bone.stl", "mask": "mask.nii.gz"},
+    figures=("qa/axial.png", "qa/coronal.png", "qa/sagittal.png"),
+    summary={"faces": "mesh.faces", "hausdorff_mm": "mesh.hausdorff_mm"},
+    steps=STEPS,
+)

@@ -11,16 +11,23 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import fast_simplification
-import manifold3d
 import numpy as np
 import trimesh
-from numba import njit
 
 from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
-from ctfix.ct.runs import root_labels, union
 from ctfix.errors import ProcessingError
 from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh, triangle_normals
+from ctfix.mesh.topology import (
+    drop_degenerate_faces,
+    drop_duplicate_faces,
+    drop_unreferenced,
+    face_components,
+    half_edges_paired,
+    is_closed_manifold,
+    signed_volumes,
+    to_manifold,
+)
 
 MIN_REDUCTION = 0.9
 MIN_DECIMATE_FACES = 200  # smaller components are kept whole
@@ -41,8 +48,6 @@ class RepairParams:
         Connected components with fewer faces are removed as debris.
     min_component_mm3 : float
         Components enclosing less volume are removed as debris.
-    max_hole_edges : int
-        Boundary loops up to this many edges are filled.
     n_samples : int
         Surface samples per side when measuring the deviation.
     block_faces : int
@@ -54,101 +59,8 @@ class RepairParams:
     max_error_mm: float = 0.2
     min_component_faces: int = 20
     min_component_mm3: float = 1.0
-    max_hole_edges: int = 64
     n_samples: int = 100_000
     block_faces: int = 250_000
-
-
-def to_manifold(mesh: Mesh) -> manifold3d.Manifold:
-    """manifold3d's view of the mesh; its status is NoError only for a closed 2-manifold."""
-    return manifold3d.Manifold(
-        manifold3d.Mesh(
-            vert_properties=np.asarray(mesh.vertices, np.float32), tri_verts=np.asarray(mesh.faces, np.uint32)
-        )
-    )
-
-
-@njit(cache=True)
-def _half_edges_paired(faces, n_vertices):
-    keys = np.empty(3 * faces.shape[0], np.int64)
-    for f in range(faces.shape[0]):
-        for e in range(3):
-            keys[3 * f + e] = faces[f, e] * np.int64(n_vertices) + faces[f, (e + 1) % 3]
-    keys.sort()
-    for k in range(len(keys)):
-        if k > 0 and keys[k] == keys[k - 1]:
-            return False  # an edge walked twice the same way: non-manifold or inconsistent
-        i, j = keys[k] // n_vertices, keys[k] % n_vertices
-        twin = j * np.int64(n_vertices) + i
-        at = np.searchsorted(keys, twin)
-        if at == len(keys) or keys[at] != twin:
-            return False  # an open edge, or one whose neighbour winds the other way
-    return True
-
-
-def is_closed_manifold(mesh: Mesh) -> bool:
-    """Every edge in exactly two faces, winding consistent, and manifold3d accepts it.
-
-    The index test (each directed edge once, its reverse once) comes first: manifold3d
-    merges coincident vertices before checking, so it passes a mesh whose index topology
-    still has open edges.
-    """
-    if mesh.n_faces == 0 or not _half_edges_paired(mesh.faces, len(mesh.vertices)):
-        return False
-    return to_manifold(mesh).status() == manifold3d.Error.NoError
-
-
-@njit(cache=True)
-def _components_kernel(faces, n_vertices):
-    parent = np.arange(n_vertices)
-    for f in range(faces.shape[0]):
-        for e in range(1, 3):
-            union(parent, faces[f, 0], faces[f, e])
-    vertex_label, _ = root_labels(parent)
-    labels = np.empty(faces.shape[0], np.int64)
-    for f in range(faces.shape[0]):
-        labels[f] = vertex_label[faces[f, 0]]
-    return labels
-
-
-def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
-    """Connected components of a triangle mesh: ``(count, label per face)``.
-
-    Labels are ``0 .. count - 1`` over the components that have faces.
-    """
-    if len(faces) == 0:
-        return 0, np.zeros(0, np.int64)
-    labels = _components_kernel(np.ascontiguousarray(faces), int(n_vertices))
-    used, labels = np.unique(labels, return_inverse=True)
-    return len(used), labels.ravel()
-
-
-@njit(cache=True, inline="always")
-def _triple_product(v, a, b, c):
-    """a . (b x c) of three vertex rows, without row views (each would cost a refcount)."""
-    return (
-        v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1])
-        + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
-        + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0])
-    )
-
-
-@njit(cache=True)
-def _volumes_kernel(vertices, faces, labels, n):
-    six_v = np.zeros(n)
-    for f in range(faces.shape[0]):
-        six_v[labels[f]] += _triple_product(vertices, faces[f, 0], faces[f, 1], faces[f, 2])
-    return six_v / 6.0
-
-
-def signed_volumes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
-    """Enclosed volume of each of ``n`` labelled components (negative when inward-facing)."""
-    return _volumes_kernel(
-        np.ascontiguousarray(vertices, np.float64),
-        np.ascontiguousarray(faces),
-        np.ascontiguousarray(labels, np.int64),
-        int(n),
-    )
 
 
 def _orient_components_outward(mesh: Mesh) -> Mesh:
@@ -183,95 +95,6 @@ def _orient_components_outward(mesh: Mesh) -> Mesh:
     return Mesh(mesh.vertices, faces)
 
 
-@njit(cache=True)
-def _sorted_face_keys(faces, n_vertices):
-    keys = np.empty(faces.shape[0], np.int64)
-    even = np.empty(faces.shape[0], np.bool_)
-    for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        lo, hi = min(a, min(b, c)), max(a, max(b, c))
-        mid = a + b + c - lo - hi
-        keys[f] = (lo * np.int64(n_vertices) + mid) * n_vertices + hi
-        # Winding parity: rotated to start at its smallest vertex, the face is "even"
-        # when the middle vertex comes next.
-        nxt = b if lo == a else (c if lo == b else a)
-        even[f] = nxt == mid
-    return keys, even
-
-
-@njit(cache=True)
-def _keep_unique_faces(keys, even, order):
-    keep = np.zeros(len(keys), np.bool_)
-    start = 0
-    while start < len(order):
-        stop, n_even = start, 0
-        while stop < len(order) and keys[order[stop]] == keys[order[start]]:
-            n_even += even[order[stop]]
-            stop += 1
-        # One of identical faces is kept; a fin (both windings present) goes entirely.
-        if n_even == 0 or n_even == stop - start:
-            keep[order[start]] = True
-        start = stop
-    return keep
-
-
-def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
-    """Keep one of each set of identical faces; remove both sides of a zero-volume fin.
-
-    Two faces on the same three vertices with opposite winding are a sheet folded onto
-    itself (edge collapse leaves them where a thin tube was): keeping one would leave an
-    open flap, removing both closes the surface.
-    """
-    if len(faces) == 0:
-        return faces, 0
-    n = int(faces.max()) + 1
-    if n >= 2**21:  # the int64 key of a sorted triple would overflow: compare rows
-        key = np.sort(faces, axis=1)
-        _, keys = np.unique(key, axis=0, return_inverse=True)
-        _, even = _sorted_face_keys(np.ascontiguousarray(faces), n)
-        keys = keys.ravel().astype(np.int64)
-    else:
-        keys, even = _sorted_face_keys(np.ascontiguousarray(faces), n)
-    keep = _keep_unique_faces(keys, even, np.argsort(keys, kind="stable"))
-    dropped = int(len(faces) - keep.sum())
-    return (faces[keep] if dropped else faces), dropped
-
-
-@njit(cache=True)
-def _nondegenerate_kernel(vertices, faces):
-    good = np.empty(faces.shape[0], np.bool_)
-    for f in range(faces.shape[0]):
-        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
-        if i == j or j == k or i == k:
-            good[f] = False
-            continue
-        ux, uy, uz = vertices[j, 0] - vertices[i, 0], vertices[j, 1] - vertices[i, 1], vertices[j, 2] - vertices[i, 2]
-        wx, wy, wz = vertices[k, 0] - vertices[i, 0], vertices[k, 1] - vertices[i, 1], vertices[k, 2] - vertices[i, 2]
-        cx, cy, cz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
-        good[f] = cx * cx + cy * cy + cz * cz > 1e-24
-    return good
-
-
-def nondegenerate_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M,) bool: the face has three distinct vertex ids and |ab x ac| > 1e-12 (unit^2)."""
-    return _nondegenerate_kernel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces))
-
-
-def _drop_degenerate_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
-    good = nondegenerate_faces(vertices, faces)
-    bad = int((~good).sum())
-    return (faces[good] if bad else faces), bad
-
-
-def _drop_unreferenced(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
-    used = np.zeros(len(vertices), bool)
-    used[faces] = True
-    if used.all():
-        return Mesh(vertices, faces)  # no copy of a mesh that needs none
-    new_index = np.cumsum(used) - 1
-    return Mesh(vertices[used], new_index[faces])
-
-
 def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False) -> tuple[Mesh, dict]:
     """Remove degenerate and duplicate faces and debris, fill small holes, orient outward.
 
@@ -297,8 +120,8 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes
         tm = trimesh.Trimesh(vertices, faces, process=False, validate=False)
         tm.merge_vertices(merge_tex=True, merge_norm=True)
         vertices, faces = tm.vertices.view(np.ndarray), tm.faces.view(np.ndarray)
-    faces, degenerate = _drop_degenerate_faces(vertices, faces)
-    faces, duplicate = _drop_duplicate_faces(faces)
+    faces, degenerate = drop_degenerate_faces(vertices, faces)
+    faces, duplicate = drop_duplicate_faces(faces)
     n, labels = face_components(faces, len(vertices))
     counts = np.bincount(labels, minlength=n)
     volumes = np.abs(signed_volumes(vertices, faces, labels, n))
@@ -308,9 +131,9 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes
     if not keep.all():
         faces = faces[keep[labels]]
     del labels
-    out = _drop_unreferenced(vertices, faces)
+    out = drop_unreferenced(vertices, faces)
     holes = 0
-    if not _half_edges_paired(out.faces, len(out.vertices)):
+    if not half_edges_paired(out.faces, len(out.vertices)):
         tm = trimesh.Trimesh(out.vertices, out.faces, process=False, validate=False)
         before = len(tm.faces)
         trimesh.repair.fill_holes(tm)
@@ -329,15 +152,15 @@ def clean_mesh(mesh: Mesh, params: RepairParams = RepairParams(), marching_cubes
     }
 
 
-def _tidy_decimated(mesh: Mesh) -> Mesh:
+def tidy_decimated(mesh: Mesh) -> Mesh:
     """Drop what edge collapse leaves behind (slivers, folded fins); nothing else.
 
     Components are never dropped here: a small bone that decimation shrank is still
     bone, and the Hausdorff check must see it. Collapses keep the orientation.
     """
-    faces, _ = _drop_degenerate_faces(mesh.vertices, mesh.faces)
-    faces, _ = _drop_duplicate_faces(faces)
-    return _drop_unreferenced(mesh.vertices, faces)
+    faces, _ = drop_degenerate_faces(mesh.vertices, mesh.faces)
+    faces, _ = drop_duplicate_faces(faces)
+    return drop_unreferenced(mesh.vertices, faces)
 
 
 def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces: int) -> tuple[np.ndarray, np.ndarray]:
@@ -380,7 +203,7 @@ def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces:
     return vertices, faces
 
 
-def _decimate(mesh: Mesh, reduction: float, block_faces: int) -> Mesh:
+def decimate(mesh: Mesh, reduction: float, block_faces: int) -> Mesh:
     """Quadric decimation of each component by ``reduction``; small ones are kept whole.
 
     Decimating the whole mesh at once would collapse small components (a styloid, a
@@ -409,7 +232,7 @@ def _manifold_simplify(mesh: Mesh, tolerance_mm: float) -> Mesh:
     return Mesh(np.asarray(simplified.vert_properties[:, :3], np.float64), np.asarray(simplified.tri_verts))
 
 
-class _Reference:
+class SurfaceReference:
     """The raw side of every deviation, built once on first use.
 
     Built lazily, after the first decimation has returned, so fast-simplification's
@@ -430,13 +253,13 @@ class _Reference:
         )
 
 
-def _accept(candidate: Mesh, reference: _Reference):
+def accept_candidate(candidate: Mesh, reference: SurfaceReference):
     """The tidied candidate and its deviation, or ``(None, None)`` unless a closed 2-manifold
     none of whose faces cross (quadric decimation can fold a face through another).
 
     manifold3d returns an empty mesh when it refuses its input; that is refused here too.
     """
-    cleaned = _tidy_decimated(candidate)
+    cleaned = tidy_decimated(candidate)
     if (
         cleaned.n_faces == 0
         or not is_closed_manifold(cleaned)
@@ -481,13 +304,13 @@ def decimate_and_repair(
         If no watertight 2-manifold can be produced.
     """
     raw_clean, repair_stats = clean_mesh(raw, params, marching_cubes)
-    reference = _Reference(raw_clean, params.n_samples)
+    reference = SurfaceReference(raw_clean, params.n_samples)
     n_raw = raw_clean.n_faces
     warnings: list[str] = []
     best, best_dev, method = None, None, "fast-simplification"
     if params.target_faces is not None:
         reduction = max(0.0, 1.0 - params.target_faces / n_raw)
-        best, best_dev = _accept(_decimate(raw_clean, reduction, params.block_faces), reference)
+        best, best_dev = accept_candidate(decimate(raw_clean, reduction, params.block_faces), reference)
         if best is not None and best_dev["hausdorff_mm"] > params.max_error_mm:
             warnings.append(
                 f"decimation to {params.target_faces} faces deviates "
@@ -499,7 +322,7 @@ def decimate_and_repair(
         def within(cand, dev):
             return cand is not None and dev["hausdorff_mm"] <= params.max_error_mm
 
-        cand, dev = _accept(_decimate(raw_clean, MIN_REDUCTION, params.block_faces), reference)
+        cand, dev = accept_candidate(decimate(raw_clean, MIN_REDUCTION, params.block_faces), reference)
         if within(cand, dev):
             best, best_dev = cand, dev
             # Keep reducing from the accepted mesh (cheap; the error is always measured
@@ -508,7 +331,7 @@ def decimate_and_repair(
             while best.n_faces > 2 * MIN_DECIMATE_FACES:
                 steps = (0.75, 0.5) if best_dev["hausdorff_mm"] < 0.5 * params.max_error_mm else (0.5,)
                 for step in steps:
-                    cand, dev = _accept(_decimate(best, step, params.block_faces), reference)
+                    cand, dev = accept_candidate(decimate(best, step, params.block_faces), reference)
                     if within(cand, dev) and cand.n_faces < best.n_faces:
                         break
                 else:
@@ -518,17 +341,17 @@ def decimate_and_repair(
             lo, hi = 0.0, MIN_REDUCTION
             for _ in range(4):
                 mid = 0.5 * (lo + hi)
-                cand, dev = _accept(_decimate(raw_clean, mid, params.block_faces), reference)
+                cand, dev = accept_candidate(decimate(raw_clean, mid, params.block_faces), reference)
                 if within(cand, dev):
                     best, best_dev, lo = cand, dev, mid
                 else:
                     hi = mid
             # manifold3d collapses only edges whose removal keeps the surface within its
             # tolerance: slower to reduce, but it may go further where quadrics stop.
-            cand, dev = _accept(_manifold_simplify(raw_clean, params.max_error_mm), reference)
+            cand, dev = accept_candidate(_manifold_simplify(raw_clean, params.max_error_mm), reference)
             if within(cand, dev) and (best is None or cand.n_faces < best.n_faces):
                 best, best_dev, method = cand, dev, "manifold3d.simplify"
-    n_crossing = 0  # every candidate was checked by _accept
+    n_crossing = 0  # every candidate was checked by accept_candidate
     if best is None:
         best = raw_clean
         best_dev = reference.deviation(best)

@@ -15,6 +15,7 @@ PRESETS: dict[str, tuple[float, float]] = {
     "bone": (226.0, 3071.0),
     "cortical": (662.0, 1988.0),
 }
+ISLANDS = ("largest", "min_volume")
 
 
 @dataclass(frozen=True)

@@ -27,10 +27,11 @@ import numpy as np
 from numba import njit
 from skimage.measure import marching_cubes
 
-from ctfix.ct.repair import nondegenerate_faces, signed_volumes
 from ctfix.errors import ProcessingError
 from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh, face_normals
+from ctfix.mesh.smoothing import taubin_smooth
+from ctfix.mesh.topology import nondegenerate_faces, signed_volume
 from ctfix.volume import Mask, PackedMask, Volume
 
 PAD_VOXELS = 2
@@ -60,6 +61,7 @@ class SurfaceParams:
 
 
 MAX_SHIFT_VOXELS = 0.45
+SMOOTHING = ("taubin", "none")
 
 
 @njit(cache=True)
@@ -216,7 +218,7 @@ def _uncollapse(
 
     Turned-over faces fold the surface through itself, and a fold flips the sign of the
     distance near it: unsmoothed, head_ct's cortical mesh had 15,453 crossing pairs (by
-    Open3D's count) from 10,958 turned-over faces; :func:`_uncross` then sends back the
+    Open3D's count) from 10,958 turned-over faces; :func:`uncross_faces` then sends back the
     vertices of the faces that still cross.
     """
     n_mid = face_normals(midpoints, faces) if turned_over else None
@@ -231,7 +233,7 @@ def _uncollapse(
     return refined
 
 
-def _uncross(vertices: np.ndarray, fallback: np.ndarray, faces: np.ndarray, passes: int = 10) -> int:
+def uncross_faces(vertices: np.ndarray, fallback: np.ndarray, faces: np.ndarray, passes: int = 10) -> int:
     """Send the vertices of faces that cross other faces back to ``fallback`` (in place)
     until no face crosses another; returns the crossing pairs left (0 unless ``passes``
     ran out).
@@ -333,69 +335,6 @@ def _half_voxel_keys(verts, ny, nx):
     return keys
 
 
-@njit(cache=True)
-def _umbrella_step(vertices, faces, valence, factor, acc):
-    acc[:] = 0.0
-    for f in range(faces.shape[0]):
-        for e in range(3):
-            i, j = faces[f, e], faces[f, (e + 1) % 3]
-            for c in range(3):
-                acc[i, c] += vertices[j, c]
-    for i in range(vertices.shape[0]):
-        if valence[i] > 0:
-            for c in range(3):
-                vertices[i, c] += factor * (acc[i, c] / valence[i] - vertices[i, c])
-
-
-@njit(cache=True)
-def _taubin_kernel(vertices, faces, lamb, mu, iterations):
-    valence = np.zeros(vertices.shape[0])
-    for f in range(faces.shape[0]):
-        for e in range(3):
-            valence[faces[f, e]] += 1.0
-    acc = np.empty_like(vertices)
-    for _ in range(iterations):
-        _umbrella_step(vertices, faces, valence, lamb, acc)
-        _umbrella_step(vertices, faces, valence, mu, acc)
-
-
-def taubin_smooth(
-    vertices: np.ndarray, faces: np.ndarray, iterations: int = 5, lamb: float = 0.5, mu: float = -0.53
-) -> np.ndarray:
-    """Taubin's lambda/mu smoothing with the uniform (umbrella) Laplacian.
-
-    Each iteration is a shrinking step ``v += lamb L(v)`` and an inflating step
-    ``v += mu L(v)`` with ``mu < -lamb``: noise is removed, the enclosed volume is kept.
-    The Laplacian averages each vertex's half-edge neighbours, which on a closed mesh are
-    its one-ring, each once.
-
-    Parameters
-    ----------
-    vertices : numpy.ndarray
-        (N, 3) float64, any unit.
-    faces : numpy.ndarray
-        (M, 3) vertex indices of a closed mesh.
-    iterations : int
-        Lambda/mu pairs.
-    lamb, mu : float
-        Step factors, ``0 < lamb < -mu``.
-
-    Returns
-    -------
-    numpy.ndarray
-        (N, 3) smoothed vertices (a new array).
-    """
-    out = np.array(vertices, dtype=np.float64, order="C")
-    _taubin_kernel(out, np.ascontiguousarray(faces), float(lamb), float(mu), int(iterations))
-    return out
-
-
-def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Enclosed volume of a closed mesh (negative when its faces point inward), in unit^3."""
-    faces = np.ascontiguousarray(faces)
-    return float(signed_volumes(vertices, faces, np.zeros(len(faces), np.int64), 1)[0])
-
-
 def _bounding_box(mask: PackedMask, planes: int = 32) -> tuple[slice, ...] | None:
     """Tight [z, y, x] slices around the mask's True voxels, or None when it has none."""
     nz, ny, nx = mask.shape
@@ -448,8 +387,8 @@ def extract_surface(
     # meets the grid edge); refinement reads the whole grid, off-grid voxels at the minimum HU.
     verts_zyx, faces = marching_cubes_binary(packed, PAD_VOXELS, box)
     offset_zyx = np.array([s.start for s in box]) - PAD_VOXELS
-    if params.smoothing not in ("none", "taubin"):
-        raise ValueError(f"smoothing must be 'none' or 'taubin', not {params.smoothing!r}")
+    if params.smoothing not in SMOOTHING:
+        raise ValueError(f"smoothing must be one of {', '.join(SMOOTHING)}, not {params.smoothing!r}")
 
     def to_lps(zyx):
         return volume.index_to_lps(zyx[:, ::-1] + offset_zyx[::-1])
@@ -463,7 +402,7 @@ def extract_surface(
         del levels
         verts_zyx = _uncollapse(refined, midpoints, faces, turned_over=params.smoothing == "none")
         if params.smoothing == "none":
-            crossing = _uncross(verts_zyx, midpoints, faces)
+            crossing = uncross_faces(verts_zyx, midpoints, faces)
     # No vertex merging: marching cubes already shares vertices, and refinement keeps them apart.
     verts_lps = to_lps(verts_zyx)
     del verts_zyx
@@ -473,7 +412,7 @@ def extract_surface(
         # Smoothing irons out most of refinement's folds (head_ct: 59,180 crossing pairs
         # before, 21 after); the rest go back to the midpoints, not to the folded mesh.
         verts_lps = taubin_smooth(verts_lps, faces, params.smoothing_iterations)
-        crossing = _uncross(verts_lps, to_lps(midpoints), faces)
+        crossing = uncross_faces(verts_lps, to_lps(midpoints), faces)
     del midpoints
     stats = {
         "iso_hu": iso,

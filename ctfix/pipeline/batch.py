@@ -19,8 +19,10 @@ from pathlib import Path
 from typing import Callable
 
 from ctfix.atomic import atomic_file
-from ctfix.ct.ingest import is_image_file
+from ctfix.ct.image_file import is_image_file
 from ctfix.manifest import read_manifest
+from ctfix.pipeline.stages import STAGES
+from ctfix.stage import metric
 
 SUMMARY_FIELDS = (
     "scan",
@@ -28,11 +30,7 @@ SUMMARY_FIELDS = (
     "error",
     "seconds",
     "stages_run",
-    "faces",
-    "hausdorff_mm",
-    "registration_rms_mm",
-    "penetration_max_mm",
-    "tick_p99_us",
+    *(column for stage in STAGES.values() for column in stage.summary),
     "outdir",
 )
 
@@ -85,16 +83,11 @@ def run_one(pipeline_path: str, overrides: list[str], scan: str, outdir: str) ->
 
 
 def _figures(outdir: Path) -> dict:
-    def metrics(stage):
-        return read_manifest(outdir / stage).get("metrics", {})
-
-    seg, reg, ev = metrics("segment").get("mesh", {}), metrics("register"), metrics("evaluate")
+    """Each stage's summary figures, read from its manifest (None where it did not run)."""
     return {
-        "faces": seg.get("faces"),
-        "hausdorff_mm": seg.get("hausdorff_mm"),
-        "registration_rms_mm": reg.get("residual_rms_mm"),
-        "penetration_max_mm": ev.get("penetration_mm", {}).get("max"),
-        "tick_p99_us": ev.get("tick_us", {}).get("p99"),
+        column: metric(read_manifest(outdir / name).get("metrics", {}), path)
+        for name, stage in STAGES.items()
+        for column, path in stage.summary.items()
     }
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import os
 from pathlib import Path
 
@@ -81,47 +80,49 @@ def render_mesh_png(mesh_path: Path, png_path: Path, max_faces: int = 20000) -> 
     plt.close(fig)
 
 
+def _metrics_tables(metrics: dict) -> str:
+    """Top-level figures in one table, each group of figures (a dict) in its own."""
+    scalars = {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}
+    parts = [_table(scalars)] if scalars else []
+    for key, value in metrics.items():
+        if isinstance(value, dict) and value:
+            parts.append(f"<h3>{html.escape(str(key))}</h3>" + _table(value))
+    return "".join(parts)
+
+
+def _section(stage, folder: Path) -> str:
+    record = read_manifest(folder)
+    metrics = record.get("metrics", {})
+    verdict = ""
+    if "passed" in metrics:
+        verdict = (
+            f" <span class='{'ok' if metrics['passed'] else 'failed'}'>{'PASS' if metrics['passed'] else 'FAIL'}</span>"
+        )
+    parts = [f"<h2>{html.escape(stage.title)}{verdict}</h2>"]
+    images = [_img(folder / f, Path(f).stem) for f in stage.figures if (folder / f).exists()]
+    if "mesh" in stage.outputs and (folder / stage.outputs["mesh"]).exists():
+        render_mesh_png(folder / stage.outputs["mesh"], folder / "mesh.png")
+        images.append(_img(folder / "mesh.png", "mesh rendering"))
+    if images:
+        parts.append("<div class='grid'>" + "".join(images) + "</div>")
+    parts.append(_metrics_tables(metrics))
+    if record.get("timings_s"):
+        parts.append("<h3>timings (s)</h3>" + _table(record["timings_s"]))
+    if record.get("warnings"):
+        parts.append("<p>Warnings: " + html.escape("; ".join(record["warnings"])) + "</p>")
+    return "".join(parts)
+
+
 def write_report(outdir: str | os.PathLike, title: str) -> Path:
-    """Write ``outdir/report.html`` for a ``ctfix run`` folder."""
+    """Write ``outdir/report.html`` for a ``ctfix run`` folder: one section per stage
+    that has finished, in the registry's order."""
+    from ctfix.pipeline.stages import STAGES
+
     outdir = Path(outdir)
     parts = [f"<h1>{html.escape(title)}</h1>"]
-    seg = outdir / "segment"
-    if (seg / "bone.ply").exists():
-        mesh_png = seg / "mesh.png"
-        render_mesh_png(seg / "bone.ply", mesh_png)
-        m = read_manifest(seg)
-        parts.append(
-            "<h2>CT to bone mesh</h2><div class='grid'>"
-            + "".join(
-                _img(seg / "qa" / f"{v}.png", f"{v} QA")
-                for v in ("axial", "coronal", "sagittal")
-                if (seg / "qa" / f"{v}.png").exists()
-            )
-            + "</div>"
-        )
-        parts.append(_img(mesh_png, "mesh rendering"))
-        parts.append(_table(m.get("metrics", {}).get("mesh", {})) + _table(m.get("timings_s", {})))
-        if m.get("warnings"):
-            parts.append("<p>Warnings: " + html.escape("; ".join(m["warnings"])) + "</p>")
-    build = read_manifest(outdir / "build")
-    if build:
-        parts.append("<h2>Covariance tree</h2>" + _table(build.get("metrics", {})))
-    reg = outdir / "register"
-    if (reg / "manifest.json").exists():
-        m = read_manifest(reg).get("metrics", {})
-        verdict = "ok" if m.get("passed") else "failed"
-        parts.append(f"<h2>Registration <span class='{verdict}'>{'PASS' if m.get('passed') else 'FAIL'}</span></h2>")
-        if (reg / "residuals.png").exists():
-            parts.append(_img(reg / "residuals.png", "registration residuals"))
-        parts.append(_table({k: v for k, v in m.items() if k != "T_mesh_from_points"}))
-    ev = outdir / "evaluate"
-    if (ev / "metrics.json").exists():
-        parts.append(
-            "<h2>Fixture simulation</h2><div class='grid'>"
-            + "".join(_img(ev / f"{n}.png", n) for n in ("distance", "ticks", "path") if (ev / f"{n}.png").exists())
-            + "</div>"
-            + _table(json.loads((ev / "metrics.json").read_text()))
-        )
+    for name, stage in STAGES.items():
+        if (outdir / name / "manifest.json").exists():
+            parts.append(_section(stage, outdir / name))
     return _write_page(outdir / "report.html", title, "".join(parts))
 
 

@@ -1,137 +1,42 @@
 """Pipeline files: typed, validated TOML.
 
-A pipeline file has one table per stage (``segment``, ``build``, ``register``,
-``evaluate``); every key is checked against the stage's typed parameters, so an unknown
-key, a wrong type or an out-of-range value is an error that names the key and the file.
+A pipeline file names the stages that run and has one table per stage; each table is
+checked against that stage's typed configuration (:mod:`ctfix.config`), so an unknown key,
+a wrong type or an out-of-range value is an error that names the key and the file.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import tomllib
 
+from ctfix.config import Config, from_table, to_toml, toml_value
 from ctfix.errors import InputError
-
-
-@dataclass(frozen=True)
-class SegmentStage:
-    preset: str = "bone"
-    hu_min: float | None = None
-    hu_max: float | None = None
-    closing_mm: float = 0.0
-    islands: str = "min_volume"
-    min_island_mm3: float = 500.0
-    smoothing: str = "taubin"
-    smoothing_iterations: int = 10
-    max_error_mm: float = 0.2
-    target_faces: int | None = None
-    series: str | None = None
-    strict: bool = False
-
-
-@dataclass(frozen=True)
-class BuildStage:
-    leaf_size: int = 4
-
-
-@dataclass(frozen=True)
-class RegisterStage:
-    method: str = "auto"
-    scan_points: int = 200
-    scan_noise_mm: float = 0.25
-    scan_outliers: float = 0.05
-    scan_rotation_deg: float = 30.0
-    scan_seed: int = 0
-
-
-@dataclass(frozen=True)
-class EvaluateStage:
-    scenario: str = "random"
-    duration_s: float = 3.0
-    rate_hz: float = 1000.0
-    tool_radius_mm: float = 0.0
-    solver: str = "daqp"
-    seed: int = 0
+from ctfix.pipeline.stages import EXTERNAL, STAGES, producer
 
 
 @dataclass(frozen=True)
 class Pipeline:
-    """A whole pipeline; ``stages`` lists the ones that run, in order."""
+    """A whole pipeline: its name, the stages that run (in order) and every stage's
+    configuration (``pipeline.segment`` is the segment stage's)."""
 
     name: str = "default"
-    stages: tuple = ("segment", "build", "register", "evaluate")
-    segment: SegmentStage = field(default_factory=SegmentStage)
-    build: BuildStage = field(default_factory=BuildStage)
-    register: RegisterStage = field(default_factory=RegisterStage)
-    evaluate: EvaluateStage = field(default_factory=EvaluateStage)
+    stages: tuple[str, ...] = tuple(STAGES)
+    configs: dict[str, Config] = field(default_factory=lambda: {n: s.config() for n, s in STAGES.items()})
 
+    def __getattr__(self, name: str):
+        configs = self.__dict__.get("configs", {})
+        if name in configs:
+            return configs[name]
+        raise AttributeError(name)
 
-STAGE_TYPES = {"segment": SegmentStage, "build": BuildStage, "register": RegisterStage, "evaluate": EvaluateStage}
-CHOICES = {
-    ("segment", "preset"): ("bone", "cortical"),
-    ("segment", "islands"): ("largest", "min_volume"),
-    ("segment", "smoothing"): ("taubin", "none"),
-    ("register", "method"): ("auto", "icp", "kiss-icp"),
-    ("evaluate", "scenario"): ("approach", "slide", "corner", "insertion", "plane", "random"),
-    ("evaluate", "solver"): ("daqp", "osqp"),
-}
-# (stage, key) -> (lowest, highest) inclusive; None is open.
-RANGES = {
-    ("segment", "closing_mm"): (0.0, 20.0),
-    ("segment", "min_island_mm3"): (0.0, None),
-    ("segment", "smoothing_iterations"): (0, 1000),
-    ("segment", "max_error_mm"): (0.0, None),
-    ("segment", "target_faces"): (4, None),
-    ("build", "leaf_size"): (1, 1024),
-    ("register", "scan_points"): (3, 1_000_000),
-    ("register", "scan_noise_mm"): (0.0, 10.0),
-    ("register", "scan_outliers"): (0.0, 0.9),
-    ("register", "scan_rotation_deg"): (0.0, 180.0),
-    ("evaluate", "duration_s"): (0.001, 3600.0),
-    ("evaluate", "rate_hz"): (1.0, 100_000.0),
-    ("evaluate", "tool_radius_mm"): (0.0, 20.0),
-}
-
-
-def _coerce(path, key: str, value, annotation: str):
-    optional = "None" in annotation
-    if value is None and optional:
-        return None
-    base = annotation.replace(" | None", "")
-    ok = {
-        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
-        "int": isinstance(value, int) and not isinstance(value, bool),
-        "bool": isinstance(value, bool),
-        "str": isinstance(value, str),
-    }.get(base)
-    if not ok:
-        raise InputError(path, f"{key} must be {base}{' or absent' if optional else ''}, not {value!r}")
-    return float(value) if base == "float" else value
-
-
-def _check(path, stage: str, key: str, value) -> None:
-    if (stage, key) in CHOICES and value not in CHOICES[(stage, key)]:
-        raise InputError(path, f"{stage}.{key} must be one of {', '.join(CHOICES[(stage, key)])}, not {value!r}")
-    lo, hi = RANGES.get((stage, key), (None, None))
-    if value is not None and ((lo is not None and value < lo) or (hi is not None and value > hi)):
-        raise InputError(path, f"{stage}.{key} = {value} is outside {lo}..{hi if hi is not None else 'inf'}")
-
-
-def _stage(path, stage: str, table) -> object:
-    cls = STAGE_TYPES[stage]
-    if not isinstance(table, dict):
-        raise InputError(path, f"[{stage}] must be a table")
-    known = {f.name: f for f in fields(cls)}
-    values = {}
-    for key, value in table.items():
-        if key not in known:
-            raise InputError(path, f"unknown key {stage}.{key} (known: {', '.join(known)})")
-        values[key] = _coerce(path, f"{stage}.{key}", value, str(known[key].type))
-        _check(path, stage, key, values[key])
-    return cls(**values)
+    def to_toml(self) -> str:
+        """Every stage's resolved configuration, as a pipeline file."""
+        head = f"name = {toml_value(self.name)}\nstages = {toml_value(list(self.stages))}\n"
+        return head + "".join(f"\n{to_toml(self.configs[n], n)}\n" for n in STAGES)
 
 
 def parse_pipeline(data: dict, path=None) -> Pipeline:
@@ -140,26 +45,31 @@ def parse_pipeline(data: dict, path=None) -> Pipeline:
     Raises
     ------
     InputError
-        Unknown keys, wrong types or out-of-range values, naming the key and the file.
+        Unknown keys, wrong types or out-of-range values, an empty or misordered stage
+        list, a stage whose inputs no earlier stage makes; naming the key and the file.
     """
-    known = {"name", "stages", *STAGE_TYPES}
+    known = {"name", "stages", *STAGES}
     for key in data:
         if key not in known:
             raise InputError(path, f"unknown key {key} (known: {', '.join(sorted(known))})")
-    stages = data.get("stages", list(Pipeline.stages))
-    if not isinstance(stages, list) or any(s not in STAGE_TYPES for s in stages):
-        raise InputError(path, f"stages must be a list drawn from {', '.join(STAGE_TYPES)}, not {stages!r}")
-    order = [s for s in STAGE_TYPES if s in stages]
-    if stages != order:
-        raise InputError(path, f"stages must keep the order {', '.join(STAGE_TYPES)}")
-    for needed, before in (("build", "segment"), ("register", "segment"), ("evaluate", "build")):
-        if needed in stages and before not in stages:
-            raise InputError(path, f"stage {needed} needs stage {before}")
+    stages = data.get("stages", list(STAGES))
+    if not isinstance(stages, list) or any(s not in STAGES for s in stages):
+        raise InputError(path, f"stages must be a list drawn from {', '.join(STAGES)}, not {stages!r}")
+    if not stages:
+        raise InputError(path, "stages is empty: nothing would run")
+    if stages != [s for s in STAGES if s in stages]:
+        raise InputError(path, f"stages must keep the order {', '.join(STAGES)}")
+    made = set(EXTERNAL)
+    for name in stages:
+        for artefact in STAGES[name].inputs:
+            if artefact not in made:
+                raise InputError(path, f"stage {name} needs stage {producer(artefact).name}")
+        made.update(STAGES[name].outputs, STAGES[name].extras)
     name = data.get("name", Path(path).stem if path else "pipeline")
     if not isinstance(name, str):
         raise InputError(path, f"name must be str, not {name!r}")
-    parts = {s: _stage(path, s, data.get(s, {})) for s in STAGE_TYPES}
-    return Pipeline(name=name, stages=tuple(stages), **parts)
+    configs = {s: from_table(STAGES[s].config, data.get(s, {}), path, s) for s in STAGES}
+    return Pipeline(name=name, stages=tuple(stages), configs=configs)
 
 
 def load_pipeline(path: str | os.PathLike, overrides: list[str] = ()) -> Pipeline:
@@ -167,6 +77,11 @@ def load_pipeline(path: str | os.PathLike, overrides: list[str] = ()) -> Pipelin
 
     Override values are parsed as TOML values (``segment.max_error_mm=0.5``,
     ``evaluate.scenario="slide"``; a bare word is taken as a string).
+
+    Raises
+    ------
+    InputError
+        A missing or invalid file, or a bad override, naming the key and the file.
     """
     path = Path(path)
     if not path.is_file():
@@ -191,4 +106,4 @@ def load_pipeline(path: str | os.PathLike, overrides: list[str] = ()) -> Pipelin
     return parse_pipeline(data, path)
 
 
-__all__ = ["Pipeline", "load_pipeline", "parse_pipeline", "replace"]
+__all__ = ["Pipeline", "load_pipeline", "parse_pipeline"]

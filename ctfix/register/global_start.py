@@ -11,8 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from ctfix.covtree import CovarianceTree
+from ctfix.mesh import apply_transform
 from ctfix.register.icp import ICPParams, icp, signed_residuals
-from ctfix.register.transform import apply, from_rt
+from ctfix.register.transform import from_rt
 
 PHI = np.sqrt(2.0)
 PSI = 1.533751168755204288118041
@@ -36,7 +37,7 @@ def spread_rotations(n: int) -> np.ndarray:
 
 def robust_score(tree: CovarianceTree, points: np.ndarray, T: np.ndarray, scale_mm: float) -> float:
     """Mean of the truncated squared residuals: small for a good fit, outliers capped."""
-    _, _, r = signed_residuals(tree, apply(T, points))
+    _, _, r = signed_residuals(tree, apply_transform(T, points))
     cap = (3.0 * scale_mm) ** 2
     return float(np.mean(np.minimum(r**2, cap)))
 
@@ -45,7 +46,7 @@ def fpfh_candidate(tree: CovarianceTree, points: np.ndarray, seed: int = 0) -> n
     """Open3D FPFH + RANSAC initial ``T_mesh_from_points``, or None when it finds none."""
     import open3d as o3d
 
-    from ctfix.ct.deviation import surface_samples
+    from ctfix.mesh.sampling import surface_samples
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctfix.covtree import CovarianceTree
+from ctfix.mesh import apply_transform
 from ctfix.register.paired import paired_point
-from ctfix.register.transform import apply, from_rt, rotation_about
+from ctfix.register.transform import from_rt, rotation_about
 
 CYCLE_MM = 0.05
 SETTLED_MM = 0.1
@@ -105,7 +106,7 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
     gauss_newton = 0  # Gauss-Newton steps taken; point-to-point steps come first
     small_steps = 0
     for it in range(1, params.max_iterations + 1):
-        x = apply(T, points)
+        x = apply_transform(T, points)
         c, n, r = signed_residuals(tree, x, warm)
         w = _robust_weights(r, params)
         if w.sum() < 3:
@@ -139,7 +140,7 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
             step = from_rt(R, m + delta[3:] - R @ m)
         T = step @ T
         recent.append(T)
-        moved = float(np.linalg.norm(apply(step, x) - x, axis=1).max())
+        moved = float(np.linalg.norm(apply_transform(step, x) - x, axis=1).max())
         turned = float(np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1))))
         if gauss_newton and moved < params.tol_mm and turned < params.tol_deg:
             converged = True
@@ -154,11 +155,13 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
         # Still cycling at the iteration limit (points trading faces across edges): the
         # answer is settled if the last poses all lie within CYCLE_MM of each other.
         spread = max(
-            float(np.linalg.norm(apply(a, points) - apply(b, points), axis=1).max()) for a in recent for b in recent
+            float(np.linalg.norm(apply_transform(a, points) - apply_transform(b, points), axis=1).max())
+            for a in recent
+            for b in recent
         )
         converged = spread < CYCLE_MM
     # A last step that moves no point by more than SETTLED_MM (well inside the noise) is
     # settled too: the verdict's residual checks judge the rest.
     converged = converged or moved < SETTLED_MM
-    _, _, r = signed_residuals(tree, apply(T, points), warm)
+    _, _, r = signed_residuals(tree, apply_transform(T, points), warm)
     return ICPResult(T, it, converged, r, _robust_weights(r, params))

@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from ctfix.errors import InputError
-from ctfix.register.transform import apply, from_rt
+from ctfix.mesh import apply_transform
+from ctfix.register.transform import from_rt
 
 
 def check_fiducials(points: np.ndarray, source=None) -> None:
@@ -57,7 +58,7 @@ def paired_point(fixed: np.ndarray, moving: np.ndarray, weights: np.ndarray | No
 
 def fre(fixed: np.ndarray, moving: np.ndarray, T: np.ndarray) -> float:
     """Fiducial registration error: RMS distance after registration, mm."""
-    return float(np.sqrt(np.mean(np.sum((apply(T, moving) - fixed) ** 2, axis=1))))
+    return float(np.sqrt(np.mean(np.sum((apply_transform(T, moving) - fixed) ** 2, axis=1))))
 
 
 def _axis_distance2(points: np.ndarray, center: np.ndarray, axis: np.ndarray) -> np.ndarray:

@@ -16,10 +16,11 @@ import numpy as np
 
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
+from ctfix.mesh import apply_transform
 from ctfix.register.global_start import candidates, robust_score
 from ctfix.register.icp import ICPParams, ICPResult, icp, signed_residuals
 from ctfix.register.paired import check_fiducials, fle_from_fre, fre, paired_point, predicted_tre
-from ctfix.register.transform import apply, from_rt, rotation_about, rotation_angle_deg
+from ctfix.register.transform import from_rt, rotation_about, rotation_angle_deg
 
 METHODS = ("auto", "fiducials", "icp", "kiss-icp")
 # Restarts of a failed local answer: turned by this much about six axes, in rounds.
@@ -120,7 +121,7 @@ def check_points(points: np.ndarray, tree: CovarianceTree, source=None) -> None:
 
 def _verdict(tree, points, T, params: VerdictParams, converged, ambiguous_with=None):
     """Residuals, inliers and the reasons (if any) the registration fails."""
-    _, _, r = signed_residuals(tree, apply(T, points))
+    _, _, r = signed_residuals(tree, apply_transform(T, points))
     inlier = np.abs(r) <= params.inlier_mm
     frac = float(inlier.mean())
     rms = float(np.sqrt(np.mean(r[inlier] ** 2))) if inlier.any() else float("inf")
@@ -144,7 +145,7 @@ def _verdict(tree, points, T, params: VerdictParams, converged, ambiguous_with=N
 
 def _distinct(T_a, T_b, points, params: VerdictParams) -> tuple[float, float] | None:
     angle = rotation_angle_deg(T_a[:3, :3] @ T_b[:3, :3].T)
-    shift = float(np.max(np.linalg.norm(apply(T_a, points) - apply(T_b, points), axis=1)))
+    shift = float(np.max(np.linalg.norm(apply_transform(T_a, points) - apply_transform(T_b, points), axis=1)))
     return (angle, shift) if angle > params.ambiguity_deg or shift > params.ambiguity_mm else None
 
 
@@ -153,7 +154,7 @@ def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.nd
     from kiss_icp.mapping import VoxelHashMap
     from kiss_icp.registration import Registration as KissRegistration
 
-    from ctfix.ct.deviation import surface_samples
+    from ctfix.mesh.sampling import surface_samples
 
     samples = surface_samples(tree.mesh, 200_000)
     # kiss-icp searches the voxels around each point: 2 mm voxels give it a few
@@ -189,7 +190,7 @@ def _local_restarts(
     best, best_score = local, robust_score(tree, points, local.T, scale)
     for _ in range(RESTART_ROUNDS):
         base = best.T
-        c = apply(base, points).mean(axis=0)
+        c = apply_transform(base, points).mean(axis=0)
         improved = False
         for axis in np.vstack([np.eye(3), -np.eye(3)]):
             R = rotation_about(axis, np.deg2rad(RESTART_DEG))

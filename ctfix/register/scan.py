@@ -11,13 +11,35 @@ uniformly random angle) and an offset.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from ctfix.ct.deviation import sample_faces
-from ctfix.mesh import Mesh, face_normals, triangle_normals
-from ctfix.register.transform import apply, from_rt, rotation_about
+from ctfix.atomic import atomic_file
+from ctfix.config import Config, option
+from ctfix.mesh import Mesh, apply_transform, face_normals, triangle_normals
+from ctfix.mesh.sampling import sample_faces
+from ctfix.register.io import write_fiducials_csv, write_ply
+from ctfix.register.transform import from_rt, rotation_about, save_json
+
+REGIONS = ("cap", "all")
+
+
+@dataclass(frozen=True)
+class ScanConfig(Config):
+    """``ctfix phantom-scan`` options: a simulated digitizer scan of a mesh."""
+
+    points: int = option(200, "Points to sample.", ge=3, le=1_000_000)
+    noise_mm: float = option(0.25, "3D RMS localisation noise, mm.", ge=0.0, le=10.0)
+    region: str = option("cap", "Where the probe touches: cap (cranial cap) or all.", choices=REGIONS)
+    outliers: float = option(0.0, "Fraction of outliers.", ge=0.0, le=0.9)
+    rotation_deg: float | None = option(
+        None, "Pose angle about a random axis (default: any rotation).", ge=0.0, le=180.0
+    )
+    offset_mm: float = option(10.0, "Pose translation, mm.", ge=0.0, le=1000.0)
+    seed: int = option(0, "Random seed.")
 
 
 @dataclass
@@ -40,8 +62,8 @@ def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
     area = 0.5 * np.linalg.norm(normal, axis=1)
     if region == "all":
         return area
-    if region != "cap":
-        raise ValueError(f"region must be 'cap' or 'all', not {region!r}")
+    if region not in REGIONS:
+        raise ValueError(f"region must be one of {', '.join(REGIONS)}, not {region!r}")
     unit = normal / np.maximum(2 * area, 1e-300)[:, None]
     z = tri.mean(axis=1)[:, 2]
     lo, hi = mesh.vertices[:, 2].min(), mesh.vertices[:, 2].max()
@@ -118,11 +140,65 @@ def simulate_scan(
     offset = rng.normal(size=3)
     offset *= offset_mm / np.linalg.norm(offset)
     T = from_rt(R, center + offset - R @ center)
-    fid_points = {k: apply(T, v[None])[0] + rng.normal(0.0, sigma, 3) for k, v in fid_mesh.items()}
+    fid_points = {k: apply_transform(T, v[None])[0] + rng.normal(0.0, sigma, 3) for k, v in fid_mesh.items()}
     # Intracranial targets: the mesh centre and points 25 mm around it.
     c = mesh.vertices.mean(axis=0)
     targets = c + np.vstack([np.zeros(3), 25.0 * np.eye(3), -25.0 * np.eye(3)])
-    return Scan(apply(T, p_noisy), T, is_out, fid_mesh, fid_points, targets)
+    return Scan(apply_transform(T, p_noisy), T, is_out, fid_mesh, fid_points, targets)
+
+
+def scan_from_config(mesh: Mesh, config: ScanConfig) -> Scan:
+    """:func:`simulate_scan` with a :class:`ScanConfig`."""
+    return simulate_scan(
+        mesh,
+        config.points,
+        config.noise_mm,
+        config.region,
+        config.outliers,
+        config.rotation_deg,
+        config.offset_mm,
+        seed=config.seed,
+    )
+
+
+def write_scan(scan: Scan, output: str | os.PathLike) -> list[Path]:
+    """Write a simulated scan: the points (``.ply``, or CSV for ``.csv``/``.xyz``) and,
+    beside them, ``<stem>.truth.json`` (the true ``T_mesh_from_points``, the inverse
+    pose and the outlier indices), ``<stem>.fiducials_mesh.csv``,
+    ``<stem>.fiducials_points.csv`` and ``<stem>.targets.csv``.
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    stem = output.with_suffix("")
+    if output.suffix.lower() == ".ply":
+        write_ply(scan.points, output)
+    else:
+        with atomic_file(output) as tmp:
+            np.savetxt(tmp, scan.points, fmt="%.6f", delimiter=",", header="x,y,z", comments="")
+    truth = Path(f"{stem}.truth.json")
+    save_json(
+        np.linalg.inv(scan.T_points_from_mesh),
+        truth,
+        name="T_mesh_from_points",
+        extra={
+            "T_points_from_mesh": scan.T_points_from_mesh.tolist(),
+            "outliers": np.flatnonzero(scan.is_outlier).tolist(),
+        },
+    )
+    written = [output, truth]
+    for name, points in (
+        ("fiducials_mesh", scan.fiducials_mesh),
+        ("fiducials_points", scan.fiducials_points),
+        ("targets", {f"T{i + 1}": t for i, t in enumerate(scan.targets_mesh)}),
+    ):
+        written.append(Path(f"{stem}.{name}.csv"))
+        write_fiducials_csv(points, written[-1])
+    return written
 
 
 def tre(
@@ -130,7 +206,7 @@ def tre(
 ) -> np.ndarray:
     """Target registration error (mm) at mesh-frame targets."""
     # A target at x in the mesh is at T_true x in the points frame; the estimate maps it back.
-    back = apply(T_est_mesh_from_points, apply(T_true_points_from_mesh, targets_mesh))
+    back = apply_transform(T_est_mesh_from_points, apply_transform(T_true_points_from_mesh, targets_mesh))
     return np.linalg.norm(back - targets_mesh, axis=1)
 
 

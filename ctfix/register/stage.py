@@ -4,18 +4,60 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ctfix.atomic import staged_dir
+from ctfix.config import Config, option
 from ctfix.covtree import CovarianceTree
+from ctfix.errors import ProcessingError
 from ctfix.manifest import Manifest
-from ctfix.mesh import load_mesh
+from ctfix.mesh import apply_transform, load_mesh
 from ctfix.register.io import read_fiducials, read_points, write_ply
-from ctfix.register.register import Registration, register
-from ctfix.register.scan import outer_surface
-from ctfix.register.transform import apply, save_itk_tfm, save_json
+from ctfix.register.register import METHODS, Registration, register
+from ctfix.register.scan import ScanConfig, outer_surface, scan_from_config, write_scan
+from ctfix.register.transform import save_itk_tfm, save_json
+from ctfix.stage import Stage
+
+
+class RegistrationFailed(ProcessingError):
+    """A registration that failed its verdict (exit status 4 on the command line)."""
+
+    exit_code = 4
+
+
+@dataclass(frozen=True)
+class RegisterConfig(Config):
+    """``ctfix register`` options and the ``[register]`` table.
+
+    The ``scan_*`` keys are for pipelines run without digitizer points: the register
+    stage then registers a simulated scan of the bone mesh, so the whole chain runs.
+    """
+
+    method: str = option("auto", "auto, fiducials, icp or kiss-icp.", choices=METHODS)
+    fiducials_mesh: str | None = option(None, "Fiducials in the mesh frame (CSV, .fcsv or .mrk.json).")
+    fiducials_points: str | None = option(None, "The same fiducials in the points frame.")
+    targets: str | None = option(None, "Targets in the mesh frame, for the predicted TRE.")
+    whole_mesh: bool = option(False, "Also match cavity surfaces (default: the outer surface a probe reaches).")
+    allow_poor: bool = option(False, "Write the transform even if the verdict fails.")
+    scan_points: int = option(200, "Simulated scan: points.", ge=3, le=1_000_000, cli=False)
+    scan_noise_mm: float = option(0.25, "Simulated scan: 3D RMS noise, mm.", ge=0.0, le=10.0, cli=False)
+    scan_outliers: float = option(0.05, "Simulated scan: fraction of outliers.", ge=0.0, le=0.9, cli=False)
+    scan_rotation_deg: float = option(30.0, "Simulated scan: pose angle, degrees.", ge=0.0, le=180.0, cli=False)
+    scan_seed: int = option(0, "Simulated scan: random seed.", cli=False)
+
+    def scan(self) -> ScanConfig:
+        """The simulated scan's settings (cranial cap)."""
+        return ScanConfig(
+            points=self.scan_points,
+            noise_mm=self.scan_noise_mm,
+            region="cap",
+            outliers=self.scan_outliers,
+            rotation_deg=self.scan_rotation_deg,
+            seed=self.scan_seed,
+        )
 
 
 def write_residual_plot(reg: Registration, path: Path) -> None:
@@ -96,7 +138,7 @@ def run_register(
             extra = {"passed": reg.passed, "method": reg.method, "residual_rms_mm": reg.rms_mm}
             save_json(reg.T_mesh_from_points, tmp / "T_mesh_from_points.json", extra=extra)
             save_itk_tfm(reg.T_mesh_from_points, tmp / "T_mesh_from_points.tfm")
-            write_ply(apply(reg.T_mesh_from_points, cloud.points), tmp / "registered_points.ply")
+            write_ply(apply_transform(reg.T_mesh_from_points, cloud.points), tmp / "registered_points.ply")
             manifest.outputs = {
                 "transform": "T_mesh_from_points.json",
                 "itk": "T_mesh_from_points.tfm",
@@ -105,3 +147,49 @@ def run_register(
             }
         manifest.write(tmp / "manifest.json")
     return reg, manifest
+
+
+def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Manifest:
+    """The registered stage: register ``points`` (or a simulated scan of the mesh, kept in
+    ``scan/``) to ``mesh``.
+
+    Raises
+    ------
+    RegistrationFailed
+        The registration failed its verdict and ``allow_poor`` is off.
+    """
+    folder = Path(folder)
+    points = inputs.get("points")
+    if points is None:
+        with staged_dir(folder / "scan") as tmp:
+            write_scan(scan_from_config(load_mesh(inputs["mesh"]), config.scan()), tmp / "points.ply")
+        points = folder / "scan" / "points.ply"
+    reg, manifest = run_register(
+        inputs["mesh"],
+        points,
+        folder,
+        config.method,
+        config.fiducials_mesh,
+        config.fiducials_points,
+        config.targets,
+        config.whole_mesh,
+        config.allow_poor,
+    )
+    if not reg.passed and not config.allow_poor:
+        raise RegistrationFailed(points, f"registration failed: {'; '.join(reg.reasons)}")
+    return manifest
+
+
+STAGE = Stage(
+    name="register",
+    command="register",
+    title="Registration",
+    config=RegisterConfig,
+    run=run_stage,
+    inputs=("mesh",),
+    optional=("points",),
+    outputs={"registration": "T_mesh_from_points.json"},
+    extras={"scan_truth": "scan/points.truth.json"},
+    figures=("residuals.png",),
+    summary={"registration_rms_mm": "residual_rms_mm"},
+)

@@ -18,11 +18,6 @@ from ctfix.atomic import atomic_file
 from ctfix.errors import InputError
 
 
-def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to (N, 3) points."""
-    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
-
-
 def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 

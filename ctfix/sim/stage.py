@@ -1,0 +1,118 @@
+"""The evaluate stage: drive the simulated Mark I against the mesh fixture and report
+penetration, tick times and mode switches (what ``ctfix simulate`` runs)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ctfix.atomic import staged_dir
+from ctfix.config import Config, option
+from ctfix.control import ControlConfig
+from ctfix.covtree import CovarianceTree
+from ctfix.errors import InputError
+from ctfix.fixtures.mesh import fixture_refusal
+from ctfix.manifest import Manifest
+from ctfix.mesh import load_mesh
+from ctfix.register.transform import load_json
+from ctfix.sim.run import SimConfig, simulate, write_outputs
+from ctfix.sim.scenarios import SCENARIOS
+from ctfix.solver import SOLVERS
+from ctfix.stage import Stage
+
+# Beyond this a run is a mistake (hours of simulated time), not a test.
+MAX_TICKS = 10_000_000
+
+
+@dataclass(frozen=True)
+class EvaluateConfig(Config):
+    """``ctfix simulate`` options and the ``[evaluate]`` table."""
+
+    scenario: str = option("random", "Hand motion: " + ", ".join(SCENARIOS) + ".", choices=SCENARIOS)
+    duration_s: float = option(5.0, "Simulated time, s.", ge=0.001, le=3600.0, aliases=("--duration",))
+    rate_hz: float = option(1000.0, "Control rate, Hz.", ge=1.0, le=100_000.0, aliases=("--rate",))
+    seed: int = option(0, "Random seed of the scenario.")
+    tool_radius_mm: float = option(0.0, "Burr radius, mm.", ge=0.0, le=20.0, aliases=("--tool-radius",))
+    solver: str = option("daqp", "QP solver: daqp (exact active set) or osqp.", choices=SOLVERS)
+    calibration_error_mm: float = option(
+        0.0, "Length errors of the simulated robot against its model, mm.", ge=0.0, le=10.0
+    )
+
+    def __post_init__(self):
+        super().__post_init__()
+        ticks = self.duration_s * self.rate_hz
+        if ticks > MAX_TICKS:
+            raise ValueError(f"duration_s x rate_hz = {ticks:,.0f} ticks, more than {MAX_TICKS:,}")
+
+
+def load_fixture_tree(path: str | os.PathLike) -> CovarianceTree:
+    """A tree ``.npz`` (it embeds its mesh), or a mesh file whose tree is built here.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, or a mesh no fixture can guard (open or inside out).
+    """
+    path = Path(path)
+    tree = (
+        CovarianceTree.load(path)
+        if path.suffix.lower() == ".npz"
+        else CovarianceTree.build(load_mesh(path), source=path)
+    )
+    refusal = fixture_refusal(tree)
+    if refusal:
+        raise InputError(path, refusal)
+    return tree
+
+
+def registration_error(truth_path, estimate_path) -> np.ndarray | None:
+    """``T_true_from_registered``, when the registration is of a simulated scan whose
+    true pose is known; None otherwise."""
+    if truth_path is None or estimate_path is None:
+        return None
+    return load_json(truth_path) @ np.linalg.inv(load_json(estimate_path))
+
+
+def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Manifest:
+    """The registered stage: ``trajectory.npz``, ``metrics.json``, plots and
+    ``manifest.json`` in ``folder``."""
+    tree = load_fixture_tree(inputs["tree"])
+    result = simulate(
+        tree,
+        SimConfig(
+            scenario=config.scenario,
+            duration_s=config.duration_s,
+            seed=config.seed,
+            calibration_error_mm=config.calibration_error_mm,
+        ),
+        ControlConfig(rate_hz=config.rate_hz, tool_radius_mm=config.tool_radius_mm, solver=config.solver),
+        T_true_from_registered=registration_error(inputs.get("scan_truth"), inputs.get("registration")),
+    )
+    write_outputs(result, tree.mesh, folder)
+    manifest = Manifest(stage="evaluate", parameters=asdict(config), metrics=result.metrics)
+    manifest.add_input("tree", inputs["tree"])
+    manifest.outputs = {
+        "metrics": "metrics.json",
+        "trajectory": "trajectory.npz",
+        "plots": ["distance.png", "ticks.png", "path.png"],
+    }
+    with staged_dir(folder) as tmp:
+        manifest.write(tmp / "manifest.json")
+    return manifest
+
+
+STAGE = Stage(
+    name="evaluate",
+    command="simulate",
+    title="Fixture simulation",
+    config=EvaluateConfig,
+    run=run_stage,
+    inputs=("tree",),
+    optional=("registration", "scan_truth"),
+    outputs={"metrics": "metrics.json", "trajectory": "trajectory.npz"},
+    figures=("distance.png", "ticks.png", "path.png"),
+    summary={"penetration_max_mm": "penetration_mm.max", "tick_p99_us": "tick_us.p99"},
+)
