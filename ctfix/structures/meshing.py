@@ -292,17 +292,20 @@ def structure_mesh(structure: Structure, params: MeshParams = MeshParams()) -> t
     if not structure.mask.any():
         raise ProcessingError(structure.source, f"structure {structure.name!r} is empty")
     inside, outside, faces = grid_edge_surface(structure.mask)
-    A = structure.affine
-    a = inside[:, ::-1].astype(np.float64) @ A[:3, :3].T + A[:3, 3]
-    e = (outside - inside)[:, ::-1].astype(np.float64) @ A[:3, :3].T
-    t = np.full(len(a), 0.5)
-    raw_vertices = _positions(a, e, t)
+    affine = structure.affine
+    # Vertex n lies at inside_lps_mm[n] + t[n] * edge_lps_mm[n], t in (0, 1): 0.5 is marching cubes' midpoint.
+    inside_lps_mm = inside[:, ::-1].astype(np.float64) @ affine[:3, :3].T + affine[:3, 3]
+    edge_lps_mm = (outside - inside)[:, ::-1].astype(np.float64) @ affine[:3, :3].T
+    t = np.full(len(inside_lps_mm), 0.5)
+    raw_vertices = _positions(inside_lps_mm, edge_lps_mm, t)
     if signed_volume(raw_vertices, faces) < 0:  # a mirroring affine turns the index-space winding over
         faces = np.ascontiguousarray(faces[:, ::-1])
     raw = Mesh(raw_vertices, faces)
     t_min, t_max = params.edge_margin, 1.0 - params.edge_margin
     if params.smoothing_iterations > 0:
-        _constrained_taubin(t, a, e, faces, int(params.smoothing_iterations), params.lamb, params.mu, t_min, t_max)
+        _constrained_taubin(
+            t, inside_lps_mm, edge_lps_mm, faces, int(params.smoothing_iterations), params.lamb, params.mu, t_min, t_max
+        )
     scale = shift = 0.0
     if params.match_volume:
         target = structure.mask_volume_mm3
@@ -312,11 +315,13 @@ def structure_mesh(structure: Structure, params: MeshParams = MeshParams()) -> t
         # own ins and outs cancel) is scaled by one factor until the volume is the mask's.
         shrink = np.maximum(-_ring_average(t - 0.5, faces, SHRINK_RINGS), 0.0)
         if shrink.max() > 1e-6:
-            t, scale = _match_volume(t, a, e, faces, target, t_min, t_max, shrink, MAX_RESTORE_SCALE)
+            t, scale = _match_volume(
+                t, inside_lps_mm, edge_lps_mm, faces, target, t_min, t_max, shrink, MAX_RESTORE_SCALE
+            )
         # Whatever that could not reach (no smoothing, or a clamped edge), uniformly.
-        t, shift = _match_volume(t, a, e, faces, target, t_min, t_max, np.ones_like(t), 1.0)
-    restored, crossing = _restore_invalid(t, a, e, faces)
-    mesh = Mesh(_positions(a, e, t), faces)
+        t, shift = _match_volume(t, inside_lps_mm, edge_lps_mm, faces, target, t_min, t_max, np.ones_like(t), 1.0)
+    restored, crossing = _restore_invalid(t, inside_lps_mm, edge_lps_mm, faces)
+    mesh = Mesh(_positions(inside_lps_mm, edge_lps_mm, t), faces)
     decimation = None
     if params.max_error_mm is not None:
         from ctfix.ct.repair import RepairParams, decimate_and_repair
@@ -350,7 +355,7 @@ def structure_mesh(structure: Structure, params: MeshParams = MeshParams()) -> t
         "mask_cavities": int(mask_cavities),
         "hausdorff_to_raw_mm": deviation["hausdorff_mm"],
         "mean_to_raw_mm": deviation["mean_mm"],
-        "max_vertex_shift_mm": float(np.max(np.abs(t - 0.5) * np.linalg.norm(e, axis=1)))
+        "max_vertex_shift_mm": float(np.max(np.abs(t - 0.5) * np.linalg.norm(edge_lps_mm, axis=1)))
         if decimation is None
         else None,
         "volume_restore_scale": float(scale),
