@@ -14,7 +14,10 @@ demo: $(STAMP)
 	$(VENV)/bin/ctfix run pipelines/default.toml data/phantom_head.nii.gz -o $(DEMO_OUT)
 	@echo "demo report: $(DEMO_OUT)/report.html (open it in a browser); outputs in $(DEMO_OUT): segment/ (bone.stl, bone.ply, mask.nii.gz, qa/*.png, manifest.json), build/tree.npz, register/ (T_mesh_from_points.json/.tfm, residuals.png), evaluate/ (metrics.json, trajectory.npz, distance.png, ticks.png, path.png)"
 
-# pytest exits 5 when it collected no test: that is a failure here, not a pass.
+# Lint and format check first; pytest exits 5 when it collected no test: that is a
+# failure here, not a pass.
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	@$(VENV)/bin/python -m pytest; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc

@@ -17,7 +17,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from ctfix.intersect import self_intersecting_pairs
+from ctfix.mesh.intersect import self_intersecting_pairs
 
 ANCHOR_MAX_FACES = 100_000  # Open3D's all-pairs test takes minutes beyond this
 

@@ -7,7 +7,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from oracle import crossing_pairs
 
-from ctfix.intersect import self_intersecting_pairs
+from ctfix.mesh.intersect import self_intersecting_pairs
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -19,8 +19,8 @@ from ctfix.ct.deviation import surface_deviation
 from ctfix.ct.repair import RepairParams, SurfaceReference, accept_candidate, decimate, tidy_decimated
 from ctfix.ct.runs import label_runs, paint_components
 from ctfix.ct.surface import marching_cubes_binary, refine_vertices, uncross_faces
-from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh
+from ctfix.mesh.intersect import self_intersecting_pairs
 from ctfix.mesh.smoothing import taubin_smooth
 from ctfix.mesh.topology import (
     drop_duplicate_faces,

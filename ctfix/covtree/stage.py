@@ -11,9 +11,9 @@ from ctfix.atomic import staged_dir
 from ctfix.config import Config, option
 from ctfix.covtree.timing import time_queries
 from ctfix.covtree.tree import CovarianceTree
-from ctfix.intersect import self_intersecting_pairs
 from ctfix.manifest import Manifest
 from ctfix.mesh import load_mesh
+from ctfix.mesh.intersect import self_intersecting_pairs
 from ctfix.stage import Stage
 
 

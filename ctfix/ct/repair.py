@@ -16,8 +16,8 @@ import trimesh
 
 from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
 from ctfix.errors import ProcessingError
-from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh, triangle_normals
+from ctfix.mesh.intersect import self_intersecting_pairs
 from ctfix.mesh.topology import (
     drop_degenerate_faces,
     drop_duplicate_faces,

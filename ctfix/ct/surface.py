@@ -28,8 +28,8 @@ from numba import njit
 from skimage.measure import marching_cubes
 
 from ctfix.errors import ProcessingError
-from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh, face_normals
+from ctfix.mesh.intersect import self_intersecting_pairs
 from ctfix.mesh.smoothing import taubin_smooth
 from ctfix.mesh.topology import nondegenerate_faces, signed_volume
 from ctfix.volume import Mask, PackedMask, Volume

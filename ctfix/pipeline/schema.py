@@ -8,10 +8,9 @@ a wrong type or an out-of-range value is an error that names the key and the fil
 from __future__ import annotations
 
 import os
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import tomllib
 
 from ctfix.config import Config, from_table, to_toml, toml_value
 from ctfix.errors import InputError

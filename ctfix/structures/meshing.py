@@ -33,8 +33,8 @@ from skimage.measure import marching_cubes
 
 from ctfix.ct.deviation import surface_deviation
 from ctfix.errors import ProcessingError
-from ctfix.intersect import self_intersecting_pairs
 from ctfix.mesh import Mesh
+from ctfix.mesh.intersect import self_intersecting_pairs
 from ctfix.mesh.topology import face_components, is_closed_manifold, nondegenerate_faces, signed_volume
 from ctfix.structures.model import Structure
 
