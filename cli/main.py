@@ -15,6 +15,7 @@ from ctfix.pipeline.stages import stage_for_command
 from ctfix.register.scan import ScanConfig
 from ctfix.register.stage import RegisterConfig
 from ctfix.sim.stage import EvaluateConfig
+from ctfix.structures.stage import StructuresConfig
 from ctfix_cli.options import with_config
 from ctfix_cli.report import err_console, out_console, print_json, quiet_libraries, step_progress, user_errors, warn
 from ctfix_cli.serve import serve
@@ -41,11 +42,13 @@ def phantom(
     truth: Optional[Path] = typer.Option(None, help="Also write the true outer bone surface mesh here."),
     seed: int = typer.Option(7, help="Noise seed."),
 ):
-    """Generate the deterministic synthetic head CT (the bundled data/phantom_head.nii.gz)."""
+    """Generate the deterministic synthetic head CT (the bundled data/phantom_head.nii.gz) and, beside it,
+    its temporal-bone structures (<stem>_structures: label map with .json/.ctbl tables, .seg.nrrd, truth)."""
     from dataclasses import replace
 
     from ctfix.ct.phantom import PhantomParams, synthesize, true_surface_mesh, write_params
     from ctfix.mesh import save_mesh
+    from ctfix.structures.phantom import write_phantom_structures
     from ctfix.volume import write_image
 
     with user_errors():
@@ -53,10 +56,15 @@ def phantom(
         volume = synthesize(params)
         output.parent.mkdir(parents=True, exist_ok=True)
         write_image(volume.hu, volume.affine, output)
-        write_params(params, output.with_name(output.name.split(".")[0] + ".params.json"))
+        stem = output.name.split(".")[0]
+        write_params(params, output.with_name(stem + ".params.json"))
+        written = write_phantom_structures(output.with_name(stem + "_structures"), params)
         if truth is not None:
             save_mesh(true_surface_mesh(params)[0], truth)
-    out_console.print(f"wrote {output} ({'x'.join(map(str, volume.shape_ijk))} voxels)")
+    out_console.print(
+        f"wrote {output} ({'x'.join(map(str, volume.shape_ijk))} voxels) and its structures: "
+        + ", ".join(p.name for p in written.values())
+    )
 
 
 @app.command()
@@ -124,6 +132,37 @@ def segment(
     )
     warn(record["warnings"])
     out_console.print(f"outputs in {outdir} (LPS mm; see manifest.json)")
+
+
+@app.command()
+@with_config(config=StructuresConfig)
+def structures(
+    segmentation: Path = typer.Argument(
+        ...,
+        metavar="SEG",
+        help="3D Slicer .seg.nrrd, TotalSegmentator folder or --ml NIfTI, or a label map with a table.",
+    ),
+    outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder."),
+    ct: Optional[Path] = typer.Option(None, "--ct", help="The CT it was made on: its geometry is checked against it."),
+    as_json: bool = typer.Option(False, "--json", help="Print the manifest as JSON on stdout."),
+    config: StructuresConfig = None,
+):
+    """Critical structures to one closed mesh each: <name>.stl/.ply, qa/<name>.png, structures.json, manifest.json."""
+    stage = stage_for_command("structures")
+    with user_errors():
+        manifest = stage.run(config, {"segmentation": segmentation, "ct": ct}, outdir, None)
+    record = manifest.to_dict()
+    if as_json:
+        print_json(record)
+        return
+    for name, m in record["metrics"]["structures"].items():
+        out_console.print(
+            f"[green]ok[/] {name}: {m['faces']:,} faces, {m['components']} component(s), mesh "
+            f"{m['mesh_volume_mm3']:.1f} mm^3 (mask {m['mask_volume_mm3']:.1f}), "
+            f"{'watertight' if m['watertight'] else 'NOT watertight'}"
+        )
+    warn(record["warnings"])
+    out_console.print(f"outputs in {outdir} (LPS mm; see structures.json)")
 
 
 @app.command()
@@ -320,6 +359,9 @@ def run(
     input_path: Path = typer.Argument(..., metavar="INPUT", help="DICOM folder or NIfTI/NRRD/MHA file."),
     outdir: Optional[Path] = typer.Option(None, "-o", "--outdir", help="Output folder (one subfolder per stage)."),
     points: Optional[Path] = typer.Option(None, "--points", help="Digitizer points (default: a simulated scan)."),
+    segmentation: Optional[Path] = typer.Option(
+        None, "--segmentation", help="Critical structures (.seg.nrrd, label map, TotalSegmentator output)."
+    ),
     set_: list[str] = typer.Option([], "--set", help="Override a parameter: stage.key=value (repeatable)."),
     force: bool = typer.Option(False, "--force", help="Rerun stages that are up to date."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
@@ -344,7 +386,9 @@ def run(
             if not (quiet or as_json):
                 out_console.print(f"{'skip' if what == 'skip' else 'run '} {stage}")
 
-        report = run_pipeline(config, input_path, outdir, points=points, force=force, progress=show)
+        report = run_pipeline(
+            config, input_path, outdir, points=points, segmentation=segmentation, force=force, progress=show
+        )
     if as_json:
         print_json(report)
     elif not quiet:

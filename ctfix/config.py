@@ -105,7 +105,11 @@ def check_value(cls: type, name: str, value, where: str = "", key: str | None = 
     if value is None:
         if optional:
             return None
-        raise ValueError(f"{key} must be {base.__name__}, not absent")
+        raise ValueError(f"{key} must be {getattr(base, '__name__', base)}, not absent")
+    if typing.get_origin(base) is list:
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise ValueError(f"{key} must be a list of strings{' or absent' if optional else ''}, not {value!r}")
+        return list(value)
     ok = {
         float: isinstance(value, (int, float)) and not isinstance(value, bool),
         int: isinstance(value, int) and not isinstance(value, bool),
@@ -141,7 +145,7 @@ class Config:
     def __post_init__(self):
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, SCALARS) or value is None:
+            if isinstance(value, (*SCALARS, list)) or value is None:
                 object.__setattr__(self, f.name, check_value(type(self), f.name, value))
 
 

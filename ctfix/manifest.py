@@ -99,6 +99,12 @@ class Manifest:
     warnings: list = field(default_factory=list)
     frame: dict = field(default_factory=lambda: {"coordinates": "LPS", "units": "mm"})
 
+    @classmethod
+    def from_dict(cls, record: dict) -> "Manifest":
+        """The manifest a :meth:`to_dict` record (or a ``manifest.json``) describes."""
+        names = ("inputs", "parameters", "outputs", "timings_s", "metrics", "warnings", "frame")
+        return cls(stage=record["stage"], **{k: record[k] for k in names if k in record})
+
     def add_input(self, name: str, path: str | os.PathLike) -> None:
         self.inputs[name] = {"path": str(path), "sha256": sha256_path(path)}
 

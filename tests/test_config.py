@@ -12,8 +12,9 @@ from ctfix.errors import InputError
 from ctfix.pipeline.stages import STAGES
 from ctfix_cli.main import app
 
-# Options of a command that are not a stage's knobs: where outputs go and how to report.
-NOT_KNOBS = {"outdir", "output", "quiet", "as_json", "help"}
+# Options of a command that are not a stage's knobs: where outputs go, how to report, and
+# inputs a pipeline gives the stage itself (structures' --ct is the run's CT).
+NOT_KNOBS = {"outdir", "output", "quiet", "as_json", "help", "ct"}
 
 
 def _options(command: str) -> dict:
@@ -59,7 +60,7 @@ def test_overrides_reach_the_printed_config():
     )
     printed = tomllib.loads(proc.stdout)
     assert printed["segment"]["max_error_mm"] == 0.5 and printed["evaluate"]["scenario"] == "slide"
-    assert printed["stages"] == list(STAGES) and printed["name"] == "default"
+    assert printed["stages"] == ["segment", "build", "register", "evaluate"] and printed["name"] == "default"
 
 
 @pytest.mark.parametrize(

@@ -20,7 +20,8 @@ from typing import Callable
 from ctfix.atomic import atomic_file
 from ctfix.manifest import read_manifest, sha256_path
 from ctfix.pipeline.schema import Pipeline
-from ctfix.pipeline.stages import STAGES
+from ctfix.errors import InputError
+from ctfix.pipeline.stages import EXTERNAL, STAGES
 from ctfix.stage import Stage
 
 
@@ -64,6 +65,7 @@ def run_pipeline(
     input_path: str | os.PathLike,
     outdir: str | os.PathLike,
     points: str | os.PathLike | None = None,
+    segmentation: str | os.PathLike | None = None,
     force: bool = False,
     progress: Callable[[str, str], None] | None = None,
 ) -> dict[str, dict]:
@@ -73,6 +75,8 @@ def run_pipeline(
     ----------
     points : path, optional
         Digitizer points for the register stage (default: a simulated scan).
+    segmentation : path, optional
+        The critical structures' segmentation, for the structures stage.
     force : bool
         Rerun every stage even when its manifest says it is up to date.
     progress : callable, optional
@@ -91,9 +95,14 @@ def run_pipeline(
     """
     outdir, input_path = Path(outdir), Path(input_path)
     notify = progress or (lambda stage, what: None)
+    given = {"ct": input_path, "points": points, "segmentation": segmentation}
+    artefacts: dict[str, Path | None] = {k: None if v is None else Path(v) for k, v in given.items()}
+    for name in pipeline.stages:
+        for artefact in STAGES[name].inputs:
+            if artefact in EXTERNAL and artefacts[artefact] is None:
+                raise InputError(None, f"stage {name} needs --{artefact}")
     outdir.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(outdir)
-    artefacts: dict[str, Path | None] = {"ct": input_path, "points": None if points is None else Path(points)}
     report: dict[str, dict] = {}
     for name in pipeline.stages:
         stage, folder = STAGES[name], outdir / name

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ctfix.config import Config, from_table, to_toml, toml_value
 from ctfix.errors import InputError
-from ctfix.pipeline.stages import EXTERNAL, STAGES, producer
+from ctfix.pipeline.stages import DEFAULT_STAGES, EXTERNAL, STAGES, producer
 
 
 @dataclass(frozen=True)
@@ -23,7 +23,7 @@ class Pipeline:
     configuration (``pipeline.segment`` is the segment stage's)."""
 
     name: str = "default"
-    stages: tuple[str, ...] = tuple(STAGES)
+    stages: tuple[str, ...] = DEFAULT_STAGES
     configs: dict[str, Config] = field(default_factory=lambda: {n: s.config() for n, s in STAGES.items()})
 
     def __getattr__(self, name: str):
@@ -51,7 +51,7 @@ def parse_pipeline(data: dict, path=None) -> Pipeline:
     for key in data:
         if key not in known:
             raise InputError(path, f"unknown key {key} (known: {', '.join(sorted(known))})")
-    stages = data.get("stages", list(STAGES))
+    stages = data.get("stages", list(DEFAULT_STAGES))
     if not isinstance(stages, list) or any(s not in STAGES for s in stages):
         raise InputError(path, f"stages must be a list drawn from {', '.join(STAGES)}, not {stages!r}")
     if not stages:

@@ -11,19 +11,41 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from typing import Callable
 
 import numpy as np
 
 from ctfix.atomic import staged_dir
+from ctfix.config import Config, option
 from ctfix.errors import InputError
 from ctfix.manifest import Manifest, jsonable
 from ctfix.mesh import Mesh, save_mesh
+from ctfix.stage import Stage
 from ctfix.structures.meshing import MeshParams, structure_mesh
 from ctfix.structures.model import Segmentation, file_stems, grid_corners_lps_mm
 from ctfix.structures.qa import write_structure_qa
 from ctfix.structures.readers import read_segmentation
+
+
+@dataclass(frozen=True)
+class StructuresConfig(Config):
+    """``ctfix structures`` options and the ``[structures]`` table."""
+
+    select: list[str] | None = option(None, "Structure names to mesh (repeatable; default: every non-empty one).")
+    smoothing_iterations: int = option(20, "Grid-edge-constrained Taubin lambda/mu pairs.", ge=0, le=1000)
+    match_volume: bool = option(True, "Shift the smoothed surface along its grid edges to the mask's volume.")
+    max_error_mm: float | None = option(
+        None, "Decimate within this Hausdorff distance (default: keep every face).", gt=0.0
+    )
+
+    def mesh_params(self) -> MeshParams:
+        return MeshParams(
+            smoothing_iterations=self.smoothing_iterations,
+            match_volume=self.match_volume,
+            max_error_mm=self.max_error_mm,
+        )
+
 
 GRID_MATCH_MM = 1e-3  # affines equal within this (mm per index step and origin): the same grid
 
@@ -222,3 +244,24 @@ def run_structures(
         }
         manifest.write(tmp / "manifest.json")
     return {**jsonable(summary), "manifest": manifest.to_dict()}
+
+
+def run_stage(config: StructuresConfig, inputs: dict, folder, progress=None) -> Manifest:
+    """The registered stage: :func:`run_structures` on the ``segmentation`` input, checked
+    against the ``ct`` when there is one."""
+    record = run_structures(
+        inputs["segmentation"], folder, config.select, inputs.get("ct"), config.mesh_params(), progress
+    )
+    return Manifest.from_dict(record["manifest"])
+
+
+STAGE = Stage(
+    name="structures",
+    command="structures",
+    title="Critical structures",
+    config=StructuresConfig,
+    run=run_stage,
+    inputs=("segmentation",),
+    optional=("ct",),
+    outputs={"structures": "structures.json"},
+)
