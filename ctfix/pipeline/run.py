@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Callable
 
 from ctfix.atomic import atomic_file
+from ctfix.errors import InputError
 from ctfix.manifest import read_manifest, sha256_path
 from ctfix.pipeline.schema import Pipeline
-from ctfix.errors import InputError
 from ctfix.pipeline.stages import EXTERNAL, STAGES
 from ctfix.stage import Stage
 
