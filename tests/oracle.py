@@ -116,3 +116,87 @@ def crossing_pairs(vertices, faces) -> np.ndarray:
             if any(_exact_pierces(P[r], P[(r + 1) % 3], *Q) for P, Q in ((A, B), (B, A)) for r in range(3)):
                 out.append((i, j))
     return np.array(out, np.int64).reshape(-1, 2)
+
+
+def closest_segment_segment(p0, p1, q0, q1):
+    """Closest points between segments p0p1 and q0q1, row by row ((K, 3) each).
+
+    Method: the unconstrained least-squares pair ``p0 + s d1 ~ q0 + t d2`` by the
+    pseudo-inverse (batched SVD), kept where both parameters lie in [0, 1], against the
+    four ends projected onto the other segment. The minimum of the convex distance over
+    the unit square is at the unconstrained pair or on the square's boundary, and each
+    boundary side is one end against the other segment.
+
+    Returns
+    -------
+    tuple
+        ``(P, Q, s, t, distance)``: points on each segment, their parameters, |P - Q|.
+    """
+    p0, p1, q0, q1 = (np.asarray(x, float) for x in (p0, p1, q0, q1))
+    d1, d2 = p1 - p0, q1 - q0
+    cands = []
+    for s_fixed, P in ((0.0, p0), (1.0, p1)):
+        Q, t = _closest_on_segments(P, q0, q1)
+        cands.append((P, Q, np.full(len(P), s_fixed), t))
+    for t_fixed, Q in ((0.0, q0), (1.0, q1)):
+        P, s = _closest_on_segments(Q, p0, p1)
+        cands.append((P, Q, s, np.full(len(Q), t_fixed)))
+    st = np.einsum("kij,kj->ki", np.linalg.pinv(np.stack([d1, -d2], axis=2)), q0 - p0)
+    inside = np.all((st >= 0) & (st <= 1), axis=1)
+    s, t = np.clip(st[:, 0], 0, 1), np.clip(st[:, 1], 0, 1)
+    cands.append((p0 + s[:, None] * d1, q0 + t[:, None] * d2, s, t))
+    dist = np.stack([np.linalg.norm(P - Q, axis=1) for P, Q, _, _ in cands])
+    dist[-1, ~inside] = np.inf
+    pick = np.argmin(dist, axis=0)
+    rows = np.arange(len(p0))
+    P = np.stack([c[0] for c in cands])[pick, rows]
+    Q = np.stack([c[1] for c in cands])[pick, rows]
+    s = np.stack([c[2] for c in cands])[pick, rows]
+    t = np.stack([c[3] for c in cands])[pick, rows]
+    return P, Q, s, t, dist[pick, rows]
+
+
+def segment_triangle_distances(a, b, vertices, faces):
+    """Distance from segment ab to each triangle, with a closest pair.
+
+    Method: the smallest of (i) the segment piercing the triangle, from a 3x3 solve of
+    ``a + t (b - a) = v0 + u e1 + w e2`` (distance 0), (ii) each end against the
+    triangle (:func:`closest_per_triangle`), (iii) each edge against the segment
+    (:func:`closest_segment_segment`). A closest pair that pierces nothing has an end
+    of the segment or a point of the triangle's boundary, which (ii) and (iii) cover.
+
+    Returns
+    -------
+    tuple
+        ``(on_segment, on_triangle, distance)``, (M, 3), (M, 3), (M,).
+    """
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    tri = vertices[faces]
+    m = len(faces)
+    cands = []
+    for p in (a, b):
+        c, d, _, _ = closest_per_triangle(p, vertices, faces)
+        cands.append((np.broadcast_to(p, (m, 3)), c, d))
+    for k in range(3):
+        e0, e1 = tri[:, k], tri[:, (k + 1) % 3]
+        P, Q, _, _, d = closest_segment_segment(np.broadcast_to(a, (m, 3)), np.broadcast_to(b, (m, 3)), e0, e1)
+        cands.append((P, Q, d))
+    v0, ea, eb = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    M = np.stack([np.broadcast_to(b - a, (m, 3)), -ea, -eb], axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):  # singular ones are not solved
+        det = np.linalg.det(M)
+    scale = np.linalg.norm(b - a) * np.linalg.norm(ea, axis=1) * np.linalg.norm(eb, axis=1)
+    solvable = np.abs(det) > 1e-12 * scale
+    tuw = np.zeros((m, 3))
+    if solvable.any():
+        tuw[solvable] = np.linalg.solve(M[solvable], (v0 - a)[solvable][:, :, None])[:, :, 0]
+    t, u, w = tuw.T
+    pierce = solvable & (t >= 0) & (t <= 1) & (u >= 0) & (w >= 0) & (u + w <= 1)
+    P, Q = a + t[:, None] * (b - a), v0 + u[:, None] * ea + w[:, None] * eb
+    cands.append((P, Q, np.where(pierce, np.linalg.norm(P - Q, axis=1), np.inf)))
+    dist = np.stack([c[2] for c in cands])
+    pick = np.argmin(dist, axis=0)
+    rows = np.arange(m)
+    on_seg = np.stack([c[0] for c in cands])[pick, rows]
+    on_tri = np.stack([c[1] for c in cands])[pick, rows]
+    return on_seg, on_tri, dist[pick, rows]

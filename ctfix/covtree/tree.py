@@ -19,6 +19,7 @@ from ctfix.covtree.query import (
     feature_workspace,
     features_kernel,
 )
+from ctfix.covtree.segment import SegmentFeatures, segment_features_kernel, segment_outputs, segment_workspace
 from ctfix.covtree.topology import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, MeshTopology
 from ctfix.errors import InputError
 from ctfix.mesh import Mesh, validate_mesh
@@ -137,6 +138,8 @@ class CovarianceTree:
             self._scratch,
         )
         self._feature_capacity = 256  # doubled past the largest result so far
+        self._segment_capacity = 256  # the same, for features_near_segment
+        self._segment_scratch = segment_workspace()
         self._warm = -1
         self._watertight = topology.watertight
 
@@ -300,6 +303,51 @@ class CovarianceTree:
         if not (h >= 0).all():
             raise ValueError(f"half extents must be >= 0, not {h}")
         return self._features(p, -1.0, float(h[0]), float(h[1]), float(h[2]))
+
+    def features_near_segment(self, a, b, radius: float) -> SegmentFeatures:
+        """Every feature whose closest point to the segment ``ab`` is within ``radius`` mm.
+
+        The segment counterpart of :meth:`features_within` (a tool's shaft, the capsule of
+        ``radius`` around ``ab``): each triangle within ``radius`` of the segment gives the
+        face, edge or vertex that holds its closest point, and each feature is reported
+        once, with both closest points; see :mod:`ctfix.covtree.segment`. ``a == b`` gives
+        the features within ``radius`` of that point. Numba callers use
+        :func:`~ctfix.covtree.segment.segment_features_kernel` directly.
+
+        Parameters
+        ----------
+        a, b : array_like
+            (3,) the segment's ends in the mesh frame, mm.
+        radius : float
+            mm, >= 0.
+
+        Returns
+        -------
+        SegmentFeatures
+            Views of buffers of its own (later queries do not overwrite them).
+
+        Raises
+        ------
+        ValueError
+            Ends that are not finite 3-vectors, or a negative or NaN radius.
+        """
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        if a.shape != (3,) or b.shape != (3,) or not (np.isfinite(a).all() and np.isfinite(b).all()):
+            raise ValueError(f"segment ends must be finite 3-vectors, not {a} and {b}")
+        if not radius >= 0:
+            raise ValueError(f"radius must be >= 0, not {radius}")
+        args = (self.nodes_f, self.nodes_i, self._tri, self._tri_feat, self._feat_normals, self._offsets, self.perm)
+        while True:
+            f, i = segment_outputs(self._segment_capacity)
+            n = segment_features_kernel(
+                *a, *b, float(radius), *args, self._stack, self._seen, self._segment_scratch, f, i
+            )
+            if n <= self._segment_capacity:
+                break
+            self._segment_capacity = 2 * n
+        if 4 * n < self._segment_capacity:  # do not keep a much larger buffer alive
+            f, i = f[:n].copy(), i[:n].copy()
+        return SegmentFeatures.from_rows(f, i, n)
 
     # -- persistence -----------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
