@@ -9,6 +9,20 @@ the joint limits and solves
 W weighs rotation against translation and E damps the rotational joints more than the
 delta stage, which keeps a 6-DOF fixture from answering a tip constraint with a jerk of
 the wrist. A failed or infeasible solve commands ``dq = 0`` and says why.
+
+A fixture may defer rows that this tick's motion is unlikely to reach (``Rows.lazy``):
+the QP is solved without them, the deferred rows the solution violates are added and
+it is solved again. A solution of the smaller problem that satisfies every deferred
+row is the optimum of the whole problem, whose feasible set it contains, so this is
+exact; the QP stays small when a burr and margin put hundreds of features in reach.
+
+Near a slow zone the solution is scaled down until the tip's linear displacement
+``|J_p dq|`` is within the zone's speed cap. Every fixture row that ``dq = 0``
+satisfies (``lower <= 0 <= upper``: a clear keep-out or keep-in row, a joint limit, a
+held rotation) also holds for ``alpha dq`` with ``0 <= alpha <= 1``, since
+``alpha a <= max(a, 0) <= upper`` and likewise for ``lower``; so the cap is exact (to
+first order in ``dq``) and cannot break a fixture. Only a recovery push, which ``dq = 0``
+violates, is slowed with the rest: the tip still moves out, at the capped speed.
 """
 
 from __future__ import annotations
@@ -24,6 +38,11 @@ from ctfix.robot.markI import MarkI
 from ctfix.solver import make_solver, quadratic_cost
 
 FREE, FIXTURE = "free", "fixture"
+# Rows whose gap exceeds this many times the tick's expected tip motion (the commanded
+# translation plus a recovery push), over eta, are deferred: solved without, checked after.
+LAZY_REACH_FACTOR = 2.0
+# Rounds that add only the deferred rows a solution violates; the last adds all that remain.
+LAZY_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -39,7 +58,7 @@ class ControlConfig:
     admittance_rad_s_per_nmm : float
         Tool angular speed per newton-millimetre of handle torque.
     v_max_mm_s : float
-        Recovery push-out speed limit.
+        Recovery push-out speed limit, and the speed cap at a slow zone's outer edge.
     tool_radius_mm : float
         Burr radius kept clear of every fixture surface.
     eta : float
@@ -84,10 +103,18 @@ class TickResult:
         Constraint rows solved, the solver's status, whether ``dq`` was zeroed, the
         tick's compute time, whether any fixture is pushing the tool back out.
     clearance_mm : float
-        Smallest clearance (distance beyond tool radius and margin) over the fixtures
-        that saw a feature near the tool, ``inf`` when none did.
+        Smallest clearance (distance beyond tool radius and margin, positive = safe)
+        over the fixtures that saw a feature near the tool or have the tool in their
+        slow zone, ``inf`` when none did.
     nearest_fixture : int
-        Index in the controller's fixture list of that fixture, -1 when none.
+        Index of that fixture in :attr:`FixtureController.fixture_names`, -1 when none.
+    clearances_mm : numpy.ndarray
+        One clearance per entry of :attr:`FixtureController.fixture_names` (``inf``
+        where the fixture did not look), or None on a stop before the fixtures ran.
+    engaged : numpy.ndarray
+        Per fixture, whether it constrained this tick (or None, as ``clearances_mm``).
+    speed_cap_mm_s : float
+        The slow zones' tip speed cap this tick, ``inf`` for none.
     """
 
     dq: np.ndarray
@@ -99,6 +126,9 @@ class TickResult:
     recovering: bool = False
     clearance_mm: float = np.inf
     nearest_fixture: int = -1
+    clearances_mm: np.ndarray | None = None
+    engaged: np.ndarray | None = None
+    speed_cap_mm_s: float = np.inf
 
 
 @dataclass
@@ -111,6 +141,18 @@ class Switch:
     to_mode: str
 
 
+@dataclass
+class FixtureSwitch:
+    """A logged change of one fixture between free and engaged: which structure engaged."""
+
+    tick: int
+    time_s: float
+    fixture: int
+    name: str
+    from_mode: str
+    to_mode: str
+
+
 class FixtureController:
     """Turns handle wrenches into joint increments that respect every fixture.
 
@@ -119,8 +161,20 @@ class FixtureController:
     robot : MarkI
         The controller's kinematic model (may differ from the real robot).
     fixtures : list
-        Fixture objects (see :mod:`ctfix.fixtures`); joint limits are always added.
+        Fixture objects (see :mod:`ctfix.fixtures`); joint limits are always added. An
+        object guarding several regions (:class:`~ctfix.fixtures.mesh.MeshFixtures`)
+        counts as one fixture per region in :attr:`fixture_names`, clearances and the
+        switch log.
     config : ControlConfig
+
+    Attributes
+    ----------
+    fixture_names : list of str
+        One name per fixture region, in the order of ``TickResult.clearances_mm``.
+    switches : list of Switch
+        Changes between free motion and fixture mode.
+    fixture_switches : list of FixtureSwitch
+        Changes of each region between free and engaged.
     """
 
     def __init__(self, robot: MarkI, fixtures: list, config: ControlConfig = ControlConfig()):
@@ -134,7 +188,10 @@ class FixtureController:
         self.E = np.diag(np.asarray(config.damping, float))
         self.mode = FREE
         self.switches: list[Switch] = []
+        self.fixture_switches: list[FixtureSwitch] = []
         self.ticks = 0
+        self.fixture_names = [n for f in self.fixtures for n in getattr(f, "names", [type(f).__name__])]
+        self._engaged = np.zeros(len(self.fixture_names), bool)
 
     def desired_from_wrench(self, wrench: np.ndarray) -> np.ndarray:
         """Admittance: (6,) force N and torque N mm to a (6,) tool displacement this tick."""
@@ -174,6 +231,7 @@ class FixtureController:
         t0 = time.perf_counter()
         c = self.config
         q = np.asarray(q, float)
+        dx_desired = np.asarray(dx_desired, float)
         try:
             J = self.robot.jacobian(q)
             tip = self.robot.tip(q) if tip_measured is None else np.asarray(tip_measured, float)
@@ -188,34 +246,86 @@ class FixtureController:
             tool_radius=c.tool_radius_mm,
             eta=c.eta,
             qdot_max=self.robot.qdot_max,
+            near_mm=LAZY_REACH_FACTOR * (float(np.linalg.norm(dx_desired[:3])) + c.v_max_mm_s * c.dt) / c.eta,
         )
         parts = [f.rows(state) for f in self.fixtures]
-        clearances = [p.clearance for p in parts]
-        nearest = int(np.argmin(clearances)) if parts and min(clearances) < np.inf else -1
-        clearance = clearances[nearest] if nearest >= 0 else np.inf
+        if len(parts) == 1 and parts[0].clearances is not None:
+            clearances, engaged_each = parts[0].clearances, parts[0].engaged_members
+        else:
+            clearances = np.array(
+                [v for p in parts for v in ((p.clearance,) if p.clearances is None else p.clearances)], float
+            )
+            engaged_each = np.array(
+                [v for p in parts for v in ((p.engaged,) if p.engaged_members is None else p.engaged_members)], bool
+            )
+        clearance = min((p.clearance for p in parts), default=np.inf)
+        nearest = int(clearances.argmin()) if clearance < np.inf else -1
         engaged = any(p.engaged for p in parts)
         recovering = any(p.recovering for p in parts)
         mode = FIXTURE if engaged else FREE
         if mode != self.mode:
             self.switches.append(Switch(self.ticks, self.ticks * c.dt, self.mode, mode))
             self.mode = mode
+        self._log_fixture_switches(engaged_each)
         rows = Rows.stack([self.limits.rows(state)] + parts)
         self.ticks += 1
+        report = (clearance, nearest, clearances, engaged_each)
         if len(rows) > c.max_rows:
             reason = f"{len(rows)} constraint rows exceed max_rows={c.max_rows}"
-            return self._stop(t0, reason, len(rows), clearance, nearest)
-        H, f = quadratic_cost(J, np.asarray(dx_desired, float), self.W, self.E)
-        result = self.solver.solve(H, f, rows.A, rows.lower, rows.upper)
+            return self._stop(t0, reason, len(rows), *report)
+        H, f = quadratic_cost(J, dx_desired, self.W, self.E)
+        A, lower, upper, lazy = rows.A, rows.lower, rows.upper, rows.lazy
+        result = self.solver.solve(H, f, A, lower, upper)
+        for round_ in range(LAZY_ROUNDS + 1):
+            if not result.ok or lazy is None:
+                break
+            add = lazy.A @ result.dq > lazy.upper if round_ < LAZY_ROUNDS else np.ones(len(lazy), bool)
+            if not add.any():
+                break
+            A, lower, upper = np.vstack([A, lazy.A[add]]), np.r_[lower, lazy.lower[add]], np.r_[upper, lazy.upper[add]]
+            lazy = None if add.all() else Rows(lazy.A[~add], lazy.lower[~add], lazy.upper[~add])
+            if len(upper) > c.max_rows:
+                reason = f"{len(upper)} constraint rows exceed max_rows={c.max_rows}"
+                return self._stop(t0, reason, len(upper), *report)
+            result = self.solver.solve(H, f, A, lower, upper)
         if not result.ok:
-            return self._stop(t0, result.status, len(rows), clearance, nearest)
+            return self._stop(t0, result.status, len(upper), *report)
         dq = result.dq
+        cap = rows.speed_cap_mm_s
+        if cap < np.inf:
+            speed = np.linalg.norm(J[:3] @ dq) / c.dt
+            if speed > cap:
+                dq = dq * (cap / speed)  # exact for every row dq = 0 satisfies (module notes)
         for fixture in self.fixtures:
             refine = getattr(fixture, "refine", None)
             if refine is not None:
                 dq = refine(self.robot, q, dq)
         elapsed = time.perf_counter() - t0
-        return TickResult(dq, mode, len(rows), result.status, False, elapsed, recovering, clearance, nearest)
+        return TickResult(
+            dq, mode, len(upper), result.status, False, elapsed, recovering, clearance, nearest, *report[2:], cap
+        )
 
-    def _stop(self, t0: float, reason: str, n_rows: int, clearance: float = np.inf, nearest: int = -1) -> TickResult:
+    def _log_fixture_switches(self, engaged: np.ndarray) -> None:
+        if engaged.tobytes() == self._engaged.tobytes():  # the usual tick: cheaper than comparing arrays
+            return
+        for k in np.flatnonzero(engaged != self._engaged):
+            was, now = (FIXTURE, FREE) if self._engaged[k] else (FREE, FIXTURE)
+            self.fixture_switches.append(
+                FixtureSwitch(self.ticks, self.ticks * self.config.dt, int(k), self.fixture_names[k], was, now)
+            )
+        self._engaged = np.array(engaged, bool)
+
+    def _stop(
+        self,
+        t0: float,
+        reason: str,
+        n_rows: int,
+        clearance: float = np.inf,
+        nearest: int = -1,
+        clearances: np.ndarray | None = None,
+        engaged: np.ndarray | None = None,
+    ) -> TickResult:
         elapsed = time.perf_counter() - t0
-        return TickResult(np.zeros(N_JOINTS), self.mode, n_rows, reason, True, elapsed, False, clearance, nearest)
+        return TickResult(
+            np.zeros(N_JOINTS), self.mode, n_rows, reason, True, elapsed, False, clearance, nearest, clearances, engaged
+        )
