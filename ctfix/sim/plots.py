@@ -20,15 +20,28 @@ def _save(fig, path: Path) -> None:
 
 
 def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Path]:
-    """Write ``distance.png``, ``ticks.png`` and ``path.png`` into ``folder``."""
+    """Write ``distance.png``, ``ticks.png`` and ``path.png`` into ``folder``.
+
+    ``mesh`` is a Mesh or a sequence of them (a fixture set's, drawn in turn); a fixture
+    set's result (``result.clearance_mm`` set) gets one clearance line per fixture.
+    """
     folder = Path(folder)
     r = result.metrics["tool_radius_mm"]
     fig, ax = plt.subplots(figsize=(8, 3.2))
-    ax.plot(result.t, result.signed_distance_mm - r, lw=1)
-    ax.axhline(0.0, color="crimson", lw=0.8, ls="--", label="surface (+ tool radius)")
+    if result.clearance_mm is None:
+        ax.plot(result.t, result.signed_distance_mm - r, lw=1)
+        ax.axhline(0.0, color="crimson", lw=0.8, ls="--", label="surface (+ tool radius)")
+        ax.set_ylabel("signed distance of tip (mm)")
+        ax.set_title(f"{result.metrics['scenario']}: max penetration {result.metrics['penetration_mm']['max']:.4f} mm")
+    else:
+        for k, name in enumerate(result.fixture_names):
+            ax.plot(result.t, result.clearance_mm[:, k], lw=1, label=name)
+        ax.axhline(0.0, color="crimson", lw=0.8, ls="--", label="margin (+ tool radius)")
+        top = max(5.0, float(np.median(result.clearance_mm.min(axis=1))) * 3)  # far structures would flatten the rest
+        ax.set_ylim(min(-0.1, float(result.clearance_mm.min()) * 1.2), top)
+        ax.set_ylabel("clearance beyond margin (mm)")
+        ax.set_title(f"{result.metrics['scenario']}: min clearance {result.metrics['min_clearance_mm']:.4f} mm")
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("signed distance of tip (mm)")
-    ax.set_title(f"{result.metrics['scenario']}: max penetration {result.metrics['penetration_mm']['max']:.4f} mm")
     ax.legend(loc="upper right", fontsize=8)
     _save(fig, folder / "distance.png")
 
@@ -46,21 +59,24 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
     ax = fig.add_subplot(projection="3d")
     tip = result.tip_mm
     lo, hi = tip.min(axis=0) - 10, tip.max(axis=0) + 10
-    tri = mesh.vertices[mesh.faces]
-    near = np.all((tri.min(axis=1) <= hi) & (tri.max(axis=1) >= lo), axis=1)
-    faces = mesh.faces[near]
-    if len(faces) > 20000:
-        faces = faces[np.random.default_rng(0).choice(len(faces), 20000, replace=False)]
-    if len(faces):
-        ax.plot_trisurf(
-            mesh.vertices[:, 0],
-            mesh.vertices[:, 1],
-            mesh.vertices[:, 2],
-            triangles=faces,
-            color="wheat",
-            alpha=0.35,
-            linewidth=0,
-        )
+    meshes = [mesh] if hasattr(mesh, "faces") else list(mesh)
+    colors = ["wheat", "lightsteelblue", "palegreen", "lightpink", "khaki", "plum", "lightsalmon"]
+    for k, m in enumerate(meshes):
+        tri = m.vertices[m.faces]
+        near = np.all((tri.min(axis=1) <= hi) & (tri.max(axis=1) >= lo), axis=1)
+        faces = m.faces[near]
+        if len(faces) > 20000 // len(meshes):
+            faces = faces[np.random.default_rng(0).choice(len(faces), 20000 // len(meshes), replace=False)]
+        if len(faces):
+            ax.plot_trisurf(
+                m.vertices[:, 0],
+                m.vertices[:, 1],
+                m.vertices[:, 2],
+                triangles=faces,
+                color=colors[k % len(colors)],
+                alpha=0.35,
+                linewidth=0,
+            )
     ax.plot(tip[:, 0], tip[:, 1], tip[:, 2], color="navy", lw=1.2)
     ax.scatter(*tip[0], color="green", s=20, label="start")
     center, half = (lo + hi) / 2, float((hi - lo).max()) / 2
@@ -71,7 +87,9 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
-    ax.set_title("tool-tip path over the mesh (mesh frame)")
+    ax.set_title(
+        "tool-tip path over the mesh (mesh frame)" if len(meshes) == 1 else "tool-tip path (structures' frame)"
+    )
     ax.legend(fontsize=8)
     _save(fig, folder / "path.png")
     return {"distance": folder / "distance.png", "ticks": folder / "ticks.png", "path": folder / "path.png"}

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ctfix.control import FIXTURE, ControlConfig, FixtureController
+from ctfix.control import FIXTURE, ControlConfig, FixtureController, TickResult
 from ctfix.covtree import CovarianceTree
 from ctfix.fixtures import InsertionAxis, MeshFixture, Plane
 from ctfix.robot.markI import MarkI, MarkIGeometry
@@ -46,7 +47,14 @@ class SimConfig:
 
 @dataclass
 class SimResult:
-    """Trajectory arrays (see :meth:`arrays`), metrics and the switch log."""
+    """Trajectory arrays (see :meth:`arrays`), metrics and the switch logs.
+
+    A fixture set's simulation (:func:`ctfix.sim.set_run.simulate_set`) also fills
+    ``clearance_mm`` (ticks x fixtures: distance beyond margin + tool radius, positive
+    is safe), ``fixture_names`` and ``fixture_switches``; its ``signed_distance_mm`` is
+    the smallest clearance plus the tool radius, so that ``signed_distance_mm - r`` is
+    the distance to the nearest margin in either kind of result.
+    """
 
     t: np.ndarray
     q: np.ndarray
@@ -59,8 +67,14 @@ class SimResult:
     lateral_mm: np.ndarray
     metrics: dict
     switches: list
+    clearance_mm: np.ndarray | None = None
+    fixture_names: list | None = None
+    fixture_switches: list | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
+        extra = {}
+        if self.clearance_mm is not None:
+            extra = {"clearance_mm": self.clearance_mm, "fixture_names": np.array(self.fixture_names, dtype=str)}
         return {
             "t": self.t,
             "q": self.q,
@@ -71,7 +85,139 @@ class SimResult:
             "tick_us": self.tick_us,
             "fail_safe": self.fail_safe,
             "lateral_mm": self.lateral_mm,
+            **extra,
         }
+
+
+@dataclass
+class Trace:
+    """What the shared loop records every tick (see :func:`drive`); ``tip_mm`` in the mesh frame."""
+
+    t: np.ndarray
+    q: np.ndarray
+    tip_mm: np.ndarray
+    mode: np.ndarray
+    rows: np.ndarray
+    tick_us: np.ndarray
+    fail: np.ndarray
+    lateral: np.ndarray
+
+
+@dataclass
+class Placement:
+    """The simulated robot and where the meshes sit in its workspace.
+
+    The meshes are placed by a translation that puts the scenario's start point at the
+    real robot's home tip position.
+    """
+
+    model: MarkI
+    real: MarkI
+    q0: np.ndarray
+    T_robot_from_mesh: np.ndarray
+    T_mesh_from_robot: np.ndarray
+
+    @classmethod
+    def at_start(cls, scenario: Scenario, config: SimConfig, geometry: MarkIGeometry) -> "Placement":
+        model = MarkI(geometry)
+        real = MarkI(
+            geometry.perturbed(config.calibration_error_mm, config.seed) if config.calibration_error_mm else geometry
+        )
+        q = model.home()
+        T_robot_from_mesh = np.eye(4)
+        T_robot_from_mesh[:3, 3] = real.tip(q) - scenario.start
+        return cls(model, real, q, T_robot_from_mesh, np.linalg.inv(T_robot_from_mesh))
+
+    def to_mesh(self, p_robot: np.ndarray) -> np.ndarray:
+        return self.T_mesh_from_robot[:3, :3] @ p_robot + self.T_mesh_from_robot[:3, 3]
+
+
+def drive(
+    controller: FixtureController,
+    place: Placement,
+    scenario: Scenario,
+    config: SimConfig,
+    measure: Callable[[int, np.ndarray, TickResult], None],
+    axis: InsertionAxis | None = None,
+) -> Trace:
+    """The simulation loop: the hand pulls the tip along the scenario, the controller answers.
+
+    Parameters
+    ----------
+    controller : FixtureController
+    place : Placement
+    scenario : Scenario
+    config : SimConfig
+    measure : callable
+        ``measure(i, tip_mesh, result)`` after tick ``i`` moved the real tip to
+        ``tip_mesh`` (mesh frame): records the distances the caller reports.
+    axis : InsertionAxis, optional
+        Records the tip's lateral error from it.
+
+    Returns
+    -------
+    Trace
+    """
+    control = controller.config
+    dt = control.dt
+    n = int(round(config.duration_s / dt))
+    out = {k: np.zeros(n) for k in ("t", "mode", "rows", "tick_us", "fail", "lateral")}
+    q_log, tip_log = np.zeros((n, 5)), np.zeros((n, 3))
+    real, q = place.real, place.q0
+    seg, seg_start = 0, 0.0
+    for i in range(n):
+        t = i * dt
+        while seg < len(scenario.segments) - 1 and t >= scenario.segments[seg].t_end:
+            seg_start = scenario.segments[seg].t_end
+            seg += 1
+        segment = scenario.segments[seg]
+        tip_true = real.tip(q)
+        tip_mesh = place.to_mesh(tip_true)
+        pull = segment.target_at(t, seg_start) - tip_mesh
+        dist = np.linalg.norm(pull)
+        speed = segment.speed * min(1.0, dist / 2.0)  # the hand eases off near its goal
+        force = np.zeros(6)
+        force[:3] = (place.T_robot_from_mesh[:3, :3] @ pull) / max(dist, 1e-9) * speed / control.admittance_mm_s_per_n
+        res = controller.tick(
+            q, controller.desired_from_wrench(force), tip_measured=tip_true if config.tracked else None
+        )
+        q = np.clip(q + res.dq, real.q_min, real.q_max)
+        tip_true = real.tip(q)
+        tip_mesh = place.to_mesh(tip_true)
+        out["t"][i] = t + dt
+        measure(i, tip_mesh, res)
+        out["mode"][i] = 1 if res.mode == FIXTURE else 0
+        out["rows"][i] = res.rows
+        out["tick_us"][i] = res.elapsed_s * 1e6
+        out["fail"][i] = res.fail_safe
+        if axis is not None:
+            out["lateral"][i] = np.linalg.norm(axis.lateral_error(tip_true))
+        q_log[i], tip_log[i] = q, tip_mesh
+    return Trace(out["t"], q_log, tip_log, out["mode"], out["rows"], out["tick_us"], out["fail"], out["lateral"])
+
+
+def tick_metrics(trace: Trace) -> dict:
+    """Tick time statistics, us."""
+    return {
+        "median": float(np.median(trace.tick_us)),
+        "p99": float(np.percentile(trace.tick_us, 99)),
+        "max": float(trace.tick_us.max()),
+    }
+
+
+def motion_metrics(trace: Trace, controller: FixtureController, config: SimConfig) -> dict:
+    """Deadline misses, stops, switching, rows and path length: what every simulation reports."""
+    control = controller.config
+    return {
+        "deadline_misses": int((trace.tick_us > control.dt * 1e6).sum()),
+        "fail_safe_stops": int(trace.fail.sum()),
+        "mode_switches": len(controller.switches),
+        "fixture_fraction": float(trace.mode.mean()),
+        "max_active_rows": int(trace.rows.max()),
+        "path_length_mm": float(np.linalg.norm(np.diff(trace.tip_mm, axis=0), axis=1).sum()),
+        "config": asdict(config),
+        "control": asdict(control),
+    }
 
 
 def simulate(
@@ -100,16 +246,10 @@ def simulate(
     rng = np.random.default_rng(config.seed)
     if scenario is None:
         scenario = make_scenario(config.scenario, tree, config.duration_s, rng, config.max_speed_mm_s)
-    model = MarkI(geometry)
-    real = MarkI(
-        geometry.perturbed(config.calibration_error_mm, config.seed) if config.calibration_error_mm else geometry
-    )
-    q = model.home()
-    home_tip = real.tip(q)
-    T_robot_from_mesh = np.eye(4)
-    T_robot_from_mesh[:3, 3] = home_tip - scenario.start
-    T_mesh_from_robot = np.linalg.inv(T_robot_from_mesh)
-    fixtures: list = [MeshFixture(tree, T_mesh_from_robot, config.travel_box_mm)]
+    place = Placement.at_start(scenario, config, geometry)
+    model, q = place.model, place.q0
+    home_tip = place.real.tip(q)
+    fixtures: list = [MeshFixture(tree, place.T_mesh_from_robot, config.travel_box_mm)]
     axis = None
     if scenario.name == "insertion":
         axis = InsertionAxis(model.tip(q), model.tool_axis(q))
@@ -124,45 +264,20 @@ def simulate(
             )
         )
     controller = FixtureController(model, fixtures, control)
-    dt = control.dt
-    n = int(round(config.duration_s / dt))
-    out = {k: np.zeros(n) for k in ("t", "sd", "sd_true", "mode", "rows", "tick_us", "fail", "lateral")}
+    n = int(round(config.duration_s / control.dt))
+    sd, sd_true = np.zeros(n), np.zeros(n)
     E = np.eye(4) if T_true_from_registered is None else np.asarray(T_true_from_registered, float)
-    q_log, tip_log = np.zeros((n, 5)), np.zeros((n, 3))
-    seg, seg_start = 0, 0.0
-    r = control.tool_radius_mm
-    for i in range(n):
-        t = i * dt
-        while seg < len(scenario.segments) - 1 and t >= scenario.segments[seg].t_end:
-            seg_start = scenario.segments[seg].t_end
-            seg += 1
-        segment = scenario.segments[seg]
-        tip_true = real.tip(q)
-        tip_mesh = T_mesh_from_robot[:3, :3] @ tip_true + T_mesh_from_robot[:3, 3]
-        pull = segment.target_at(t, seg_start) - tip_mesh
-        dist = np.linalg.norm(pull)
-        speed = segment.speed * min(1.0, dist / 2.0)  # the hand eases off near its goal
-        force = np.zeros(6)
-        force[:3] = (T_robot_from_mesh[:3, :3] @ pull) / max(dist, 1e-9) * speed / control.admittance_mm_s_per_n
-        res = controller.tick(
-            q, controller.desired_from_wrench(force), tip_measured=tip_true if config.tracked else None
-        )
-        q = np.clip(q + res.dq, real.q_min, real.q_max)
-        tip_true = real.tip(q)
-        tip_mesh = T_mesh_from_robot[:3, :3] @ tip_true + T_mesh_from_robot[:3, 3]
-        out["t"][i] = t + dt
-        out["sd"][i] = tree.closest_point(tip_mesh).signed_distance
+
+    def measure(i: int, tip_mesh: np.ndarray, res: TickResult) -> None:
+        sd[i] = tree.closest_point(tip_mesh).signed_distance
         if T_true_from_registered is not None:
-            out["sd_true"][i] = tree.closest_point(E[:3, :3] @ tip_mesh + E[:3, 3]).signed_distance
-        out["mode"][i] = 1 if res.mode == FIXTURE else 0
-        out["rows"][i] = res.rows
-        out["tick_us"][i] = res.elapsed_s * 1e6
-        out["fail"][i] = res.fail_safe
-        if axis is not None:
-            out["lateral"][i] = np.linalg.norm(axis.lateral_error(tip_true))
-        q_log[i], tip_log[i] = q, tip_mesh
-    penetration = np.maximum(r - out["sd"], 0.0)
-    penetration_true = np.maximum(r - out["sd_true"], 0.0)
+            sd_true[i] = tree.closest_point(E[:3, :3] @ tip_mesh + E[:3, 3]).signed_distance
+
+    trace = drive(controller, place, scenario, config, measure, axis)
+    r = control.tool_radius_mm
+    penetration = np.maximum(r - sd, 0.0)
+    penetration_true = np.maximum(r - sd_true, 0.0)
+    motion = motion_metrics(trace, controller, config)
     metrics = {
         "scenario": scenario.name,
         "ticks": n,
@@ -170,18 +285,14 @@ def simulate(
         "solver": control.solver,
         "tool_radius_mm": r,
         "faces": tree.topology.n_faces,
-        "tick_us": {
-            "median": float(np.median(out["tick_us"])),
-            "p99": float(np.percentile(out["tick_us"], 99)),
-            "max": float(out["tick_us"].max()),
-        },
+        "tick_us": tick_metrics(trace),
         **(
             {}
             if T_true_from_registered is None
             else {
                 "penetration_true_mm": {"max": float(penetration_true.max()), "mean": float(penetration_true.mean())},
                 "registration_error_mm_at_tip": float(
-                    np.linalg.norm((E[:3, :3] - np.eye(3)) @ tip_log.mean(axis=0) + E[:3, 3])
+                    np.linalg.norm((E[:3, :3] - np.eye(3)) @ trace.tip_mm.mean(axis=0) + E[:3, 3])
                 ),
             }
         ),
@@ -190,28 +301,21 @@ def simulate(
             "mean": float(penetration.mean()),
             "ticks_penetrating": int((penetration > 0).sum()),
         },
-        "min_signed_distance_mm": float(out["sd"].min()),
-        "deadline_misses": int((out["tick_us"] > dt * 1e6).sum()),
-        "fail_safe_stops": int(out["fail"].sum()),
-        "mode_switches": len(controller.switches),
-        "fixture_fraction": float(out["mode"].mean()),
-        "max_active_rows": int(out["rows"].max()),
-        "path_length_mm": float(np.linalg.norm(np.diff(tip_log, axis=0), axis=1).sum()),
-        "config": asdict(config),
-        "control": asdict(control),
+        "min_signed_distance_mm": float(sd.min()),
+        **motion,
     }
     if axis is not None:
-        metrics["lateral_deviation_mm"] = float(out["lateral"].max())
+        metrics["lateral_deviation_mm"] = float(trace.lateral.max())
     return SimResult(
-        out["t"],
-        q_log,
-        tip_log,
-        out["sd"],
-        out["mode"].astype(np.int8),
-        out["rows"].astype(np.int32),
-        out["tick_us"],
-        out["fail"].astype(bool),
-        out["lateral"],
+        trace.t,
+        trace.q,
+        trace.tip_mm,
+        sd,
+        trace.mode.astype(np.int8),
+        trace.rows.astype(np.int32),
+        trace.tick_us,
+        trace.fail.astype(bool),
+        trace.lateral,
         metrics,
         [asdict(s) for s in controller.switches],
     )
@@ -221,7 +325,16 @@ __all__ = ["SimConfig", "SimResult", "simulate"]
 
 
 def write_outputs(result: SimResult, mesh, outdir) -> None:
-    """Write ``trajectory.npz``, ``metrics.json`` and the plots into ``outdir`` atomically."""
+    """Write ``trajectory.npz``, ``metrics.json`` and the plots into ``outdir`` atomically.
+
+    Parameters
+    ----------
+    result : SimResult
+    mesh : Mesh or sequence of Mesh
+        Drawn under the tip's path: the mesh, or a fixture set's meshes
+        (:attr:`ctfix.fixtures.set.FixtureSet.meshes`).
+    outdir : path
+    """
     import json
     from pathlib import Path
 
@@ -235,5 +348,8 @@ def write_outputs(result: SimResult, mesh, outdir) -> None:
             with open(f, "wb") as fh:
                 np.savez_compressed(fh, **result.arrays())
         with atomic_file(tmp / "metrics.json") as f:
-            f.write_text(json.dumps(jsonable({**result.metrics, "switches": result.switches}), indent=2) + "\n")
+            logs = {"switches": result.switches}
+            if result.fixture_switches is not None:
+                logs["fixture_switches"] = result.fixture_switches
+            f.write_text(json.dumps(jsonable({**result.metrics, **logs}), indent=2) + "\n")
         write_plots(result, mesh, tmp, deadline_us=1e6 / result.metrics["rate_hz"])
