@@ -3,7 +3,9 @@
 A scenario picks surface targets on the mesh (mesh frame) and returns, per tick, the
 point the simulated hand pulls the tip toward and the free-motion speed of that pull.
 Targets sit below the surface (``c - depth * n``), so every push drives the tip into the
-forbidden region unless the fixture stops it.
+forbidden region unless the fixture stops it. For a fixture set
+(:func:`make_set_scenario`) "below" is the forbidden side of each fixture: into a
+keep-out structure, out through a keep-in wall.
 """
 
 from __future__ import annotations
@@ -123,3 +125,95 @@ def make_scenario(
         t = min(t + float(rng.uniform(0.3, 1.0)), duration_s)
         segments.append(Segment(t, p - 3.0 * nn, float(rng.uniform(5.0, max_speed_mm_s))))
     return Scenario(name, c + 5.0 * n, n, segments)
+
+
+def set_start(fixture_set, rng: np.random.Generator, clearance_mm: float = 1.0, candidates: int = 64) -> np.ndarray:
+    """A tip start that clears every fixture of a set by ``clearance_mm``, near them all.
+
+    Candidates are each keep-in region's deepest point and points ``margin + burr +
+    clearance_mm + u`` (``u`` in 0..4 mm) off random faces of every fixture, on its
+    allowed side; of those that clear every fixture, the one with the smallest sum of
+    clearances (capped at 50 mm) is taken, so the pushes soon reach every structure.
+
+    Parameters
+    ----------
+    fixture_set : ctfix.fixtures.set.FixtureSet
+    rng : numpy.random.Generator
+    clearance_mm : float
+    candidates : int
+        Faces tried per fixture.
+
+    Raises
+    ------
+    ValueError
+        No candidate clears every fixture.
+    """
+    points = [d[0] for d in fixture_set.deepest_mm if d is not None]
+    for tree, sign, offset in zip(fixture_set.trees, fixture_set.signs, fixture_set.offsets_mm):
+        faces = rng.integers(tree.topology.n_faces, size=candidates)
+        centre = tree.mesh.vertices[tree.mesh.faces[faces]].mean(axis=1)
+        lift = offset + clearance_mm + rng.uniform(0.0, 4.0, size=(candidates, 1))
+        points.extend(centre + sign * lift * tree.topology.face_normals[faces])
+    points = np.asarray(points)
+    g = fixture_set.clearances_mm(points)
+    ok = g.min(axis=1) >= clearance_mm
+    if not ok.any():
+        raise ValueError(
+            f"{fixture_set.path}: no start point clears every fixture by {clearance_mm} mm "
+            f"(tried {len(points)} near the fixtures); the margins may leave no room"
+        )
+    score = np.minimum(g, 50.0).sum(axis=1)
+    return points[np.flatnonzero(ok)[np.argmin(score[ok])]].copy()
+
+
+def make_set_scenario(
+    fixture_set,
+    duration_s: float,
+    rng: np.random.Generator,
+    max_speed_mm_s: float = 50.0,
+    start: np.ndarray | None = None,
+    reach_mm: float = 60.0,
+) -> Scenario:
+    """The ``random`` scenario for a fixture set: push toward every fixture in turn.
+
+    Each segment takes the next fixture of a shuffled round (so each keep-out margin and
+    each keep-in wall is pushed at), a random face, edge or vertex of it within
+    ``reach_mm`` of the start, and pulls toward 3 mm beyond it on the forbidden side at
+    5 mm/s to ``max_speed_mm_s`` for 0.3-1 s.
+
+    Parameters
+    ----------
+    fixture_set : ctfix.fixtures.set.FixtureSet
+    duration_s : float
+    rng : numpy.random.Generator
+    max_speed_mm_s : float
+    start : numpy.ndarray, optional
+        (3,) start in the structures' frame (default :func:`set_start`).
+    reach_mm : float
+
+    Returns
+    -------
+    Scenario
+        Named ``random``, in the structures' frame.
+    """
+    start = set_start(fixture_set, rng) if start is None else np.asarray(start, float)
+    trees, signs = fixture_set.trees, fixture_set.signs
+    segments, t, order = [], 0.0, []
+    while t < duration_s:
+        if not order:
+            order = list(rng.permutation(len(trees)))
+        k = int(order.pop())
+        tree, topo = trees[k], trees[k].topology
+        for _ in range(50):
+            kind = int(rng.integers(3))
+            fid = int(rng.integers((topo.n_faces, topo.n_edges, topo.n_vertices)[kind]))
+            p, nn = _feature_point(tree, kind, fid)
+            if np.linalg.norm(p - start) < reach_mm:
+                break
+        t = min(t + float(rng.uniform(0.3, 1.0)), duration_s)
+        segments.append(Segment(t, p - 3.0 * signs[k] * nn, float(rng.uniform(5.0, max_speed_mm_s))))
+    g = fixture_set.clearances_mm(start)
+    nearest = int(np.argmin(g))
+    c = trees[nearest].closest_point(start)
+    normal = signs[nearest] * c.normal
+    return Scenario("random", start, normal, segments)

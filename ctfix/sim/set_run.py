@@ -1,0 +1,156 @@
+"""Simulate a fixture set: the controller keeps every structure of the set at once."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+
+from ctfix.control import ControlConfig, FixtureController, TickResult
+from ctfix.robot.markI import MarkIGeometry
+from ctfix.sim.run import Placement, SimConfig, SimResult, drive, motion_metrics, tick_metrics
+from ctfix.sim.scenarios import Scenario, make_set_scenario
+
+NEAR_MARGIN_MM = 1.0
+
+
+def simulate_set(
+    fixture_set,
+    config: SimConfig = SimConfig(),
+    control: ControlConfig = ControlConfig(),
+    geometry: MarkIGeometry = MarkIGeometry(),
+    scenario: Scenario | None = None,
+) -> SimResult:
+    """Simulate the ``random`` scenario (or the given ``scenario``) against a fixture set.
+
+    The tip starts where every fixture is satisfied (:func:`~ctfix.sim.scenarios.set_start`)
+    and the simulated hand pushes at up to ``config.max_speed_mm_s`` toward each
+    keep-out margin and out through each keep-in wall in turn. The structures are placed
+    in the robot's workspace as :func:`~ctfix.sim.run.simulate` places a mesh; ``tip_mm``
+    and every distance are in the structures' frame.
+
+    Parameters
+    ----------
+    fixture_set : ctfix.fixtures.set.FixtureSet
+    config : SimConfig
+        ``scenario`` must be ``"random"`` unless ``scenario`` is given.
+    control : ControlConfig
+        Its ``tool_radius_mm`` must be 0 (the default) or the set's burr radius: the
+        set's ``[tool]`` table sets it.
+    geometry : MarkIGeometry
+    scenario : Scenario, optional
+        In the structures' frame.
+
+    Returns
+    -------
+    SimResult
+        With ``clearance_mm`` (ticks x fixtures), ``fixture_names`` and
+        ``fixture_switches``; ``metrics["fixtures"]`` holds, per fixture, its minimum
+        clearance, ticks engaged, ticks within 1 mm of its margin and, with a slow zone,
+        the largest tip speed inside it and that speed over the zone's cap.
+
+    Raises
+    ------
+    ValueError
+        Another scenario name, a conflicting tool radius, or no start clears every fixture.
+    InputError
+        A given scenario's start has no way out (:meth:`FixtureSet.check_start`).
+    """
+    burr = fixture_set.tool.burr_radius_mm
+    if control.tool_radius_mm not in (0.0, burr):
+        raise ValueError(
+            f"tool radius {control.tool_radius_mm} mm differs from the fixture set's burr radius {burr} mm; "
+            "the set's [tool] table sets it"
+        )
+    control = fixture_set.control_config(control)
+    rng = np.random.default_rng(config.seed)
+    if scenario is None:
+        if config.scenario != "random":
+            raise ValueError(f"a fixture set runs the random scenario, not {config.scenario!r}")
+        scenario = make_set_scenario(fixture_set, config.duration_s, rng, config.max_speed_mm_s)
+    fixture_set.check_start(scenario.start)
+    place = Placement.at_start(scenario, config, geometry)
+    controller = FixtureController(
+        place.model, [fixture_set.mesh_fixtures(place.T_mesh_from_robot, config.travel_box_mm)], control
+    )
+    n = int(round(config.duration_s / control.dt))
+    clearance = np.zeros((n, len(fixture_set)))
+    engaged = np.zeros((n, len(fixture_set)), bool)
+
+    def measure(i: int, tip_mesh: np.ndarray, res: TickResult) -> None:
+        clearance[i] = fixture_set.clearances_mm(tip_mesh)
+        if res.engaged is not None:
+            engaged[i] = res.engaged
+
+    trace = drive(controller, place, scenario, config, measure)
+    start_tip = place.to_mesh(place.real.tip(place.q0))
+    speed = np.linalg.norm(np.diff(np.vstack([start_tip, trace.tip_mm]), axis=0), axis=1) / control.dt
+    # The controller caps a tick's speed by the clearance it sees at the tick's start.
+    before = np.vstack([fixture_set.clearances_mm(start_tip), clearance[:-1]])
+    nearest = clearance.min(axis=1)
+    penetration = np.maximum(-nearest, 0.0)
+    metrics = {
+        "scenario": scenario.name,
+        "ticks": n,
+        "rate_hz": control.rate_hz,
+        "solver": control.solver,
+        "tool_radius_mm": control.tool_radius_mm,
+        "fixture_set": str(fixture_set.path),
+        "faces": int(sum(t.topology.n_faces for t in fixture_set.trees)),
+        "tick_us": tick_metrics(trace),
+        "min_clearance_mm": float(nearest.min()),
+        "ticks_near_a_margin": int((nearest <= NEAR_MARGIN_MM).sum()),
+        "penetration_mm": {
+            "max": float(penetration.max()),
+            "mean": float(penetration.mean()),
+            "ticks_penetrating": int((penetration > 0).sum()),
+        },
+        "fixtures": [
+            _fixture_metrics(spec, tree, clearance[:, k], before[:, k], engaged[:, k], speed, control)
+            for k, (spec, tree) in enumerate(zip(fixture_set.fixtures, fixture_set.trees))
+        ],
+        **motion_metrics(trace, controller, config),
+    }
+    return SimResult(
+        trace.t,
+        trace.q,
+        trace.tip_mm,
+        nearest + control.tool_radius_mm,
+        trace.mode.astype(np.int8),
+        trace.rows.astype(np.int32),
+        trace.tick_us,
+        trace.fail.astype(bool),
+        trace.lateral,
+        metrics,
+        [asdict(s) for s in controller.switches],
+        clearance,
+        fixture_set.names,
+        [asdict(s) for s in controller.fixture_switches],
+    )
+
+
+def _fixture_metrics(spec, tree, clearance, before, engaged, speed, control: ControlConfig) -> dict:
+    out = {
+        "name": spec.name,
+        "role": spec.role,
+        "margin_mm": spec.margin_mm,
+        "faces": tree.topology.n_faces,
+        "min_clearance_mm": float(clearance.min()),
+        "ticks_engaged": int(engaged.sum()),
+        "ticks_near_margin": int((clearance <= NEAR_MARGIN_MM).sum()),
+    }
+    if spec.slow_zone_mm > 0:
+        inside = before < spec.slow_zone_mm
+        ramp = np.clip(before, 0.0, None) / spec.slow_zone_mm
+        cap = spec.slow_speed_mm_s + (control.v_max_mm_s - spec.slow_speed_mm_s) * ramp
+        out.update(
+            slow_zone_mm=spec.slow_zone_mm,
+            slow_speed_mm_s=spec.slow_speed_mm_s,
+            slow_zone_ticks=int(inside.sum()),
+            slow_zone_max_speed_mm_s=float(speed[inside].max()) if inside.any() else None,
+            slow_zone_max_speed_over_cap=float((speed / cap)[inside].max()) if inside.any() else None,
+        )
+    return out
+
+
+__all__ = ["simulate_set", "NEAR_MARGIN_MM"]
