@@ -111,6 +111,32 @@ def _jacobian_kernel(q, rail_xy, arm, wrist, tool):
     return J, ok
 
 
+@njit(cache=True)
+def point_jacobian_kernel(J, axis, offset_mm, out):
+    """Linear Jacobian of the tool point ``offset_mm`` behind the tip, into ``out``.
+
+    The point is ``s = tip - offset_mm * axis``, fixed in the tool, so its velocity is
+    ``v_tip + w x (s - tip) = v_tip + offset_mm * (axis x w)``. Allocation-free, for row
+    assembly in numba; a row ``n . J_s`` is also ``n . J_tip + offset_mm (n x axis) . w``.
+
+    Parameters
+    ----------
+    J : numpy.ndarray
+        (6, n) tip Jacobian: rows 0-2 linear (mm), 3-5 angular (rad), per joint unit.
+    axis : numpy.ndarray
+        (3,) unit tool axis, wrist to tip (:meth:`MarkI.tool_axis`), same frame as ``J``.
+    offset_mm : float
+        Distance of the point from the tip toward the wrist (negative: beyond the tip).
+    out : numpy.ndarray
+        (3, n) receives the Jacobian.
+    """
+    for j in range(J.shape[1]):
+        wx, wy, wz = J[3, j], J[4, j], J[5, j]
+        out[0, j] = J[0, j] + offset_mm * (axis[1] * wz - axis[2] * wy)
+        out[1, j] = J[1, j] + offset_mm * (axis[2] * wx - axis[0] * wz)
+        out[2, j] = J[2, j] + offset_mm * (axis[0] * wy - axis[1] * wx)
+
+
 @dataclass(frozen=True)
 class MarkIGeometry:
     """Geometry and limits (defaults chosen for a bench-top delta with a 150 mm drill).
@@ -232,6 +258,38 @@ class MarkI:
         if not ok:
             raise ValueError("delta stage configuration outside the workspace")
         return J
+
+    def point_jacobian(self, q: np.ndarray, offset_mm: float) -> np.ndarray:
+        """Linear 3x5 Jacobian of the tool point ``offset_mm`` from the tip toward the wrist.
+
+        The point ``tip(q) - offset_mm * tool_axis(q)``, fixed in the tool (a point of the
+        shaft, see :meth:`ctfix.fixtures.tool.ToolModel.shaft_segment`), moves at
+        ``v_tip + w x (s - tip)``: the tip's linear rows plus
+        ``offset_mm * (tool_axis x w)`` (:func:`point_jacobian_kernel`).
+
+        Parameters
+        ----------
+        q : numpy.ndarray
+            (5,) joint positions.
+        offset_mm : float
+            Distance from the tip along the axis toward the wrist (0: the tip; negative:
+            beyond the tip).
+
+        Returns
+        -------
+        numpy.ndarray
+            (3, 5) mm per joint unit (mm for q1..q3, rad for roll and tilt), base frame.
+
+        Raises
+        ------
+        ValueError
+            Outside the delta stage's workspace, or a non-finite offset.
+        """
+        if not np.isfinite(offset_mm):
+            raise ValueError(f"offset must be finite, not {offset_mm}")
+        out = np.empty((3, 5))
+        point_jacobian_kernel(self.jacobian(q), self.tool_axis(q), float(offset_mm), out)
+        return out
 
     def home(self, tip_height_mm: float = -150.0) -> np.ndarray:
         """Joint vector with the tool vertical and the tip on the axis at that height."""
