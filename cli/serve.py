@@ -52,12 +52,12 @@ def serve(
 
     with user_errors():
         T_mesh_from_robot = np.eye(4) if registration is None else load_registration(registration)
-        controller, names, trees = controller_from_source(source, T_mesh_from_robot, tool_radius, rate)
+        controller, _, trees = controller_from_source(source, T_mesh_from_robot, tool_radius, rate)
 
         def rebuild(T):
             return controller_from_source(source, T, tool_radius, rate, trees=trees)[0]
 
-        service = TickService(controller, names, T_mesh_from_robot, rebuild)
+        service = TickService(controller, T_mesh_from_robot, rebuild)
         service.warm_up()
         try:
             endpoint = RobotEndpoint(service, robot)

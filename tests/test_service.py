@@ -436,7 +436,7 @@ def test_slicer_registration_is_refused_while_engaged_and_taken_while_free(spher
     assert unchanged == "registration unchanged", unchanged
     assert refused_engaged.startswith("registration refused: sphere engaged"), refused_engaged
     assert refused_onto.startswith("registration refused: it would put the tool 1"), refused_onto
-    assert "mm inside sphere" in refused_onto
+    assert "mm past the margin of sphere" in refused_onto
     assert taken == "registration taken", taken
     np.testing.assert_allclose(broadcast.matrix, np.linalg.inv(moved) @ RAS_FROM_LPS, atol=1e-3)
     # The tick after the swap guards the moved sphere (to float32, as OpenIGTLink carries it).
@@ -524,7 +524,8 @@ def test_the_service_follows_dt_and_resets_after_a_pause(sphere_path, registrati
 
     now = [0.0]
     controller, names, trees = controller_from_source(sphere_path, registration, TOOL_RADIUS_MM, 1000.0)
-    service = TickService(controller, names, registration, clock=lambda: now[0])
+    assert names == ["sphere"]
+    service = TickService(controller, registration, clock=lambda: now[0])
     q, push = ROBOT.home(), toward_sphere(registration, 5.0)
     for dt in (0.001, 0.002, 0.0005):  # each served as if the controller ran at 1/dt
         reference = FixtureController(

@@ -137,12 +137,10 @@ def decode_request(data: bytes) -> Request:
         raise BadRequest(f"version {version} is not {VERSION}")
     if kind != KIND_TICK:
         raise BadRequest(f"kind {kind} is not {KIND_TICK} (tick)", seq)
-    # dt, q and wrench in one array, no per-field conversions; a copy, as compiled kernels
-    # are specialised (and compiled again) for read-only arrays.
-    values = np.frombuffer(data, "<f8", 1 + N_JOINTS + 6, _HEADER.size).copy()
-    if not np.isfinite(values).all():
+    values = REQUEST.unpack(data)[4:]
+    if not all(map(math.isfinite, values)):
         raise BadRequest("dt, q or wrench is not finite", seq)
-    return Request(seq, float(values[0]), values[1 : 1 + N_JOINTS], values[1 + N_JOINTS :])
+    return Request(seq, values[0], np.array(values[1 : 1 + N_JOINTS]), np.array(values[1 + N_JOINTS :]))
 
 
 def encode_reply(

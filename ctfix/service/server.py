@@ -32,7 +32,7 @@ import numpy as np
 import zmq
 
 from ctfix.control import FIXTURE, FREE, FixtureController
-from ctfix.fixtures.mesh import MeshFixture
+from ctfix.fixtures.mesh import MeshFixtures
 from ctfix.service.protocol import (
     DEFAULT_ROBOT_ADDRESS,
     BadRequest,
@@ -119,24 +119,6 @@ class Snapshot:
     T_mesh_from_robot: np.ndarray
 
 
-class _Observed:
-    """A fixture that remembers whether its last rows engaged it: the controller reports
-    only the nearest fixture, the status stream lists every engaged one."""
-
-    def __init__(self, fixture):
-        self.fixture = fixture
-        self.engaged = False
-
-    def rows(self, state):
-        rows = self.fixture.rows(state)
-        self.engaged = rows.engaged
-        return rows
-
-    def __getattr__(self, name):
-        # Everything else (e.g. ``refine``) is the fixture's own.
-        return getattr(self.fixture, name)
-
-
 class TickService:
     """Turns tick requests into replies with a :class:`FixtureController`.
 
@@ -144,9 +126,8 @@ class TickService:
     ----------
     controller : FixtureController
         Built for the configured rate (e.g. by :func:`controller_from_source`); its
-        robot, fixtures and configuration are used, not its state.
-    fixture_names : list of str
-        One name per fixture, in the controller's order.
+        robot, fixtures and configuration are used, not its state. Fixtures are named by
+        its ``fixture_names``.
     T_mesh_from_robot : numpy.ndarray
         The registration the controller's fixtures were built with.
     rebuild : callable, optional
@@ -161,7 +142,6 @@ class TickService:
     def __init__(
         self,
         controller: FixtureController,
-        fixture_names: list[str],
         T_mesh_from_robot: np.ndarray,
         rebuild: Callable[[np.ndarray], FixtureController] | None = None,
         gap_s: float = GAP_RESET_S,
@@ -169,14 +149,16 @@ class TickService:
     ):
         self.robot = controller.robot
         self.config = controller.config
-        self.fixture_names = list(fixture_names)
+        self._q_lo = (self.robot.q_min - Q_TOLERANCE).tolist()
+        self._q_hi = (self.robot.q_max + Q_TOLERANCE).tolist()
+        self.fixture_names = list(controller.fixture_names)
         self.counts = ServiceCounts()
         self.gap_s = gap_s
         self.clock = clock
         self._rebuild = rebuild
         # The tick loop and a registration swap from the Slicer link's thread take turns here.
         self._lock = threading.Lock()
-        self._fixtures = [_Observed(f) for f in controller.fixtures]
+        self._fixtures = list(controller.fixtures)
         self._dt_s = self.config.dt
         self._last_tick_s: float | None = None
         self._engaged_before = False
@@ -213,20 +195,21 @@ class TickService:
         return bad_request_reply(seq)
 
     def _check(self, r: Request) -> None:
+        # On Python floats: on a 1 kHz tick after a sleep, each small numpy call costs
+        # microseconds of cold caches, and these are a dozen comparisons.
         if not 0.0 < r.dt_s <= DT_MAX_S:
             raise BadRequest(f"dt {r.dt_s:g} s is outside (0, {DT_MAX_S:g}]", r.seq)
-        outside = np.maximum(self.robot.q_min - r.q, r.q - self.robot.q_max) > Q_TOLERANCE
-        if outside.any():
-            j = int(np.flatnonzero(outside)[0])
+        for j, (v, lo, hi) in enumerate(zip(r.q.tolist(), self._q_lo, self._q_hi)):
+            if not lo <= v <= hi:
+                raise BadRequest(
+                    f"q[{j}] = {v:g} is outside the joint limits [{self.robot.q_min[j]:g}, "
+                    f"{self.robot.q_max[j]:g}] by more than {Q_TOLERANCE[j]:g}",
+                    r.seq,
+                )
+        w = r.wrench.tolist()
+        if max(map(abs, w[:3])) > MAX_FORCE_N or max(map(abs, w[3:])) > MAX_TORQUE_NMM:
             raise BadRequest(
-                f"q[{j}] = {r.q[j]:g} is outside the joint limits [{self.robot.q_min[j]:g}, "
-                f"{self.robot.q_max[j]:g}] by more than {Q_TOLERANCE[j]:g}",
-                r.seq,
-            )
-        if np.abs(r.wrench[:3]).max() > MAX_FORCE_N or np.abs(r.wrench[3:]).max() > MAX_TORQUE_NMM:
-            raise BadRequest(
-                f"wrench {np.round(r.wrench, 3).tolist()} exceeds {MAX_FORCE_N:g} N or {MAX_TORQUE_NMM:g} N mm",
-                r.seq,
+                f"wrench {[round(v, 3) for v in w]} exceeds {MAX_FORCE_N:g} N or {MAX_TORQUE_NMM:g} N mm", r.seq
             )
 
     def _serve(self, r: Request) -> bytes:
@@ -245,8 +228,6 @@ class TickService:
             logger.debug("dt %.6g s -> %.6g s: controller rebuilt for it", self._dt_s, r.dt_s)
             self._dt_s = r.dt_s
             self.controller = self._fresh_controller()
-        for f in self._fixtures:
-            f.engaged = False
         c = self.controller
         result = c.tick(r.q, c.desired_from_wrench(r.wrench))
         if result.fail_safe:
@@ -259,7 +240,7 @@ class TickService:
             status = Status.ENGAGED
         else:
             status = Status.FREE
-        engaged = tuple(i for i, f in enumerate(self._fixtures) if f.engaged)
+        engaged = () if result.engaged is None else tuple(np.flatnonzero(result.engaged).tolist())
         if bool(engaged) != self._engaged_before:
             self._engaged_before = bool(engaged)
             logger.debug("seq %d: %s", r.seq, "fixture engaged" if engaged else "free")
@@ -326,7 +307,7 @@ class TickService:
             # A viewer echoing the transform it was sent back to us (float32 and all) must
             # not start a ping-pong of broadcasts.
             return False, "registration unchanged"
-        fixtures = [_Observed(f) for f in self._rebuild(T).fixtures]
+        fixtures = list(self._rebuild(T).fixtures)
         with self._lock:
             snap = self.snapshot
             if snap.mode == FIXTURE or snap.status == Status.RECOVERING:
@@ -352,15 +333,18 @@ class TickService:
         if res.mode == FIXTURE or res.recovering:
             name = self.fixture_names[res.nearest_fixture] if res.nearest_fixture >= 0 else "a fixture"
             return f"it would put {name} {res.clearance_mm:.3f} mm from the tool at its current pose"
-        # Deeper inside than the travel box, a mesh fixture sees no feature and does not
-        # engage: the tool would be free inside the structure.
+        # Deeper past a margin than the travel box, a mesh fixture sees no feature and does
+        # not engage: the tool would be free on the forbidden side.
         tip = self.robot.tip(q)
-        for name, f in zip(self.fixture_names, fixtures):
-            if isinstance(f.fixture, MeshFixture):
-                p = f.fixture.to_mesh(tip)
-                depth = self.config.tool_radius_mm - f.fixture.tree.closest_point(p, warm_start=False).signed_distance
-                if depth > 0:
-                    return f"it would put the tool {depth:.3f} mm inside {name} at its current pose"
+        for f in fixtures:
+            if not isinstance(f, MeshFixtures):
+                continue
+            p = f.to_mesh(tip)
+            for name, tree, (sign, margin, _, _) in zip(f.names, f.trees, f.params):
+                clearance = sign * tree.closest_point(p, warm_start=False).signed_distance - margin
+                clearance -= self.config.tool_radius_mm
+                if clearance < 0:
+                    return f"it would put the tool {-clearance:.3f} mm past the margin of {name} at its current pose"
         return None
 
     def _registration_refused(self, why: str) -> tuple[bool, str]:

@@ -48,7 +48,7 @@ def controller_from_source(
     -------
     controller : FixtureController
     fixture_names : list of str
-        One name per fixture, in the controller's fixture order.
+        One name per fixture, in the controller's order (its ``fixture_names``).
     trees : dict of str to CovarianceTree
         The trees by fixture name (their meshes are in the mesh frame).
 
@@ -62,9 +62,10 @@ def controller_from_source(
     name = path.name.split(".")[0]
     if trees is None or name not in trees:
         trees = {name: _load_tree(path)}
-    fixtures = [MeshFixture(trees[name], np.asarray(T_mesh_from_robot, float))]
+    fixtures = [MeshFixture(trees[name], np.asarray(T_mesh_from_robot, float), name=name)]
     config = ControlConfig(rate_hz=rate_hz, tool_radius_mm=tool_radius_mm)
-    return FixtureController(MarkI(), fixtures, config), [name], trees
+    controller = FixtureController(MarkI(), fixtures, config)
+    return controller, list(controller.fixture_names), trees
 
 
 def _load_tree(path: Path) -> CovarianceTree:
