@@ -82,9 +82,9 @@ def save_registration(T: np.ndarray, path: Path, name: str = "T_mesh_from_robot"
 
 
 class Server:
-    """``ctfix serve`` on free loopback ports, read until it says it is ready."""
+    """``ctfix serve`` on free loopback ports; :meth:`wait_ready` reads it until it says it is ready."""
 
-    def __init__(self, *args, timeout_s: float = 60.0):
+    def __init__(self, *args):
         exe = Path(sys.executable).with_name("ctfix")
         command = [str(exe), "serve", *map(str, args), "--robot", "tcp://127.0.0.1:*", "--igtl-port", "0"]
         env = {**os.environ, "COLUMNS": "200", "PYTHONUNBUFFERED": "1"}
@@ -98,10 +98,13 @@ class Server:
         ]
         for r in self._readers:
             r.start()
+        self._lines = lines
+
+    def wait_ready(self, timeout_s: float = 120.0) -> "Server":
         deadline = time.monotonic() + timeout_s
         while not any(s.startswith("ready") for s in self.stdout):
             try:
-                lines.get(timeout=0.1)
+                self._lines.get(timeout=0.1)
             except queue.Empty:
                 if self.proc.poll() is not None:
                     raise AssertionError(f"ctfix serve exited {self.proc.returncode}: {''.join(self.stderr)}") from None
@@ -111,6 +114,7 @@ class Server:
         text = "".join(self.stdout)
         self.robot_address = re.search(r"^robot: (tcp://\S+)", text, re.M).group(1)
         self.igtl_port = int(re.search(r"^slicer: OpenIGTLink 127\.0\.0\.1:(\d+)", text, re.M).group(1))
+        return self
 
     @staticmethod
     def _drain(stream, sink, lines):
@@ -213,11 +217,26 @@ def registration() -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def server(sphere_path, registration):
+def servers(sphere_path, registration):
+    """Two servers of the same set-up, started together (start-up is mostly imports): one
+    for the robot-side tests, one whose registration the Slicer test changes."""
     reg = save_registration(registration, sphere_path.with_name("T_mesh_from_robot.json"))
-    srv = Server(sphere_path, "--registration", reg, "--tool-radius", TOOL_RADIUS_MM)
-    yield srv
-    srv.kill()
+    started = [Server(sphere_path, "--registration", reg, "--tool-radius", TOOL_RADIUS_MM) for _ in range(2)]
+    try:
+        yield [srv.wait_ready() for srv in started]
+    finally:
+        for srv in started:
+            srv.kill()
+
+
+@pytest.fixture(scope="module")
+def server(servers):
+    return servers[0]
+
+
+@pytest.fixture(scope="module")
+def registration_server(servers):
+    return servers[1]
 
 
 @pytest.fixture(scope="module")
@@ -394,9 +413,8 @@ def test_slicer_receives_the_tool_at_25_hz_and_the_registration_and_meshes_on_co
     np.testing.assert_allclose(points, mesh.vertices * [-1.0, -1.0, 1.0], atol=1e-5)
 
 
-def test_slicer_registration_is_refused_while_engaged_and_taken_while_free(sphere_path, registration, context):
-    reg = save_registration(registration, sphere_path.with_name("r.json"))
-    srv = Server(sphere_path, "--registration", reg, "--tool-radius", TOOL_RADIUS_MM)
+def test_slicer_registration_is_refused_while_engaged_and_taken_while_free(registration_server, registration, context):
+    srv = registration_server
     viewer = igtl_client(srv.igtl_port)
     try:
         wait_message(viewer, "MeshToRobot")
@@ -471,33 +489,21 @@ def test_startup_problems_are_one_line_errors(tmp_path, sphere_path, registratio
         ),
     ]
     exe = Path(sys.executable).with_name("ctfix")
-    procs = [
-        subprocess.Popen(
-            [str(exe), "serve", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        for args, _ in cases
-    ]
-    for proc, (_, expected) in zip(procs, cases):
-        _, err = proc.communicate(timeout=60)
+    with socket.socket() as busy:  # a port someone else holds
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        address = f"tcp://127.0.0.1:{busy.getsockname()[1]}"
+        cases.append(((sphere_path, "--robot", address, "--igtl-port", "0"), f"{address}: cannot bind"))
+        procs = [
+            subprocess.Popen(
+                [str(exe), "serve", *map(str, a)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
+            for a, _ in cases
+        ]
+        errors = [proc.communicate(timeout=120)[1] for proc in procs]
+    for proc, err, (_, expected) in zip(procs, errors, cases):
         assert proc.returncode != 0
         assert len(err.strip().splitlines()) == 1 and err.startswith("ctfix: error: ") and expected in err, err
-
-
-def test_a_busy_port_is_a_one_line_error(sphere_path, tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen(1)
-        port = s.getsockname()[1]
-        exe = Path(sys.executable).with_name("ctfix")
-        proc = subprocess.run(
-            [str(exe), "serve", sphere_path, "--robot", f"tcp://127.0.0.1:{port}", "--igtl-port", "0"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-    assert proc.returncode != 0
-    assert proc.stderr.startswith(f"ctfix: error: tcp://127.0.0.1:{port}: cannot bind")
-    assert len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_the_protocol_module_packs_the_documented_offsets():
