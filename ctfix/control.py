@@ -27,6 +27,7 @@ violates, is slowed with the rest: the tip still moves out, at the capped speed.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -293,7 +294,8 @@ class FixtureController:
         dq = result.dq
         cap = rows.speed_cap_mm_s
         if cap < np.inf:
-            speed = np.linalg.norm(J[:3] @ dq) / c.dt
+            dp = J[:3] @ dq
+            speed = math.sqrt(dp @ dp) / c.dt  # np.linalg.norm costs more than the rest of this
             if speed > cap:
                 dq = dq * (cap / speed)  # exact for every row dq = 0 satisfies (module notes)
         for fixture in self.fixtures:
