@@ -185,6 +185,17 @@ def test_a_tree_file_is_loaded_not_rebuilt(tmp_path, monkeypatch):
     assert fs.names == ["ball"] and fs.trees[0].topology.n_faces == len(ball.faces)
 
 
+def test_a_structures_record_may_name_its_mesh_file(tmp_path):
+    folder = tmp_path / "structures"
+    (folder / "meshes").mkdir(parents=True)
+    trimesh.creation.icosphere(subdivisions=2, radius=3.0).export(folder / "meshes" / "ball_lps.stl")
+    records = [{"name": "ball", "mesh": "meshes/ball_lps.stl", "label": 4}]
+    (folder / "structures.json").write_text(json.dumps({"structures": records}))
+    text = 'structures = "structures"\n[[fixture]]\nstructure = "ball"\nrole = "keep_out"\nmargin_mm = 1.0\n'
+    fs = load_fixture_set(write_set(tmp_path, text))
+    assert fs.fixtures[0].source == folder / "meshes" / "ball_lps.stl" and fs.trees[0].watertight
+
+
 MINIMAL = '[[fixture]]\nstructure = "ball"\nrole = "keep_out"\nmargin_mm = 1.0\n'
 REFUSALS = [
     ("[[fixture]\nstructure = 1", "not a valid TOML file"),
