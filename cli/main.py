@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Optional
 
@@ -226,6 +227,8 @@ def query(
     from ctfix.mesh import load_mesh
 
     with user_errors():
+        if not all(math.isfinite(v) for v in (x, y, z)):
+            raise InputError(None, f"query point ({x}, {y}, {z}) is not finite")
         tree = CovarianceTree.load(tree_path, load_mesh(mesh))
         p = (x, y, z)
         res = tree.closest_point(p)
@@ -410,6 +413,9 @@ def batch(
     workers: int = typer.Option(2, "--workers", min=1, help="Local processes."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, e.g. tcp://host:8786."),
     set_: list[str] = typer.Option([], "--set", help="Override a parameter: stage.key=value (repeatable)."),
+    scan_timeout: float = typer.Option(
+        3600.0, "--scan-timeout", help="Seconds a scan may run; then its worker is stopped and the scan failed."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
     as_json: bool = typer.Option(False, "--json", help="Print the summary records as JSON."),
 ):
@@ -427,7 +433,9 @@ def batch(
             def show(record: dict, done: int, total: int) -> None:
                 bar.update(task, completed=done, total=total, description=f"{Path(record['scan']).name}")
 
-            records = run_batch(pipeline, scans, outdir, workers, scheduler, set_, progress=show)
+            records = run_batch(
+                pipeline, scans, outdir, workers, scheduler, set_, progress=show, scan_timeout=scan_timeout
+            )
     failed = [r for r in records if r["status"] != "ok"]
     if as_json:
         print_json(records)
@@ -453,5 +461,22 @@ def batch(
 app.command()(serve)
 
 
+def main() -> None:
+    """The ``ctfix`` entry point: a usage error (unknown option, unparseable value) is one
+    ``ctfix: error:`` line too, not a boxed usage message."""
+    import sys
+
+    try:
+        code = app(standalone_mode=False)
+    except typer.Abort:
+        code = 130
+    except typer.TyperException as exc:  # typer's usage errors: no such option, bad value, missing argument
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        if message:  # empty when typer printed the help instead (no arguments at all)
+            err_console.print(f"ctfix: error: {message}", markup=False, highlight=False, soft_wrap=True)
+        code = getattr(exc, "exit_code", 2)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
 if __name__ == "__main__":
-    app()
+    main()

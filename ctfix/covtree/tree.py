@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -397,8 +398,8 @@ class CovarianceTree:
                 nodes_f, nodes_i, perm = data["nodes_f"], data["nodes_i"], data["perm"]
                 if mesh is None:
                     mesh = Mesh(data["vertices"], data["faces"])
-        except (OSError, ValueError, KeyError, EOFError) as exc:
-            raise InputError(path, f"not a ctfix tree file ({exc})") from None
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            raise InputError(path, f"not a ctfix tree file, or truncated ({type(exc).__name__}: {exc})") from None
         if header.get("format_version") != FORMAT_VERSION:
             raise InputError(path, f"tree format {header.get('format_version')} is not {FORMAT_VERSION}")
         digest = mesh.sha256()

@@ -44,6 +44,9 @@ class SegmentConfig(Config):
     target_faces: int | None = option(None, "Decimate to this many faces (the error is then measured).", ge=4)
     series: str | None = option(None, "DICOM SeriesInstanceUID, or 'largest'.")
     strict: bool = option(False, "Refuse missing slices, uneven gaps and gantry tilt instead of resampling.")
+    skip_unreadable: bool = option(
+        False, "Leave out DICOM files that cannot be read (named in the warnings) instead of refusing the series."
+    )
     max_memory_gb: float | None = option(None, "Refuse volumes needing more memory (default: available RAM).", gt=0.0)
 
     def params(self) -> tuple[SegmentParams, SurfaceParams, RepairParams]:
@@ -102,7 +105,7 @@ def run_chain(
     seg_params, surface_params, repair_params = config.params()
     notify("ingest")
     with manifest.timer("ingest"):
-        volume = read_volume(input_path, config.series, config.strict, config.max_bytes)
+        volume = read_volume(input_path, config.series, config.strict, config.max_bytes, config.skip_unreadable)
     manifest.add_input("ct", input_path)
     manifest.warnings.extend(volume.warnings)
     manifest.metrics["volume"] = {

@@ -64,17 +64,21 @@ def has_dicm_magic(path: Path) -> bool:
         return False
 
 
-def scan_dicom_folder(folder: str | os.PathLike) -> tuple[list[DicomSeries], list[str]]:
+def scan_dicom_folder(folder: str | os.PathLike, skip_unreadable: bool = False) -> tuple[list[DicomSeries], list[str]]:
     """Group the DICOM image files below ``folder`` by series.
 
     Files that are not DICOM (no preamble and unparseable), and DICOM objects that are
-    not images (DICOMDIR, reports), are skipped. A file that claims to be DICOM but
-    cannot be parsed is an error, not something to skip silently.
+    not images (DICOMDIR, reports), are skipped. A file that is DICOM but cannot be read
+    (a corrupt or truncated header, an image object without its geometry) is an error,
+    not something to skip silently and interpolate over, unless ``skip_unreadable``.
 
     Parameters
     ----------
     folder : str or os.PathLike
         Folder searched recursively.
+    skip_unreadable : bool
+        Skip unreadable DICOM files too, with a note (the gap they leave is then
+        resampled, and said so in the volume's warnings).
 
     Returns
     -------
@@ -91,18 +95,26 @@ def scan_dicom_folder(folder: str | os.PathLike) -> tuple[list[DicomSeries], lis
     folder = Path(folder)
     by_uid: dict[str, DicomSeries] = {}
     skipped: list[str] = []
+
+    def unreadable(path: Path, reason: str) -> None:
+        if not skip_unreadable:
+            raise InputError(path, f"{reason} (--skip-unreadable skips such files)")
+        skipped.append(f"{path.name}: unreadable, {reason}")
+
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         magic = has_dicm_magic(path)
         try:
             ds = pydicom.dcmread(path, stop_before_pixels=True, force=not magic)
         except Exception as exc:
             if magic:
-                raise InputError(path, f"corrupt DICOM file ({type(exc).__name__}: {exc})") from None
-            skipped.append(f"{path.name}: not DICOM")
+                unreadable(path, f"corrupt DICOM file ({type(exc).__name__}: {exc})")
+            else:
+                skipped.append(f"{path.name}: not DICOM")
             continue
         sop_class = ds.get("SOPClassUID") or getattr(ds, "file_meta", {}).get("MediaStorageSOPClassUID")
         if magic and (sop_class is None or len(ds) == 0):
-            raise InputError(path, "corrupt DICOM file (no SOP class; header unreadable)")
+            unreadable(path, "corrupt DICOM file (no SOP class; header unreadable)")
+            continue
         if int(ds.get("NumberOfFrames", 1) or 1) > 1:
             raise InputError(
                 path,
@@ -110,7 +122,11 @@ def scan_dicom_folder(folder: str | os.PathLike) -> tuple[list[DicomSeries], lis
                 "(e.g. with dcm2niix) and pass that file",
             )
         if "Rows" not in ds or "ImagePositionPatient" not in ds or "SeriesInstanceUID" not in ds:
-            skipped.append(f"{path.name}: not a DICOM image slice")
+            if "Image Storage" in getattr(sop_class, "name", ""):
+                # An image object without its geometry: a header cut short, not a report.
+                unreadable(path, "truncated or corrupt DICOM image header (no Rows/ImagePositionPatient/series)")
+            else:
+                skipped.append(f"{path.name}: not a DICOM image slice")
             continue
         uid = str(ds.SeriesInstanceUID)
         series = by_uid.setdefault(
@@ -202,25 +218,22 @@ def _read_slice_geometry(files: list[Path]) -> tuple[list[Path], SliceGeometry, 
             headers.append(pydicom.dcmread(f, stop_before_pixels=True))
         except Exception as exc:
             raise InputError(f, f"corrupt DICOM file ({type(exc).__name__}: {exc})") from None
-    first = headers[0]
-    for f, ds in zip(files, headers):
-        for tag in ("ImageOrientationPatient", "PixelSpacing", "ImagePositionPatient"):
-            if tag not in ds:
-                raise InputError(f, f"DICOM slice has no {tag}")
-        if (ds.Rows, ds.Columns) != (first.Rows, first.Columns):
-            raise InputError(f, f"slice is {ds.Rows}x{ds.Columns}, the series is {first.Rows}x{first.Columns}")
-        if not np.allclose(
-            np.asarray(ds.ImageOrientationPatient, float), np.asarray(first.ImageOrientationPatient, float), atol=1e-4
-        ):
+    parsed = [_slice_numbers(f, ds) for f, ds in zip(files, headers)]
+    first, (rows, columns, iop, spacing, _) = headers[0], parsed[0]
+    for f, (r, c, o, ps, _) in zip(files, parsed):
+        if (r, c) != (rows, columns):
+            raise InputError(f, f"slice is {r}x{c}, the series is {rows}x{columns}")
+        if not np.allclose(o, iop, atol=1e-4):
             raise InputError(f, "slice orientation differs from the rest of the series")
-        if not np.allclose(np.asarray(ds.PixelSpacing, float), np.asarray(first.PixelSpacing, float), atol=1e-5):
+        if not np.allclose(ps, spacing, atol=1e-5):
             raise InputError(f, "pixel spacing differs from the rest of the series")
-    iop = np.asarray(first.ImageOrientationPatient, dtype=np.float64)
     row_cos, col_cos = iop[:3] / np.linalg.norm(iop[:3]), iop[3:] / np.linalg.norm(iop[3:])
     normal = np.cross(row_cos, col_cos)
+    if np.linalg.norm(normal) < 1e-6:
+        raise InputError(files[0], "ImageOrientationPatient's row and column directions are parallel")
     normal /= np.linalg.norm(normal)
-    row_spacing, col_spacing = (float(v) for v in first.PixelSpacing)
-    positions = np.asarray([np.asarray(ds.ImagePositionPatient, np.float64) for ds in headers])
+    row_spacing, col_spacing = (float(v) for v in spacing)
+    positions = np.asarray([numbers[4] for numbers in parsed])
     order = np.argsort(positions @ normal, kind="stable")
     s_sorted = (positions @ normal)[order]
     dup = np.flatnonzero(np.diff(s_sorted) < POSITION_TOL_MM)
@@ -237,13 +250,57 @@ def _read_slice_geometry(files: list[Path]) -> tuple[list[Path], SliceGeometry, 
         "series_description": str(first.get("SeriesDescription", "")),
         "manufacturer": str(first.get("Manufacturer", "")),
         "modality": str(first.get("Modality", "")),
-        "slice_thickness_mm": float(first.SliceThickness) if first.get("SliceThickness") not in (None, "") else None,
-        "gantry_tilt_tag_deg": float(first.GantryDetectorTilt)
-        if first.get("GantryDetectorTilt") not in (None, "")
-        else None,
+        "slice_thickness_mm": _optional_float(files[0], first, "SliceThickness"),
+        "gantry_tilt_tag_deg": _optional_float(files[0], first, "GantryDetectorTilt"),
         "transfer_syntax": str(getattr(first.file_meta, "TransferSyntaxUID", "")),
     }
     return [files[i] for i in order], geometry, meta
+
+
+def _slice_numbers(path: Path, ds) -> tuple:
+    """``(rows, columns, orientation (6,), pixel spacing (2,), position (3,))`` of a slice.
+
+    Raises
+    ------
+    InputError
+        A tag missing, unparseable (a corrupt value reads as text that is no number) or
+        not finite, naming the file.
+    """
+    for tag in ("ImageOrientationPatient", "PixelSpacing", "ImagePositionPatient"):
+        if tag not in ds:
+            raise InputError(path, f"DICOM slice has no {tag}")
+    try:
+        numbers = (
+            int(ds.Rows),
+            int(ds.Columns),
+            np.asarray(ds.ImageOrientationPatient, np.float64).reshape(6),
+            np.asarray(ds.PixelSpacing, np.float64).reshape(2),
+            np.asarray(ds.ImagePositionPatient, np.float64).reshape(3),
+        )
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        raise InputError(path, f"unreadable DICOM geometry ({type(exc).__name__}: {exc})") from None
+    if not all(np.isfinite(a).all() for a in numbers[2:]) or (numbers[3] <= 0).any() or min(numbers[:2]) < 1:
+        raise InputError(path, "DICOM geometry is not finite or not positive (orientation, spacing, position, size)")
+    return numbers
+
+
+def _optional_float(path: Path, ds, tag: str) -> float | None:
+    if ds.get(tag) in (None, ""):
+        return None
+    try:
+        value = float(ds.get(tag))
+    except (TypeError, ValueError) as exc:
+        raise InputError(path, f"unreadable DICOM {tag} ({exc})") from None
+    return value if np.isfinite(value) else None
+
+
+def _decodes(path: Path) -> bool:
+    try:
+        with quiet_itk():
+            sitk.ReadImage(str(path), sitk.sitkFloat32)
+        return True
+    except RuntimeError:
+        return False
 
 
 def _read_pixels(files: list[Path]) -> np.ndarray:
@@ -302,7 +359,11 @@ def _resample_to_uniform(
 
 
 def read_dicom_series(
-    folder: str | os.PathLike, series_uid: str | None = None, strict: bool = False, max_bytes: int | None = None
+    folder: str | os.PathLike,
+    series_uid: str | None = None,
+    strict: bool = False,
+    max_bytes: int | None = None,
+    skip_unreadable: bool = False,
 ) -> Volume:
     """Read one DICOM series from a folder.
 
@@ -317,6 +378,9 @@ def read_dicom_series(
         Refuse missing slices, uneven gaps and gantry tilt instead of resampling them.
     max_bytes : int, optional
         Memory budget for the volume and the stages' working set (default: available RAM).
+    skip_unreadable : bool
+        Leave out DICOM files whose header or pixels cannot be read (named in the
+        warnings) instead of refusing the series.
 
     Returns
     -------
@@ -331,12 +395,17 @@ def read_dicom_series(
     """
     folder = Path(folder)
     warnings: list[str] = []
-    series, skipped = scan_dicom_folder(folder)
+    series, skipped = scan_dicom_folder(folder, skip_unreadable)
     chosen = _select_series(folder, series, series_uid, warnings)
-    if skipped:
-        warnings.append(f"skipped {len(skipped)} non-image file(s): {'; '.join(skipped[:5])}")
     check_memory(folder, chosen.rows * chosen.columns * chosen.n_slices, max_bytes)
-    files, geometry, meta = _read_slice_geometry(chosen.files)
+    files = chosen.files
+    if skip_unreadable:
+        decodable = [f for f in files if _decodes(f)]
+        skipped += [f"{f.name}: unreadable pixel data" for f in files if f not in decodable]
+        files = decodable
+    if skipped:
+        warnings.append(f"skipped {len(skipped)} file(s): {'; '.join(skipped[:5])}")
+    files, geometry, meta = _read_slice_geometry(files)
 
     s = geometry.along_normal_mm
     gaps = np.diff(s)

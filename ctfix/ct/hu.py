@@ -4,6 +4,8 @@ volume is read, and ITK's console chatter kept off."""
 from __future__ import annotations
 
 import contextlib
+import os
+import tempfile
 from typing import Iterator
 
 import numpy as np
@@ -57,12 +59,27 @@ def itk_reason(exc: Exception) -> str:
 
 
 @contextlib.contextmanager
-def quiet_itk() -> Iterator[None]:
+def quiet_itk() -> Iterator[list[str]]:
     """ITK's own warnings off while reading (e.g. non-uniform sampling, which ctfix
-    detects and reports itself in the volume's warnings); the previous setting after."""
+    detects and reports itself in the volume's warnings), and what its C libraries print
+    on stderr (niftilib's "setting 0 dims to 1") caught instead of reaching the console.
+
+    Yields
+    ------
+    list of str
+        Filled, when the block ends, with the lines the libraries printed.
+    """
+    said: list[str] = []
     before = sitk.ProcessObject_GetGlobalWarningDisplay()
     sitk.ProcessObject_SetGlobalWarningDisplay(False)
-    try:
-        yield
-    finally:
-        sitk.ProcessObject_SetGlobalWarningDisplay(before)
+    with tempfile.TemporaryFile() as sink:
+        saved = os.dup(2)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sitk.ProcessObject_SetGlobalWarningDisplay(before)
+            sink.seek(0)
+            said.extend(ln.strip() for ln in sink.read().decode(errors="replace").splitlines() if ln.strip())

@@ -34,10 +34,11 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(path))
     try:
-        with quiet_itk():
+        with quiet_itk() as said:
             reader.ReadImageInformation()
     except RuntimeError as exc:
         raise InputError(path, f"not a readable image ({itk_reason(exc)})") from None
+    warnings = [f"ITK: {line}" for line in dict.fromkeys(said)]
     size = reader.GetSize()
     if len(size) != 3 or min(size) < 2:
         raise InputError(path, f"expected a 3D volume, got size {size}")
@@ -57,15 +58,47 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
         spacing, origin, direction = image.GetSpacing(), image.GetOrigin(), image.GetDirection()
         del image
     affine = affine_from_itk(spacing, origin, direction)
+    if ".nii" in path.name.lower():
+        affine = _nifti_geometry(path, affine, warnings)
+    if not np.isfinite(affine).all() or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
+        raise InputError(path, "the voxel-to-patient geometry is degenerate or not finite")
     meta = {
         "source": str(path),
         "format": path.name.split(".", 1)[-1].lower(),
         "gantry_tilt_deg": 0.0,
         "resampled": False,
-        "slice_spacing_mm": float(spacing[2]),
-        "warnings": [],
+        "slice_spacing_mm": float(np.linalg.norm(affine[:3, 2])),
+        "warnings": warnings,
     }
     return Volume(hu=hu, affine=affine, meta=meta)
+
+
+def _nifti_geometry(path: Path, itk_affine: np.ndarray, warnings: list[str]) -> np.ndarray:
+    """The NIfTI header's own voxel-to-LPS geometry where ITK's reading of it differs.
+
+    ITK rebuilds NIfTI geometry from pixdim and quaternions and turns a zero pixdim into 1
+    mm; the header's transform, read as the standard orders it (sform when its code is
+    set, else qform: nibabel's ``get_best_affine``), is what the file says.
+    """
+    import nibabel
+
+    try:
+        header_ras = nibabel.load(str(path)).header.get_best_affine()
+    except Exception as exc:  # nibabel raises many types for a bad header
+        raise InputError(path, f"unreadable NIfTI header ({type(exc).__name__}: {exc})") from None
+    header_lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ header_ras
+    if np.abs(header_lps - itk_affine).max() <= 1e-3:
+        return itk_affine
+    if not np.isfinite(header_lps).all():
+        raise InputError(path, "the header's voxel-to-patient transform is not finite")
+    warnings.append(
+        "the NIfTI header's transform (voxel size "
+        + " x ".join(f"{v:.4g}" for v in np.linalg.norm(header_lps[:3, :3], axis=0))
+        + " mm) is used; ITK read it as "
+        + " x ".join(f"{v:.4g}" for v in np.linalg.norm(itk_affine[:3, :3], axis=0))
+        + " mm"
+    )
+    return header_lps
 
 
 def _read_nifti_hu(path: Path) -> np.ndarray:
@@ -95,7 +128,15 @@ def _read_nifti_hu(path: Path) -> np.ndarray:
             filled = 0
             while filled < len(buffer) and (n := fh.readinto(buffer[filled : filled + (1 << 24)])):
                 filled += n
-    except (OSError, EOFError, ValueError, zlib.error, gzip.BadGzipFile) as exc:
+    except (
+        OSError,
+        EOFError,
+        ValueError,
+        zlib.error,
+        gzip.BadGzipFile,
+        nibabel.spatialimages.HeaderDataError,
+        nibabel.filebasedimages.ImageFileError,
+    ) as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(path, f"truncated or corrupt file ({reason[:200]})") from None
     if filled < len(buffer):

@@ -19,7 +19,11 @@ __all__ = ["describe", "read_volume", "scan_dicom_folder"]
 
 
 def read_volume(
-    path: str | os.PathLike, series_uid: str | None = None, strict: bool = False, max_bytes: int | None = None
+    path: str | os.PathLike,
+    series_uid: str | None = None,
+    strict: bool = False,
+    max_bytes: int | None = None,
+    skip_unreadable: bool = False,
 ) -> Volume:
     """Read a CT from a DICOM folder or a NIfTI/NRRD/MHA file.
 
@@ -28,7 +32,7 @@ def read_volume(
     path : str or os.PathLike
         A folder of DICOM files, a single DICOM file (its folder's series is read), or an
         image file.
-    series_uid, strict, max_bytes
+    series_uid, strict, max_bytes, skip_unreadable
         See :func:`read_dicom_series`.
 
     Returns
@@ -46,11 +50,11 @@ def read_volume(
     if path.is_dir():
         if not any(p.is_file() for p in path.rglob("*")):
             raise InputError(path, "folder is empty")
-        return read_dicom_series(path, series_uid, strict, max_bytes)
+        return read_dicom_series(path, series_uid, strict, max_bytes, skip_unreadable)
     if is_image_file(path):
         return read_image_file(path, max_bytes)
     if has_dicm_magic(path):
-        return read_dicom_series(path.parent, series_uid, strict, max_bytes)
+        return read_dicom_series(path.parent, series_uid, strict, max_bytes, skip_unreadable)
     raise InputError(path, f"not a CT image (expected a DICOM folder or one of {', '.join(IMAGE_SUFFIXES)})")
 
 

@@ -57,14 +57,18 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(path, f"not a mesh file (expected one of {', '.join(MESH_SUFFIXES)})")
     try:
-        # process=True merges the per-face vertex copies STL stores, which topology needs.
-        tm = trimesh.load_mesh(str(path), process=path.suffix.lower() == ".stl")
+        tm = trimesh.load_mesh(str(path), process=False)
     except Exception as exc:  # trimesh raises many unrelated types for bad files
         raise InputError(path, f"cannot read mesh ({type(exc).__name__}: {exc})") from None
     if isinstance(tm, trimesh.Scene):
         tm = tm.to_mesh() if len(tm.geometry) else None
     if tm is None or not hasattr(tm, "faces") or len(tm.faces) == 0:
         raise InputError(path, "mesh has no triangles")
+    # Checked before any processing: trimesh's would drop faces with non-finite vertices
+    # without a word, leaving a mesh with holes instead of a refusal.
+    validate_mesh(Mesh(np.asarray(tm.vertices), np.asarray(tm.faces)), path)
+    if path.suffix.lower() == ".stl":
+        tm.process()  # merges the per-face vertex copies STL stores, which topology needs
     mesh = Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
     validate_mesh(mesh, path)
     return mesh

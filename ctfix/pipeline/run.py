@@ -101,6 +101,10 @@ def run_pipeline(
         for artefact in STAGES[name].inputs:
             if artefact in EXTERNAL and artefacts[artefact] is None:
                 raise InputError(None, f"stage {name} needs --{artefact}")
+    if artefacts["points"] is not None and "register" in pipeline.stages:
+        from ctfix.register.io import read_points
+
+        read_points(artefacts["points"])  # a bad points file is refused now, not after the CT chain
     outdir.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(outdir)
     report: dict[str, dict] = {}

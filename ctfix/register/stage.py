@@ -12,9 +12,10 @@ import numpy as np
 from ctfix.atomic import staged_dir
 from ctfix.config import Config, option
 from ctfix.covtree import CovarianceTree
-from ctfix.errors import ProcessingError
+from ctfix.errors import InputError, ProcessingError
 from ctfix.manifest import Manifest
 from ctfix.mesh import apply_transform, load_mesh
+from ctfix.mesh.topology import half_edges_paired, signed_volume
 from ctfix.register.io import read_fiducials, read_points, write_ply
 from ctfix.register.register import METHODS, Registration, register
 from ctfix.register.scan import ScanConfig, outer_surface, scan_from_config, write_scan
@@ -114,8 +115,6 @@ def run_register(
     cloud = read_points(points_path)
     fm = fp = tg = None
     if (fiducials_mesh is None) != (fiducials_points is None):
-        from ctfix.errors import InputError
-
         raise InputError(fiducials_mesh or fiducials_points, "fiducials are needed in both frames (mesh and points)")
     if fiducials_mesh is not None:
         fm, fp = read_fiducials(fiducials_mesh), read_fiducials(fiducials_points)
@@ -124,6 +123,15 @@ def run_register(
     if targets is not None:
         tg = np.array(list(read_fiducials(targets).values()))
         manifest.add_input("targets", targets)
+    # A closed mesh wound inward turns every residual's sign: ICP then converges, with a
+    # good-looking fit, onto the wrong side of the surface.
+    volume_mm3 = signed_volume(mesh.vertices, mesh.faces)
+    if volume_mm3 < 0 and half_edges_paired(mesh.faces, len(mesh.vertices)):
+        raise InputError(
+            mesh_path,
+            f"mesh is inside out (faces wind inward, enclosed volume {volume_mm3:.4g} mm^3); "
+            "reverse each face's vertex order",
+        )
     surface = mesh if whole_mesh else outer_surface(mesh)
     tree = CovarianceTree.build(surface, source=mesh_path)
     manifest.timings_s["load_and_build"] = time.perf_counter() - t0
