@@ -284,8 +284,10 @@ def query(
 @app.command()
 @with_config(config=EvaluateConfig)
 def simulate(
-    mesh_or_tree: Path = typer.Argument(
-        ..., metavar="MESH_OR_TREE", help="Mesh file, or a tree .npz from ctfix build (it embeds its mesh)."
+    mesh_or_tree: Optional[Path] = typer.Argument(
+        None,
+        metavar="[MESH_OR_TREE]",
+        help="Mesh file, or a tree .npz from ctfix build (it embeds its mesh); not with --fixtures.",
     ),
     outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
@@ -295,6 +297,8 @@ def simulate(
     """Drive the simulated Mark I against a mesh fixture; write trajectory, metrics, plots, manifest."""
     stage = stage_for_command("simulate")
     with user_errors():
+        if (mesh_or_tree is None) == (config.fixtures is None):
+            raise InputError(None, "give a mesh or tree, or --fixtures SET.toml (one of them)")
         m = stage.run(config, {"tree": mesh_or_tree}, outdir, None).metrics
     if as_json:
         print_json(m)
@@ -307,6 +311,13 @@ def simulate(
             f"{m['penetration_mm']['max']:.4f} mm, {m['fail_safe_stops']} fail-safe stops, "
             f"{m['mode_switches']} mode switches"
         )
+        for f in m.get("fixtures", []):
+            slow = f.get("slow_zone_max_speed_mm_s")
+            out_console.print(
+                f"  {f['name']} ({f['role']}): min clearance {f['min_clearance_mm']:.3f} mm, "
+                f"{f['ticks_engaged']} ticks engaged, {f['ticks_near_margin']} within 1 mm of the margin"
+                + ("" if slow is None else f", fastest {slow:.1f} mm/s in its slow zone")
+            )
         out_console.print(
             f"outputs in {outdir}: trajectory.npz, metrics.json, distance.png, ticks.png, path.png, manifest.json"
         )
@@ -427,7 +438,10 @@ def batch(
     with user_errors():
         if not scans.is_dir():
             raise ValueError(f"{scans}: not a folder of scans")
-        with Progress(console=err_console, transient=True, disable=quiet or as_json) as bar:
+        # Off when stderr is not a terminal: a transient bar would leave a blank line there.
+        with Progress(
+            console=err_console, transient=True, disable=quiet or as_json or not err_console.is_terminal
+        ) as bar:
             task = bar.add_task("scans", total=None)
 
             def show(record: dict, done: int, total: int) -> None:

@@ -12,7 +12,9 @@ from ctfix_cli.report import out_console, user_errors
 
 def serve(
     source: Path = typer.Argument(
-        ..., metavar="SOURCE", help="Mesh file or tree .npz from ctfix build: one keep-out fixture at margin 0."
+        ...,
+        metavar="SOURCE",
+        help="Fixture set (.toml), or a mesh file or tree .npz (one keep-out fixture at margin 0).",
     ),
     registration: Optional[Path] = typer.Option(
         None, "--registration", help="T_mesh_from_robot JSON (default: identity, the mesh frame is the robot base)."
@@ -23,7 +25,9 @@ def serve(
     igtl_port: int = typer.Option(18944, "--igtl-port", min=0, max=65535, help="OpenIGTLink port (0: any free)."),
     igtl_host: str = typer.Option("127.0.0.1", "--igtl-host", help="Interface 3D Slicer connects to."),
     igtl_rate_hz: float = typer.Option(30.0, "--igtl-rate-hz", min=1.0, max=1000.0, help="Slicer stream rate, Hz."),
-    tool_radius: float = typer.Option(0.0, "--tool-radius", min=0.0, help="Burr radius, mm."),
+    tool_radius: float = typer.Option(
+        0.0, "--tool-radius", min=0.0, help="Burr radius, mm (for a fixture set: instead of its [tool] radius)."
+    ),
     rate: float = typer.Option(
         1000.0, "--rate", min=10.0, help="Control rate, Hz (each request's dt is honoured; see docs/service.md)."
     ),
@@ -76,7 +80,7 @@ def serve(
     def say(text: str) -> None:
         out_console.print(text, markup=False, highlight=False, soft_wrap=True)
 
-    say(f"guarding {faces} with a {tool_radius:g} mm tool at {rate:g} Hz")
+    say(f"guarding {faces} with a {controller.config.tool_radius_mm:g} mm burr at {rate:g} Hz")
     if registration is None:
         say("registration: identity (no --registration: the mesh frame is the robot base frame)")
     else:

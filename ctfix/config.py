@@ -14,6 +14,7 @@ import math
 import os
 import typing
 from dataclasses import MISSING, dataclass, field, fields, replace
+from pathlib import Path
 from types import UnionType
 
 from ctfix.errors import InputError
@@ -37,6 +38,8 @@ class Spec:
         Extra command-line spellings (e.g. ``--rate`` for ``rate_hz``).
     cli : bool
         Whether the field is a command-line option at all.
+    path : bool
+        A file name: in a pipeline file it is relative to that file's folder.
     """
 
     doc: str
@@ -46,6 +49,7 @@ class Spec:
     choices: tuple[str, ...] | None = None
     aliases: tuple[str, ...] = ()
     cli: bool = True
+    path: bool = False
 
 
 def option(
@@ -58,9 +62,10 @@ def option(
     choices=None,
     aliases: tuple[str, ...] = (),
     cli: bool = True,
+    path: bool = False,
 ):
     """A config field with its help, range and choices (see :class:`Spec`)."""
-    spec = Spec(doc, ge, gt, le, None if choices is None else tuple(choices), tuple(aliases), cli)
+    spec = Spec(doc, ge, gt, le, None if choices is None else tuple(choices), tuple(aliases), cli, path)
     return field(default=default, metadata={"ctfix": spec})
 
 
@@ -169,6 +174,8 @@ def from_table(cls: type, table, source: str | os.PathLike | None = None, sectio
             values[key] = check_value(cls, key, value, where)
         except ValueError as exc:
             raise InputError(source, str(exc)) from None
+        if spec_of(next(f for f in fields(cls) if f.name == key)).path and values[key] and source is not None:
+            values[key] = str(Path(source).parent / values[key])
     try:
         return cls(**values)
     except ValueError as exc:  # a check across fields

@@ -47,7 +47,7 @@ class Stage:
     extras : dict
         Artefacts it writes only in some runs (e.g. a simulated scan's truth).
     figures : tuple of str
-        PNG files in its folder that the report shows.
+        PNG files (or glob patterns) in its folder that the report shows.
     summary : dict
         Batch summary column to a dotted path into its manifest's ``metrics``.
     steps : tuple of str

@@ -666,3 +666,43 @@ def parse_polydata(body: bytes) -> tuple[np.ndarray, np.ndarray]:
     cells = np.frombuffer(body, ">u4", size_polygons // 4, at).reshape(n_polygons, 4)
     assert (cells[:, 0] == 3).all()
     return points.astype(float), cells[:, 1:].astype(np.int64)
+
+
+def test_a_fixture_set_is_served_with_its_margins_and_fixture_indices(tmp_path, context):
+    from ctfix.fixtures.set import load_fixture_set
+
+    folder = tmp_path / "structures"
+    folder.mkdir()
+    centre = ROBOT.tip(ROBOT.home()) + np.array([0.0, 0.0, -(SPHERE_RADIUS_MM + 4.0)])
+    far = trimesh.creation.icosphere(subdivisions=3, radius=10.0).apply_translation(centre + [60.0, 0.0, 0.0])
+    near = trimesh.creation.icosphere(subdivisions=4, radius=SPHERE_RADIUS_MM).apply_translation(centre)
+    for name, mesh in (("far", far), ("near", near)):
+        mesh.export(folder / f"{name}.ply")
+    (folder / "structures.json").write_text(json.dumps({"structures": [{"name": "far"}, {"name": "near"}]}))
+    fixture_set = tmp_path / "set.toml"
+    fixture_set.write_text(
+        'structures = "structures"\n[tool]\nburr_radius_mm = 0.5\n'
+        '[[fixture]]\nstructure = "far"\nrole = "keep_out"\nmargin_mm = 1.0\n'
+        '[[fixture]]\nstructure = "near"\nrole = "keep_out"\nmargin_mm = 1.5\n'
+    )
+    srv = Server(fixture_set).wait_ready()
+    try:
+        assert "far" in "".join(srv.stdout) and "0.5 mm burr" in "".join(srv.stdout)
+
+        def wrench(i, q):
+            d = centre - ROBOT.tip(q)
+            return np.concatenate([5.0 * d / np.linalg.norm(d), np.zeros(3)])
+
+        with srv.socket(context) as sock:
+            _, log = paced_ticks(sock, ROBOT.home(), wrench, 1500, first_seq=1)
+    finally:
+        srv.kill()
+    loaded = load_fixture_set(fixture_set)
+    controller = FixtureController(MarkI(), [loaded.mesh_fixtures(np.eye(4))], loaded.control_config(ControlConfig()))
+    tips = np.array([ROBOT.tip(np.clip(q + dq_of(r), ROBOT.q_min, ROBOT.q_max)) for q, _, r in log])
+    clearance = np.linalg.norm(tips - centre, axis=1) - SPHERE_RADIUS_MM - 0.5 - 1.5
+    assert clearance.min() >= -TOLERANCE_MM and clearance.min() < 0.05, clearance.min()
+    assert log[-1][2][10] == 1 and abs(log[-1][2][9]) < 0.05  # the near sphere, at its margin
+    for q, w, reply in log:
+        res = controller.tick(q, controller.desired_from_wrench(w))
+        assert np.abs(dq_of(reply) - res.dq).max() <= 1e-12 and reply[10] == res.nearest_fixture

@@ -99,7 +99,7 @@ def _section(stage, folder: Path) -> str:
             f" <span class='{'ok' if metrics['passed'] else 'failed'}'>{'PASS' if metrics['passed'] else 'FAIL'}</span>"
         )
     parts = [f"<h2>{html.escape(stage.title)}{verdict}</h2>"]
-    images = [_img(folder / f, Path(f).stem) for f in stage.figures if (folder / f).exists()]
+    images = [_img(p, p.stem) for pattern in stage.figures for p in sorted(folder.glob(pattern))]
     if "mesh" in stage.outputs and (folder / stage.outputs["mesh"]).exists():
         render_mesh_png(folder / stage.outputs["mesh"], folder / "mesh.png")
         images.append(_img(folder / "mesh.png", "mesh rendering"))

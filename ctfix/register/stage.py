@@ -38,9 +38,9 @@ class RegisterConfig(Config):
     """
 
     method: str = option("auto", "auto, fiducials, icp or kiss-icp.", choices=METHODS)
-    fiducials_mesh: str | None = option(None, "Fiducials in the mesh frame (CSV, .fcsv or .mrk.json).")
-    fiducials_points: str | None = option(None, "The same fiducials in the points frame.")
-    targets: str | None = option(None, "Targets in the mesh frame, for the predicted TRE.")
+    fiducials_mesh: str | None = option(None, "Fiducials in the mesh frame (CSV, .fcsv or .mrk.json).", path=True)
+    fiducials_points: str | None = option(None, "The same fiducials in the points frame.", path=True)
+    targets: str | None = option(None, "Targets in the mesh frame, for the predicted TRE.", path=True)
     whole_mesh: bool = option(False, "Also match cavity surfaces (default: the outer surface a probe reaches).")
     allow_poor: bool = option(False, "Write the transform even if the verdict fails.")
     scan_points: int = option(200, "Simulated scan: points.", ge=3, le=1_000_000, cli=False)

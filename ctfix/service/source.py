@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from pathlib import Path
@@ -12,6 +13,7 @@ from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.fixtures.mesh import MeshFixture, fixture_refusal
+from ctfix.fixtures.set import FixtureSet, load_fixture_set
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
 from ctfix.robot.markI import MarkI
@@ -28,16 +30,19 @@ def controller_from_source(
 
     A mesh file (.stl, .ply, .obj, .off) or a tree ``.npz`` from ``ctfix build`` is one
     keep-out fixture at margin 0, named after the file's stem, as ``ctfix simulate``
-    uses it.
+    uses it. A fixture set (``.toml``, :func:`ctfix.fixtures.set.load_fixture_set`) is
+    every fixture of it, with its margins, roles, slow zones and tool; it is loaded once
+    per process, so a new registration does not rebuild its trees.
 
     Parameters
     ----------
     source : path
-        Mesh file or tree ``.npz``.
+        Mesh file, tree ``.npz`` or fixture set ``.toml``.
     T_mesh_from_robot : numpy.ndarray
         4x4 transform from the robot base frame to the mesh frame (the registration).
     tool_radius_mm : float
-        Burr radius kept clear of every surface.
+        Burr radius kept clear of every surface (for a fixture set, when not 0, instead
+        of its ``[tool]`` burr radius).
     rate_hz : float
         The control rate the controller is configured for.
     trees : dict, optional
@@ -59,6 +64,11 @@ def controller_from_source(
         inside out).
     """
     path = Path(source)
+    if path.suffix.lower() == ".toml":
+        fixture_set = _fixture_set(str(path.resolve()), tool_radius_mm or None)
+        fixtures = [fixture_set.mesh_fixtures(np.asarray(T_mesh_from_robot, float))]
+        controller = FixtureController(MarkI(), fixtures, fixture_set.control_config(ControlConfig(rate_hz=rate_hz)))
+        return controller, list(controller.fixture_names), dict(zip(fixture_set.names, fixture_set.trees))
     name = path.name.split(".")[0]
     if trees is None or name not in trees:
         trees = {name: _load_tree(path)}
@@ -68,10 +78,13 @@ def controller_from_source(
     return controller, list(controller.fixture_names), trees
 
 
+@functools.lru_cache(maxsize=4)
+def _fixture_set(path: str, burr_radius_mm: float | None) -> FixtureSet:
+    return load_fixture_set(path, burr_radius_mm=burr_radius_mm)
+
+
 def _load_tree(path: Path) -> CovarianceTree:
     suffix = path.suffix.lower()
-    if suffix == ".toml":
-        raise InputError(path, "fixture sets (.toml) are not served yet; give a mesh file or a tree .npz")
     tree = CovarianceTree.load(path) if suffix == ".npz" else CovarianceTree.build(load_mesh(path), source=path)
     refusal = fixture_refusal(tree)
     if refusal:

@@ -4,7 +4,7 @@ penetration, tick times and mode switches (what ``ctfix simulate`` runs)."""
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +15,13 @@ from ctfix.control import ControlConfig
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.fixtures.mesh import fixture_refusal
+from ctfix.fixtures.set import load_fixture_set
 from ctfix.manifest import Manifest
 from ctfix.mesh import Mesh, load_mesh
 from ctfix.register.transform import load_json
 from ctfix.sim.run import SimConfig, simulate, write_outputs
 from ctfix.sim.scenarios import SCENARIOS
+from ctfix.sim.set_run import simulate_set
 from ctfix.solver import SOLVERS
 from ctfix.stage import Stage
 
@@ -42,6 +44,9 @@ class EvaluateConfig(Config):
     solver: str = option("daqp", "QP solver: daqp (exact active set) or osqp.", choices=SOLVERS)
     calibration_error_mm: float = option(
         0.0, "Length errors of the simulated robot against its model, mm.", ge=0.0, le=10.0
+    )
+    fixtures: str | None = option(
+        None, "Fixture set (TOML): drive against every structure of it instead of the mesh.", path=True
     )
 
     def __post_init__(self):
@@ -102,22 +107,38 @@ def registration_error(truth_path, estimate_path) -> np.ndarray | None:
 
 def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Manifest:
     """The registered stage: ``trajectory.npz``, ``metrics.json``, plots and
-    ``manifest.json`` in ``folder``."""
-    tree = load_fixture_tree(inputs["tree"])
-    result = simulate(
-        tree,
-        SimConfig(
-            scenario=config.scenario,
-            duration_s=config.duration_s,
-            seed=config.seed,
-            calibration_error_mm=config.calibration_error_mm,
-        ),
-        ControlConfig(rate_hz=config.rate_hz, tool_radius_mm=config.tool_radius_mm, solver=config.solver),
-        T_true_from_registered=registration_error(inputs.get("scan_truth"), inputs.get("registration")),
+    ``manifest.json`` in ``folder``.
+
+    With ``config.fixtures`` the tool is driven against that fixture set (its structures
+    from the ``structures`` input when a pipeline made them, else from the set's own
+    folder; its burr radius replaced by ``tool_radius_mm`` when that is set); otherwise
+    against the ``tree`` input's mesh.
+    """
+    sim = SimConfig(
+        scenario=config.scenario,
+        duration_s=config.duration_s,
+        seed=config.seed,
+        calibration_error_mm=config.calibration_error_mm,
     )
-    write_outputs(result, tree.mesh, folder)
-    manifest = Manifest(stage="evaluate", parameters=asdict(config), metrics=result.metrics)
-    manifest.add_input("tree", inputs["tree"])
+    control = ControlConfig(rate_hz=config.rate_hz, tool_radius_mm=config.tool_radius_mm, solver=config.solver)
+    manifest = Manifest(stage="evaluate", parameters=asdict(config))
+    if config.fixtures is not None:
+        structures = inputs.get("structures")
+        fixture_set = load_fixture_set(
+            config.fixtures,
+            structures_dir=None if structures is None else Path(structures).parent,
+            burr_radius_mm=config.tool_radius_mm or None,
+        )
+        control = fixture_set.control_config(replace(control, tool_radius_mm=0.0))
+        result, meshes = simulate_set(fixture_set, sim, control), fixture_set.meshes
+        manifest.add_input("fixtures", config.fixtures)
+    else:
+        tree = load_fixture_tree(inputs["tree"])
+        truth = registration_error(inputs.get("scan_truth"), inputs.get("registration"))
+        result, meshes = simulate(tree, sim, control, T_true_from_registered=truth), tree.mesh
+        manifest.add_input("tree", inputs["tree"])
+    write_outputs(result, meshes, folder)
+    manifest.metrics = result.metrics
     manifest.outputs = {
         "metrics": "metrics.json",
         "trajectory": "trajectory.npz",
@@ -135,7 +156,7 @@ STAGE = Stage(
     config=EvaluateConfig,
     run=run_stage,
     inputs=("tree",),
-    optional=("registration", "scan_truth"),
+    optional=("registration", "scan_truth", "structures"),
     outputs={"metrics": "metrics.json", "trajectory": "trajectory.npz"},
     figures=("distance.png", "ticks.png", "path.png"),
     summary={"penetration_max_mm": "penetration_mm.max", "tick_p99_us": "tick_us.p99"},

@@ -264,4 +264,5 @@ STAGE = Stage(
     inputs=("segmentation",),
     optional=("ct",),
     outputs={"structures": "structures.json"},
+    figures=("qa/*.png",),
 )
