@@ -1,0 +1,79 @@
+"""The phantom's mastoidectomy end to end: segmentation -> structures -> fixture set ->
+simulation, checked against Open3D on the meshes and against the analytic surfaces."""
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+from conftest import ROOT, run_cli
+
+from ctfix.fixtures.set import load_fixture_set
+from ctfix.mesh import load_mesh
+from ctfix.structures.phantom import phantom_structures
+
+PIPELINE = ROOT / "pipelines" / "mastoidectomy.toml"
+SEGMENTATION = ROOT / "data" / "phantom_head_structures.seg.nrrd"
+TOLERANCE_MM = 0.05
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, phantom_path):
+    out = tmp_path_factory.mktemp("mastoidectomy") / "run"
+    proc = run_cli("run", PIPELINE, phantom_path, "--segmentation", SEGMENTATION, "-o", out, "--json", check=True)
+    return out, json.loads(proc.stdout)
+
+
+def _signed_distance(mesh_path, points):
+    mesh = load_mesh(mesh_path)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
+    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)
+
+
+def test_every_stage_ran_and_the_report_shows_the_structures(run):
+    out, report = run
+    assert [v["status"] for v in report.values()] == ["ran"] * 5
+    records = json.loads((out / "structures" / "structures.json").read_text())["structures"]
+    assert {r["name"] for r in records} == {"facial_nerve", "sigmoid_sinus", "ear_canal", "mastoid_cavity"}
+    assert all(r["watertight"] and r["components"] == 1 for r in records)
+    manifest = json.loads((out / "structures" / "manifest.json").read_text())
+    assert manifest["metrics"]["geometry"]["ct"] is not None  # checked against the run's CT
+    page = (out / "report.html").read_text()
+    assert "Critical structures" in page and "facial_nerve" in page and "mastoid_cavity" in page
+
+
+def test_the_tool_keeps_every_margin_measured_independently(run):
+    out, _ = run
+    traj = np.load(out / "evaluate" / "trajectory.npz")
+    metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
+    names = [str(n) for n in traj["fixture_names"]]
+    fixture_set = load_fixture_set(PIPELINE.with_name("mastoidectomy.fixtures.toml"), structures_dir=out / "structures")
+    assert names == fixture_set.names
+    r = fixture_set.tool.burr_radius_mm
+    tips = traj["tip_mm"]
+    truth = {s.name: s for s in phantom_structures()}
+    for k, spec in enumerate(fixture_set.fixtures):
+        sign = 1.0 if spec.role == "keep_out" else -1.0
+        mesh_path = out / "structures" / f"{spec.name}.ply"
+        clearance = sign * _signed_distance(mesh_path, tips) - spec.margin_mm - r
+        np.testing.assert_allclose(clearance, traj["clearance_mm"][:, k], atol=2e-3)  # float32 Open3D vs exact
+        assert clearance.min() >= -TOLERANCE_MM, (spec.name, clearance.min())
+        # Against the analytic surface the meshing error adds to it: at most the mesh's own
+        # largest distance from the truth.
+        mesh_error = np.abs(truth[spec.name].sdf(load_mesh(mesh_path).vertices)).max()
+        true_clearance = sign * truth[spec.name].sdf(tips) - spec.margin_mm - r
+        assert true_clearance.min() >= -(TOLERANCE_MM + mesh_error), (spec.name, true_clearance.min(), mesh_error)
+    assert (traj["clearance_mm"].min(axis=1) <= 1.0).mean() >= 0.2
+    for f in metrics["fixtures"]:
+        if f.get("slow_zone_ticks"):
+            assert f["slow_zone_max_speed_over_cap"] <= 1.1, f
+    assert metrics["fail_safe_stops"] == 0
+
+
+def test_a_pipeline_with_structures_needs_a_segmentation(tmp_path, phantom_path):
+    proc = run_cli("run", PIPELINE, phantom_path, "-o", tmp_path / "out")
+    assert proc.returncode == 2 and proc.stderr.strip().endswith("stage structures needs --segmentation")
+    assert not (tmp_path / "out").exists()
