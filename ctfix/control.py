@@ -35,6 +35,7 @@ import numpy as np
 
 from ctfix.fixtures.base import N_JOINTS, Rows, TickState
 from ctfix.fixtures.limits import JointLimits
+from ctfix.fixtures.tool import ToolModel
 from ctfix.robot.markI import MarkI
 from ctfix.solver import make_solver, quadratic_cost
 
@@ -62,6 +63,11 @@ class ControlConfig:
         Recovery push-out speed limit, and the speed cap at a slow zone's outer edge.
     tool_radius_mm : float
         Burr radius kept clear of every fixture surface.
+    shaft_radius_mm, shaft_length_mm : float
+        The shaft capsule behind the burr (:class:`~ctfix.fixtures.tool.ToolModel`):
+        with a length above 0 every keep-out mesh fixture also keeps the shaft its
+        radius plus the fixture's margin away; 0 (the default) guards the tip alone,
+        exactly as without a shaft.
     eta : float
         Fraction of the clearance the tip may close per tick.
     rotation_weight_mm_per_rad : float
@@ -79,15 +85,31 @@ class ControlConfig:
     admittance_rad_s_per_nmm: float = 0.002
     v_max_mm_s: float = 50.0
     tool_radius_mm: float = 0.0
+    shaft_radius_mm: float = 0.0
+    shaft_length_mm: float = 0.0
     eta: float = 0.9
     rotation_weight_mm_per_rad: float = 100.0
     damping: tuple = (1e-6, 1e-6, 1e-6, 10.0, 10.0)
     solver: str = "daqp"
     max_rows: int = 256
 
+    def __post_init__(self):
+        # The shaft's sizes are checked as a ToolModel's (a one-line ValueError naming the
+        # field); the burr radius is left as it was accepted before shafts.
+        ToolModel(shaft_radius_mm=self.shaft_radius_mm, shaft_length_mm=self.shaft_length_mm)
+
     @property
     def dt(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def tool(self) -> ToolModel:
+        """The guarded tool: the burr of ``tool_radius_mm`` and the shaft."""
+        return ToolModel(
+            burr_radius_mm=self.tool_radius_mm,
+            shaft_radius_mm=self.shaft_radius_mm,
+            shaft_length_mm=self.shaft_length_mm,
+        )
 
 
 @dataclass
@@ -116,6 +138,10 @@ class TickResult:
         Per fixture, whether it constrained this tick (or None, as ``clearances_mm``).
     speed_cap_mm_s : float
         The slow zones' tip speed cap this tick, ``inf`` for none.
+    shaft_clearances_mm : numpy.ndarray or None
+        With a guarded shaft, its clearance per entry of
+        :attr:`FixtureController.fixture_names` as the fixtures saw it at the tick's
+        start (``inf`` where a fixture did not look or does not hold the shaft).
     """
 
     dq: np.ndarray
@@ -130,6 +156,7 @@ class TickResult:
     clearances_mm: np.ndarray | None = None
     engaged: np.ndarray | None = None
     speed_cap_mm_s: float = np.inf
+    shaft_clearances_mm: np.ndarray | None = None
 
 
 @dataclass
@@ -249,6 +276,9 @@ class FixtureController:
             qdot_max=self.robot.qdot_max,
             near_mm=LAZY_REACH_FACTOR * (float(np.linalg.norm(dx_desired[:3])) + c.v_max_mm_s * c.dt) / c.eta,
         )
+        if c.shaft_length_mm > 0.0:
+            state.axis = self.robot.tool_axis(q)
+            state.shaft_length, state.shaft_radius = c.shaft_length_mm, c.shaft_radius_mm
         parts = [f.rows(state) for f in self.fixtures]
         if len(parts) == 1 and parts[0].clearances is not None:
             clearances, engaged_each = parts[0].clearances, parts[0].engaged_members
@@ -304,8 +334,27 @@ class FixtureController:
                 dq = refine(self.robot, q, dq)
         elapsed = time.perf_counter() - t0
         return TickResult(
-            dq, mode, len(upper), result.status, False, elapsed, recovering, clearance, nearest, *report[2:], cap
+            dq,
+            mode,
+            len(upper),
+            result.status,
+            False,
+            elapsed,
+            recovering,
+            clearance,
+            nearest,
+            *report[2:],
+            cap,
+            self._shaft_clearances(parts) if c.shaft_length_mm > 0.0 else None,
         )
+
+    def _shaft_clearances(self, parts: list[Rows]) -> np.ndarray:
+        # A fixture without shaft rows (a plane, an axis) holds only the tip: inf for each of its regions.
+        out = []
+        for f, p in zip(self.fixtures, parts):
+            n = len(getattr(f, "names", (None,)))
+            out.extend(p.shaft_clearances if p.shaft_clearances is not None else [np.inf] * n)
+        return np.asarray(out, float)
 
     def _log_fixture_switches(self, engaged: np.ndarray) -> None:
         if engaged.tobytes() == self._engaged.tobytes():  # the usual tick: cheaper than comparing arrays

@@ -10,6 +10,7 @@ import numpy as np
 from ctfix.control import FIXTURE, ControlConfig, FixtureController, TickResult
 from ctfix.covtree import CovarianceTree
 from ctfix.fixtures import InsertionAxis, MeshFixture, Plane
+from ctfix.fixtures.mesh import segment_clearance_mm
 from ctfix.robot.markI import MarkI, MarkIGeometry
 from ctfix.sim.scenarios import Scenario, make_scenario
 
@@ -21,7 +22,7 @@ class SimConfig:
     Attributes
     ----------
     scenario : str
-        One of ``approach, slide, corner, insertion, plane, random``.
+        One of :data:`~ctfix.sim.scenarios.SCENARIOS`.
     duration_s : float
     seed : int
     max_speed_mm_s : float
@@ -49,6 +50,12 @@ class SimConfig:
 class SimResult:
     """Trajectory arrays (see :meth:`arrays`), metrics and the switch logs.
 
+    With a guarded shaft (``ControlConfig.shaft_length_mm > 0``) ``shaft_end_mm`` (ticks
+    x 3, mesh frame) is the far end of the shaft's axis (the near end is ``tip_mm``) and
+    ``shaft_clearance_mm`` its clearance beyond shaft radius and margin
+    (:func:`~ctfix.fixtures.mesh.segment_clearance_mm`): (ticks,) for one mesh, (ticks,
+    fixtures) for a set, ``inf`` for keep-in fixtures, which do not hold the shaft.
+
     A fixture set's simulation (:func:`ctfix.sim.set_run.simulate_set`) also fills
     ``clearance_mm`` (ticks x fixtures: distance beyond margin + tool radius, positive
     is safe), ``fixture_names`` and ``fixture_switches``; its ``signed_distance_mm`` is
@@ -70,11 +77,15 @@ class SimResult:
     clearance_mm: np.ndarray | None = None
     fixture_names: list | None = None
     fixture_switches: list | None = None
+    shaft_end_mm: np.ndarray | None = None
+    shaft_clearance_mm: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         extra = {}
         if self.clearance_mm is not None:
             extra = {"clearance_mm": self.clearance_mm, "fixture_names": np.array(self.fixture_names, dtype=str)}
+        if self.shaft_end_mm is not None:
+            extra.update(shaft_end_mm=self.shaft_end_mm, shaft_clearance_mm=self.shaft_clearance_mm)
         return {
             "t": self.t,
             "q": self.q,
@@ -101,6 +112,7 @@ class Trace:
     tick_us: np.ndarray
     fail: np.ndarray
     lateral: np.ndarray
+    shaft_end_mm: np.ndarray
 
 
 @dataclass
@@ -162,7 +174,8 @@ def drive(
     dt = control.dt
     n = int(round(config.duration_s / dt))
     out = {k: np.zeros(n) for k in ("t", "mode", "rows", "tick_us", "fail", "lateral")}
-    q_log, tip_log = np.zeros((n, 5)), np.zeros((n, 3))
+    q_log, tip_log, shaft_log = np.zeros((n, 5)), np.zeros((n, 3)), np.zeros((n, 3))
+    shaft_mm = control.shaft_length_mm
     real, q = place.real, place.q0
     seg, seg_start = 0, 0.0
     for i in range(n):
@@ -177,7 +190,12 @@ def drive(
         dist = np.linalg.norm(pull)
         speed = segment.speed * min(1.0, dist / 2.0)  # the hand eases off near its goal
         force = np.zeros(6)
-        force[:3] = (place.T_robot_from_mesh[:3, :3] @ pull) / max(dist, 1e-9) * speed / control.admittance_mm_s_per_n
+        R = place.T_robot_from_mesh[:3, :3]
+        force[:3] = (R @ pull) / max(dist, 1e-9) * speed / control.admittance_mm_s_per_n
+        if segment.force_n is not None:  # the hand pushes the handle sideways (lever)
+            force[:3] += R @ segment.force_n
+        if segment.torque_nmm is not None:
+            force[3:] = R @ segment.torque_nmm
         res = controller.tick(
             q, controller.desired_from_wrench(force), tip_measured=tip_true if config.tracked else None
         )
@@ -193,7 +211,32 @@ def drive(
         if axis is not None:
             out["lateral"][i] = np.linalg.norm(axis.lateral_error(tip_true))
         q_log[i], tip_log[i] = q, tip_mesh
-    return Trace(out["t"], q_log, tip_log, out["mode"], out["rows"], out["tick_us"], out["fail"], out["lateral"])
+        shaft_log[i] = place.to_mesh(tip_true - shaft_mm * real.tool_axis(q)) if shaft_mm > 0.0 else tip_mesh
+    return Trace(
+        out["t"], q_log, tip_log, out["mode"], out["rows"], out["tick_us"], out["fail"], out["lateral"], shaft_log
+    )
+
+
+def shaft_clearances(trace: Trace, trees, signs, offsets_mm) -> np.ndarray:
+    """(ticks, fixtures) clearance of the recorded shaft from each keep-out fixture (inf for keep-in)."""
+    out = np.full((len(trace.t), len(trees)), np.inf)
+    for k, (tree, sign, offset) in enumerate(zip(trees, signs, offsets_mm)):
+        if sign > 0:
+            for i in range(len(trace.t)):
+                out[i, k] = segment_clearance_mm(tree, trace.tip_mm[i], trace.shaft_end_mm[i], offset)
+    return out
+
+
+def shaft_metrics(shaft_clearance: np.ndarray, tip_clearance: np.ndarray, control: ControlConfig) -> dict:
+    """The shaft's smallest clearance and how often it, not the burr, was nearest (both per tick minima)."""
+    shaft, tip = shaft_clearance.reshape(len(shaft_clearance), -1).min(axis=1), tip_clearance
+    return {
+        "length_mm": control.shaft_length_mm,
+        "radius_mm": control.shaft_radius_mm,
+        "min_clearance_mm": float(shaft.min()),
+        "ticks_shaft_nearest": int((shaft < tip).sum()),
+        "ticks_within_1mm": int((shaft <= 1.0).sum()),
+    }
 
 
 def tick_metrics(trace: Trace) -> dict:
@@ -245,7 +288,7 @@ def simulate(
     """
     rng = np.random.default_rng(config.seed)
     if scenario is None:
-        scenario = make_scenario(config.scenario, tree, config.duration_s, rng, config.max_speed_mm_s)
+        scenario = make_scenario(config.scenario, tree, config.duration_s, rng, config.max_speed_mm_s, control.tool)
     place = Placement.at_start(scenario, config, geometry)
     model, q = place.model, place.q0
     home_tip = place.real.tip(q)
@@ -275,6 +318,9 @@ def simulate(
 
     trace = drive(controller, place, scenario, config, measure, axis)
     r = control.tool_radius_mm
+    shaft = None
+    if control.shaft_length_mm > 0.0:
+        shaft = shaft_clearances(trace, [tree], [1.0], [control.shaft_radius_mm])[:, 0]
     penetration = np.maximum(r - sd, 0.0)
     penetration_true = np.maximum(r - sd_true, 0.0)
     motion = motion_metrics(trace, controller, config)
@@ -302,6 +348,7 @@ def simulate(
             "ticks_penetrating": int((penetration > 0).sum()),
         },
         "min_signed_distance_mm": float(sd.min()),
+        **({} if shaft is None else {"shaft": shaft_metrics(shaft, sd - r, control)}),
         **motion,
     }
     if axis is not None:
@@ -318,6 +365,8 @@ def simulate(
         trace.lateral,
         metrics,
         [asdict(s) for s in controller.switches],
+        shaft_end_mm=None if shaft is None else trace.shaft_end_mm,
+        shaft_clearance_mm=shaft,
     )
 
 

@@ -15,23 +15,94 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctfix.covtree import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, CovarianceTree
+from ctfix.fixtures.mesh import segment_clearance_mm
+from ctfix.fixtures.tool import ToolModel
 
-SCENARIOS = ("approach", "slide", "corner", "insertion", "plane", "random")
+SCENARIOS = ("approach", "slide", "corner", "insertion", "plane", "random", "lever")
+# The hand's sideways push on the handle in the random scenario with a shaft, and in
+# lever: a lateral force at the tip and a torque that tilts the tool (N, N mm).
+LATERAL_FORCE_N = (0.3, 2.0)
+LATERAL_TORQUE_NMM = (80.0, 300.0)
+LEVER_FORCE_N, LEVER_TORQUE_NMM = 0.5, 250.0
 
 
 @dataclass
 class Segment:
-    """Pull toward ``target`` (mesh frame, mm) at ``speed`` (mm/s) until ``t_end`` (s)."""
+    """Pull toward ``target`` (mesh frame, mm) at ``speed`` (mm/s) until ``t_end`` (s).
+
+    ``force_n`` and ``torque_nmm`` (mesh frame) are added to the hand's wrench: a push
+    on the handle sideways that tilts the tool about its tip.
+    """
 
     t_end: float
     target: np.ndarray
     speed: float
     velocity: np.ndarray | None = None  # the target moves (slide) at this rate, mm/s
+    force_n: np.ndarray | None = None
+    torque_nmm: np.ndarray | None = None
 
     def target_at(self, t: float, t_start: float) -> np.ndarray:
         if self.velocity is None:
             return self.target
         return self.target + self.velocity * (t - t_start)
+
+
+def _lateral_pushes(segments: list[Segment], rng: np.random.Generator) -> None:
+    """Give each segment a random sideways push on the handle (a shaft is guarded).
+
+    Horizontal force and torque: at the tool's home pose the wrist tilts about the x
+    axis only, so the torques lean on it and roll turns the rest into tilt later.
+    """
+    for seg in segments:
+        side = rng.normal(size=3)
+        side[2] = 0.0
+        side /= max(np.linalg.norm(side), 1e-12)
+        axis = np.array([rng.choice([-1.0, 1.0]), 0.5 * rng.normal(), 0.0])
+        seg.force_n = float(rng.uniform(*LATERAL_FORCE_N)) * side
+        seg.torque_nmm = float(rng.uniform(*LATERAL_TORQUE_NMM)) * axis / np.linalg.norm(axis)
+
+
+def _lever(tree: CovarianceTree, tool, rng: np.random.Generator, candidates: int = 256) -> Scenario:
+    """The burr rests on an upward face while the hand levers the handle sideways.
+
+    Of random upward faces ``c`` (normal ``n``), the start ``c + (r + 1) n`` is taken
+    whose vertical shaft clears the mesh by 1 mm and from which, tilted toward ``+-y``
+    (the wrist's tilt axis at home is x) by the smallest angle in 10..50 degrees, the
+    shaft meets the mesh 3 mm or more behind the tip while the burr has 5 mm of room
+    toward it: the shaft, not the burr, meets the structure first (a cavity's rim).
+    Without such a face (a convex mesh) the lever pushes on an upward face toward +y.
+    """
+    r = tool.burr_radius_mm
+    shaft_r, length = tool.shaft_radius_mm, tool.shaft_length_mm if tool.has_shaft else 60.0
+    normals = tree.topology.face_normals
+    up = np.flatnonzero(normals[:, 2] > 0.7)
+    faces = (
+        rng.choice(up, size=min(candidates, len(up)), replace=False) if len(up) else rng.integers(len(normals), size=1)
+    )
+    z = np.array([0.0, 0.0, 1.0])
+    best = None
+    for f in faces:
+        c, n = _feature_point(tree, FEATURE_FACE, int(f))
+        tip = c + (r + 1.0) * n
+        if tree.features_near_segment(tip + 3.0 * z, tip + length * z, shaft_r + 1.0).distance.size:
+            continue  # the vertical shaft at the start is not clear
+        for e in (np.array([0.0, 1.0, 0.0]), np.array([0.0, -1.0, 0.0])):
+            for deg in (10.0, 20.0, 30.0, 40.0, 50.0):
+                if best is not None and deg >= best[0]:
+                    break
+                th = np.deg2rad(deg)
+                u = np.cos(th) * z + np.sin(th) * e
+                if len(tree.features_near_segment(tip + 3.0 * u, tip + length * u, shaft_r + 0.5)):
+                    if tree.closest_point(tip + 5.0 * e).signed_distance > r + 1.0:
+                        best = (deg, tip, n, e)
+                    break
+    if best is None:
+        c, n = _feature_point(tree, FEATURE_FACE, _upper_face(tree, rng))
+        best = (None, c + (r + 1.0) * n, n, np.array([0.0, 1.0, 0.0]))
+    _, tip, n, e = best
+    # The torque about n x e tilts the shaft's far end toward e.
+    push = Segment(1e9, tip - 3.0 * n, 5.0, force_n=LEVER_FORCE_N * e, torque_nmm=LEVER_TORQUE_NMM * np.cross(z, e))
+    return Scenario("lever", tip, n, [push])
 
 
 @dataclass
@@ -80,9 +151,17 @@ def _sharpest_vertex(tree: CovarianceTree) -> int:
 
 
 def make_scenario(
-    name: str, tree: CovarianceTree, duration_s: float, rng: np.random.Generator, max_speed_mm_s: float = 50.0
+    name: str,
+    tree: CovarianceTree,
+    duration_s: float,
+    rng: np.random.Generator,
+    max_speed_mm_s: float = 50.0,
+    tool: ToolModel | None = None,
 ) -> Scenario:
     """Build one of :data:`SCENARIOS` on the mesh of ``tree``.
+
+    ``tool`` (default: a point tip) shapes ``lever`` (:func:`_lever`) and, with a shaft,
+    gives the ``random`` pushes sideways pushes on the handle (:func:`_lateral_pushes`).
 
     Raises
     ------
@@ -91,10 +170,23 @@ def make_scenario(
     """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
+    tool = ToolModel() if tool is None else tool
+    if name == "lever":
+        lever = _lever(tree, tool, rng)
+        lever.segments[0].t_end = duration_s
+        return lever
     if name == "corner":
         c, n = _feature_point(tree, FEATURE_VERTEX, _sharpest_vertex(tree))
     else:
         c, n = _feature_point(tree, FEATURE_FACE, _upper_face(tree, rng))
+    if name == "random" and tool.has_shaft:
+        # The tool starts vertical: a start whose shaft is clear by 1 mm, from 64 tries.
+        for _ in range(64):
+            tip = c + 5.0 * n
+            end = tip + np.array([0.0, 0.0, tool.shaft_length_mm])
+            if segment_clearance_mm(tree, tip, end, tool.shaft_radius_mm) >= 1.0:
+                break
+            c, n = _feature_point(tree, FEATURE_FACE, _upper_face(tree, rng))
     if name == "approach":
         return Scenario(name, c + 10.0 * n, n, [Segment(duration_s, c - 5.0 * n, 20.0)])
     if name == "slide":
@@ -124,10 +216,18 @@ def make_scenario(
                 break
         t = min(t + float(rng.uniform(0.3, 1.0)), duration_s)
         segments.append(Segment(t, p - 3.0 * nn, float(rng.uniform(5.0, max_speed_mm_s))))
+    if tool.has_shaft:
+        _lateral_pushes(segments, rng)
     return Scenario(name, c + 5.0 * n, n, segments)
 
 
-def set_start(fixture_set, rng: np.random.Generator, clearance_mm: float = 1.0, candidates: int = 64) -> np.ndarray:
+def set_start(
+    fixture_set,
+    rng: np.random.Generator,
+    clearance_mm: float = 1.0,
+    candidates: int = 64,
+    tool: ToolModel | None = None,
+) -> np.ndarray:
     """A tip start that clears every fixture of a set by ``clearance_mm``, near them all.
 
     Candidates are each keep-in region's deepest point and points ``margin + burr +
@@ -142,6 +242,9 @@ def set_start(fixture_set, rng: np.random.Generator, clearance_mm: float = 1.0, 
     clearance_mm : float
     candidates : int
         Faces tried per fixture.
+    tool : ToolModel, optional
+        With a shaft, a candidate must also keep the shaft (vertical, as the tool starts)
+        ``clearance_mm`` clear of every keep-out fixture's margin.
 
     Raises
     ------
@@ -157,6 +260,13 @@ def set_start(fixture_set, rng: np.random.Generator, clearance_mm: float = 1.0, 
     points = np.asarray(points)
     g = fixture_set.clearances_mm(points)
     ok = g.min(axis=1) >= clearance_mm
+    if tool is not None and tool.has_shaft:
+        up = np.array([0.0, 0.0, tool.shaft_length_mm])
+        for tree, sign, spec in zip(fixture_set.trees, fixture_set.signs, fixture_set.fixtures):
+            if sign > 0:
+                for i in np.flatnonzero(ok):
+                    gap = segment_clearance_mm(tree, points[i], points[i] + up, tool.shaft_radius_mm + spec.margin_mm)
+                    ok[i] = gap >= clearance_mm
     if not ok.any():
         raise ValueError(
             f"{fixture_set.path}: no start point clears every fixture by {clearance_mm} mm "
@@ -173,6 +283,7 @@ def make_set_scenario(
     max_speed_mm_s: float = 50.0,
     start: np.ndarray | None = None,
     reach_mm: float = 60.0,
+    tool: ToolModel | None = None,
 ) -> Scenario:
     """The ``random`` scenario for a fixture set: push toward every fixture in turn.
 
@@ -190,13 +301,17 @@ def make_set_scenario(
     start : numpy.ndarray, optional
         (3,) start in the structures' frame (default :func:`set_start`).
     reach_mm : float
+    tool : ToolModel, optional
+        With a shaft, the start also clears the vertical shaft (:func:`set_start`) and
+        each segment gets a sideways push on the handle (:func:`_lateral_pushes`).
 
     Returns
     -------
     Scenario
         Named ``random``, in the structures' frame.
     """
-    start = set_start(fixture_set, rng) if start is None else np.asarray(start, float)
+    tool = ToolModel() if tool is None else tool
+    start = set_start(fixture_set, rng, tool=tool) if start is None else np.asarray(start, float)
     trees, signs = fixture_set.trees, fixture_set.signs
     segments, t, order = [], 0.0, []
     while t < duration_s:
@@ -212,6 +327,8 @@ def make_set_scenario(
                 break
         t = min(t + float(rng.uniform(0.3, 1.0)), duration_s)
         segments.append(Segment(t, p - 3.0 * signs[k] * nn, float(rng.uniform(5.0, max_speed_mm_s))))
+    if tool.has_shaft:
+        _lateral_pushes(segments, rng)
     g = fixture_set.clearances_mm(start)
     nearest = int(np.argmin(g))
     c = trees[nearest].closest_point(start)

@@ -8,7 +8,16 @@ import numpy as np
 
 from ctfix.control import ControlConfig, FixtureController, TickResult
 from ctfix.robot.markI import MarkIGeometry
-from ctfix.sim.run import Placement, SimConfig, SimResult, drive, motion_metrics, tick_metrics
+from ctfix.sim.run import (
+    Placement,
+    SimConfig,
+    SimResult,
+    drive,
+    motion_metrics,
+    shaft_clearances,
+    shaft_metrics,
+    tick_metrics,
+)
 from ctfix.sim.scenarios import Scenario, make_set_scenario
 
 NEAR_MARGIN_MM = 1.0
@@ -67,7 +76,7 @@ def simulate_set(
     if scenario is None:
         if config.scenario != "random":
             raise ValueError(f"a fixture set runs the random scenario, not {config.scenario!r}")
-        scenario = make_set_scenario(fixture_set, config.duration_s, rng, config.max_speed_mm_s)
+        scenario = make_set_scenario(fixture_set, config.duration_s, rng, config.max_speed_mm_s, tool=control.tool)
     fixture_set.check_start(scenario.start)
     place = Placement.at_start(scenario, config, geometry)
     controller = FixtureController(
@@ -89,6 +98,10 @@ def simulate_set(
     before = np.vstack([fixture_set.clearances_mm(start_tip), clearance[:-1]])
     nearest = clearance.min(axis=1)
     penetration = np.maximum(-nearest, 0.0)
+    shaft = None
+    if control.shaft_length_mm > 0.0:
+        margins = np.array([f.margin_mm for f in fixture_set.fixtures])
+        shaft = shaft_clearances(trace, fixture_set.trees, fixture_set.signs, margins + control.shaft_radius_mm)
     metrics = {
         "scenario": scenario.name,
         "ticks": n,
@@ -109,6 +122,7 @@ def simulate_set(
             _fixture_metrics(spec, tree, clearance[:, k], before[:, k], engaged[:, k], speed, control)
             for k, (spec, tree) in enumerate(zip(fixture_set.fixtures, fixture_set.trees))
         ],
+        **({} if shaft is None else {"shaft": shaft_metrics(shaft, nearest, control)}),
         **motion_metrics(trace, controller, config),
     }
     return SimResult(
@@ -126,6 +140,8 @@ def simulate_set(
         clearance,
         fixture_set.names,
         [asdict(s) for s in controller.fixture_switches],
+        None if shaft is None else trace.shaft_end_mm,
+        shaft,
     )
 
 
