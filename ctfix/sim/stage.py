@@ -41,6 +41,14 @@ class EvaluateConfig(Config):
     rate_hz: float = option(1000.0, "Control rate, Hz.", ge=1.0, le=100_000.0, aliases=("--rate",))
     seed: int = option(0, "Random seed of the scenario.")
     tool_radius_mm: float = option(0.0, "Burr radius, mm.", ge=0.0, le=20.0, aliases=("--tool-radius",))
+    shaft_length_mm: float = option(
+        0.0,
+        "Guarded shaft length behind the burr, mm (0: the tip alone; a fixture set's [tool] length wins).",
+        ge=0.0,
+        le=500.0,
+        aliases=("--shaft-length",),
+    )
+    shaft_radius_mm: float = option(0.0, "Shaft radius, mm.", ge=0.0, le=20.0, aliases=("--shaft-radius",))
     solver: str = option("daqp", "QP solver: daqp (exact active set) or osqp.", choices=SOLVERS)
     calibration_error_mm: float = option(
         0.0, "Length errors of the simulated robot against its model, mm.", ge=0.0, le=10.0
@@ -120,7 +128,13 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
         seed=config.seed,
         calibration_error_mm=config.calibration_error_mm,
     )
-    control = ControlConfig(rate_hz=config.rate_hz, tool_radius_mm=config.tool_radius_mm, solver=config.solver)
+    control = ControlConfig(
+        rate_hz=config.rate_hz,
+        tool_radius_mm=config.tool_radius_mm,
+        shaft_radius_mm=config.shaft_radius_mm,
+        shaft_length_mm=config.shaft_length_mm,
+        solver=config.solver,
+    )
     manifest = Manifest(stage="evaluate", parameters=asdict(config))
     if config.fixtures is not None:
         structures = inputs.get("structures")
