@@ -1,6 +1,9 @@
 """Full control tick (query + rows + QP) on meshes of 20k to 1.3M triangles, and the
 tick time against the number of active plane constraints, for both QP back ends.
 
+The whole tool (burr + 60 mm shaft) is timed beside the tip alone on the 1.3M-face
+mesh, the same pushes for both (target: p99 <= 1.5x tip-only).
+
 Each mesh runs the ``random`` scenario (pushes toward random faces, edges and vertices
 at up to 50 mm/s) at 1 kHz with the exact active-set back end (DAQP) and with OSQP in
 the same run. The plane sweep repeats the original report's experiment: K planes, all
@@ -8,7 +11,7 @@ within the travel box and all in the QP, timed per tick. Targets (DESIGN.md): p9
 250 us at 1M triangles (Li et al. IROS 2020: 180 Hz, 5.6 ms, at 989,376 triangles, a
 published figure, not rerun here); max penetration <= 0.05 mm.
 
-    .venv/bin/python benchmarks/bench_runtime.py [--quick]
+    .venv/bin/python benchmarks/bench_runtime.py [--quick] [--shaft-only]
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from ctfix.covtree import CovarianceTree  # noqa: E402
 from ctfix.fixtures import MultiPlane  # noqa: E402
 from ctfix.robot import MarkI  # noqa: E402
 from ctfix.sim.run import SimConfig, simulate  # noqa: E402
+from ctfix.sim.scenarios import make_scenario  # noqa: E402
 
 
 def mesh_rows(subdivisions, duration):
@@ -52,6 +56,22 @@ def mesh_rows(subdivisions, duration):
                 )
             )
     return rows
+
+
+def shaft_rows(subdivisions, duration, shaft_length_mm=60.0):
+    """Tip-only against burr + shaft ticks on one mesh, the same pushes for both.
+
+    The random scenario with sideways pushes on the handle (a shaft's), built once, so
+    the two runs differ only in the guarded tool.
+    """
+    tree = CovarianceTree.build(bumpy_sphere(subdivisions))
+    shaft = ControlConfig(tool_radius_mm=1.0, shaft_radius_mm=1.5, shaft_length_mm=shaft_length_mm)
+    scenario = make_scenario("random", tree, duration, np.random.default_rng(1), tool=shaft.tool)
+    out = {}
+    for label, control in (("tip only", ControlConfig(tool_radius_mm=1.0)), ("burr + shaft", shaft)):
+        m = simulate(tree, SimConfig(duration_s=duration, seed=1), control, scenario=scenario).metrics
+        out[label] = (m["tick_us"]["median"], m["tick_us"]["p99"], m["max_active_rows"], m.get("shaft"))
+    return tree.topology.n_faces, out
 
 
 def plane_sweep(counts, ticks):
@@ -85,6 +105,7 @@ def plane_sweep(counts, ticks):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--shaft-only", action="store_true", help="Only the whole-tool comparison.")
     args = parser.parse_args()
     subs = (5, 6) if args.quick else (5, 6, 7, 8)
     CovarianceTree.build(bumpy_sphere(2))
@@ -94,12 +115,22 @@ def main() -> None:
         f"{'faces':>9s} {'solver':>6s} {'median us':>10s} {'p99 us':>8s} {'max us':>8s} {'misses':>7s} "
         f"{'max pen mm':>11s} {'max rows':>8s}"
     )
-    rows = mesh_rows(subs, 2.0 if args.quick else 5.0)
+    rows = [] if args.shaft_only else mesh_rows(subs, 2.0 if args.quick else 5.0)
     for faces, solver, med, p99, mx, miss, pen, nrows in rows:
         print(f"{faces:9d} {solver:>6s} {med:10.1f} {p99:8.1f} {mx:8.0f} {miss:7d} {pen:11.5f} {nrows:8d}")
     by = {(f, s): p for f, s, _, p, *_ in rows}
     for faces in sorted({r[0] for r in rows}):
         print(f"  {faces:9d} faces: OSQP/DAQP p99 ratio {by[(faces, 'osqp')] / by[(faces, 'daqp')]:.2f}")
+    faces, shaft = shaft_rows(8, 2.0 if args.quick else 5.0)
+    print(f"\nwhole tool: {faces} faces, random scenario with sideways pushes, 1 kHz, DAQP")
+    print(f"{'tool':>13s} {'median us':>10s} {'p99 us':>8s} {'max rows':>8s} {'min shaft clearance mm':>23s}")
+    for label, (med, p99, nrows, sm) in shaft.items():
+        clear = "" if sm is None else f"{sm['min_clearance_mm']:23.4f}"
+        print(f"{label:>13s} {med:10.1f} {p99:8.1f} {nrows:8d} {clear}")
+    ratio = shaft["burr + shaft"][1] / shaft["tip only"][1]
+    print(f"  shaft / tip-only p99 ratio {ratio:.2f} (target <= 1.5)")
+    if args.shaft_only:
+        return
     print("\nplane sweep: tick time against active plane constraints")
     print(f"{'planes':>7s} {'solver':>6s} {'median us':>10s} {'p99 us':>9s} {'stops':>6s}")
     counts = (500, 1000, 2000) if args.quick else (500, 1000, 1500, 2000, 2500, 5000, 10000)
