@@ -22,7 +22,8 @@ def _options(command: str) -> dict:
     return {p.name: p for p in click_command.params if p.param_type_name == "option" and p.name not in NOT_KNOBS}
 
 
-def _printed_config() -> tuple[dict, str]:
+@pytest.fixture(scope="module")
+def printed_config() -> tuple[dict, str]:
     text = run_cli(
         "run", ROOT / "pipelines" / "default.toml", ROOT / "data" / "phantom_head.nii.gz", "--print-config", check=True
     ).stdout
@@ -30,8 +31,8 @@ def _printed_config() -> tuple[dict, str]:
 
 
 @pytest.mark.parametrize("stage", list(STAGES))
-def test_print_config_lists_every_option_of_the_stage_command(stage):
-    printed, text = _printed_config()
+def test_print_config_lists_every_option_of_the_stage_command(stage, printed_config):
+    printed, text = printed_config
     pipeline_file = tomllib.loads((ROOT / "pipelines" / "default.toml").read_text()).get(stage, {})
     options = _options(STAGES[stage].command)
     assert options, stage
