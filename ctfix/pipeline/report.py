@@ -1,7 +1,8 @@
 """Self-contained HTML reports: one page per run, an index page per batch.
 
 Images are embedded as data URIs and the styling is inline, so a page opens from disk in
-any browser with no server and no network. A small inline script marks, once the page
+any browser with no server and no network. The run report opens with an interactive 3D
+view (:mod:`ctfix.pipeline.view3d`, plotly.js inlined). A small inline script marks, once the page
 has loaded, how many of its images decoded (``<body data-images-ok="N/M">``), which the
 tests read back from headless Chromium.
 """
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import html
+import io
 import os
 from pathlib import Path
 
@@ -23,7 +25,7 @@ h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;margin-top:1.
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ddd;padding:3px 8px;text-align:left;
 font-size:.9em}th{background:#f4f4f4}img{max-width:100%;border:1px solid #ddd;margin:4px 0}
 .ok{color:#176f2c;font-weight:600}.failed{color:#b00020;font-weight:600}.grid{display:flex;flex-wrap:wrap;gap:8px}
-.grid img{max-width:32%}"""
+.grid img{max-width:32%}img.thumb{width:auto;max-width:160px;margin:0}"""
 SCRIPT = """window.addEventListener('load',function(){var im=document.images,n=0;
 for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0){n++;}}
 document.body.setAttribute('data-images-ok',n+'/'+im.length);});"""
@@ -117,39 +119,95 @@ def write_report(outdir: str | os.PathLike, title: str) -> Path:
     """Write ``outdir/report.html`` for a ``ctfix run`` folder: one section per stage
     that has finished, in the registry's order."""
     from ctfix.pipeline.stages import STAGES
+    from ctfix.pipeline.view3d import view3d_html
 
     outdir = Path(outdir)
     parts = [f"<h1>{html.escape(title)}</h1>"]
+    # The view first: it is what a reader explores; the figures and tables follow.
+    parts.append(view3d_html(outdir))
     for name, stage in STAGES.items():
         if (outdir / name / "manifest.json").exists():
             parts.append(_section(stage, outdir / name))
     return _write_page(outdir / "report.html", title, "".join(parts))
 
 
+THUMB_PX = 160
+# Click a column header to sort by it (numbers as numbers; a second click reverses).
+SORT_SCRIPT = """document.querySelectorAll('table.sortable th').forEach(function(th,col){
+th.style.cursor='pointer';th.addEventListener('click',function(){
+var tb=th.closest('table').tBodies[0],rows=Array.from(tb.rows),dir=th.dataset.dir==='asc'?-1:1;
+th.closest('tr').querySelectorAll('th').forEach(function(h){delete h.dataset.dir;});
+th.dataset.dir=dir===1?'asc':'desc';
+function key(r){var c=r.cells[col],v=c.dataset.sort!==undefined?c.dataset.sort:c.textContent;
+var n=parseFloat(v);return v!==''&&!isNaN(n)&&isFinite(v)?n:v.toLowerCase();}
+rows.sort(function(a,b){var x=key(a),y=key(b);
+if(typeof x!==typeof y){return (typeof x==='number'?-1:1)*dir;}return (x<y?-1:x>y?1:0)*dir;});
+rows.forEach(function(r){tb.appendChild(r);});});});"""
+
+
+def thumbnail_uri(run_dir: Path, width: int = THUMB_PX) -> str | None:
+    """A small PNG (data URI) of a run's mesh rendering, or None when the run has none."""
+    from PIL import Image
+
+    renders = sorted(Path(run_dir).glob("*/mesh.png"))
+    if not renders:
+        return None
+    with Image.open(renders[0]) as im:
+        im = im.convert("RGB")
+        im.thumbnail((width, width))
+        buf = io.BytesIO()
+        im.save(buf, format="PNG", optimize=True)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _cell(value) -> str:
+    """A table cell whose sort key is the raw number (the text is rounded)."""
+    if isinstance(value, bool) or value is None:
+        return f"<td>{'' if value is None else value}</td>"
+    if isinstance(value, (int, float)):
+        return f"<td data-sort='{value!r}'>{html.escape(_fmt(value))}</td>"
+    return f"<td>{html.escape(str(value))}</td>"
+
+
 def write_index(outdir: str | os.PathLike, records: list[dict]) -> Path:
-    """Write ``outdir/index.html`` for a batch: one row per scan, linking its report."""
+    """Write ``outdir/index.html`` for a batch: one row per scan with a thumbnail, its
+    status and the registry's summary columns, sortable by any column, linking its report."""
+    from ctfix.pipeline.stages import STAGES
+
     outdir = Path(outdir)
+    columns = [c for stage in STAGES.values() for c in stage.summary]
+    head = ["scan", "view", "status", "s", *columns, "error"]
     rows = []
     for r in records:
         link = Path(r["outdir"]) / "report.html"
         name = html.escape(Path(r["scan"]).name)
-        cell = f"<a href='{html.escape(os.path.relpath(link, outdir))}'>{name}</a>" if link.exists() else name
+        href = html.escape(os.path.relpath(link, outdir)) if link.exists() else None
+        cell = f"<a href='{href}'>{name}</a>" if href else name
+        thumb = thumbnail_uri(Path(r["outdir"])) if Path(r["outdir"]).is_dir() else None
+        image = f"<img class='thumb' alt='{name}' src='{thumb}'>" if thumb else ""
+        if image and href:
+            image = f"<a href='{href}'>{image}</a>"
         rows.append(
-            f"<tr><td>{cell}</td><td class='{r['status']}'>{r['status']}</td>"
-            f"<td>{_fmt(r.get('seconds'))}</td><td>{_fmt(r.get('faces'))}</td>"
-            f"<td>{_fmt(r.get('penetration_max_mm'))}</td><td>{html.escape(r.get('error') or '')}</td></tr>"
+            f"<tr><td data-sort='{name.lower()}'>{cell}</td><td data-sort=''>{image}</td>"
+            f"<td class='{html.escape(str(r['status']))}'>{html.escape(str(r['status']))}</td>"
+            + _cell(r.get("seconds"))
+            + "".join(_cell(r.get(c)) for c in columns)
+            + f"<td>{html.escape(r.get('error') or '')}</td></tr>"
         )
     body = (
-        "<h1>ctfix batch</h1><table><tr><th>scan</th><th>status</th><th>s</th><th>faces</th>"
-        "<th>max penetration mm</th><th>error</th></tr>" + "".join(rows) + "</table>"
+        "<h1>ctfix batch</h1><p>Click a column header to sort.</p><table class='sortable'><thead><tr>"
+        + "".join(f"<th>{html.escape(h)}</th>" for h in head)
+        + "</tr></thead><tbody>"
+        + "".join(rows)
+        + "</tbody></table>"
     )
-    return _write_page(outdir / "index.html", "ctfix batch", body)
+    return _write_page(outdir / "index.html", "ctfix batch", body, SORT_SCRIPT)
 
 
-def _write_page(path: Path, title: str, body: str) -> Path:
+def _write_page(path: Path, title: str, body: str, script: str = "") -> Path:
     page = (
         f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-        f"<style>{STYLE}</style></head><body>{body}<script>{SCRIPT}</script></body></html>\n"
+        f"<style>{STYLE}</style></head><body>{body}<script>{SCRIPT}{script}</script></body></html>\n"
     )
     with atomic_file(path) as tmp:
         tmp.write_text(page)

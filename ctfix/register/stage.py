@@ -17,6 +17,7 @@ from ctfix.manifest import Manifest
 from ctfix.mesh import apply_transform, load_mesh
 from ctfix.mesh.topology import half_edges_paired, signed_volume
 from ctfix.register.io import read_fiducials, read_points, write_ply
+from ctfix.register.markups import write_markups
 from ctfix.register.register import METHODS, Registration, register
 from ctfix.register.scan import ScanConfig, outer_surface, scan_from_config, write_scan
 from ctfix.register.transform import save_itk_tfm, save_json
@@ -97,7 +98,9 @@ def run_register(
     """Register a point file to a mesh file and write every output into ``outdir``.
 
     Writes ``T_mesh_from_points.json``, ``T_mesh_from_points.tfm`` (ITK, for 3D Slicer),
-    ``registered_points.ply``, ``residuals.png`` and ``manifest.json``. A failed
+    ``registered_points.ply``, ``residuals.png`` and ``manifest.json``, and 3D Slicer
+    markups: ``registered_points.mrk.json``, ``digitizer_points.mrk.json`` and, with
+    fiducials, ``fiducials_mesh.mrk.json`` and ``fiducials_points.mrk.json``. A failed
     registration writes only ``manifest.json`` and ``residuals.png`` (with the verdict),
     unless ``allow_poor``: its transform must not reach the runtime.
 
@@ -142,17 +145,31 @@ def run_register(
     manifest.warnings.extend([] if reg.passed else [f"registration failed: {r}" for r in reg.reasons])
     with staged_dir(outdir) as tmp:
         write_residual_plot(reg, tmp / "residuals.png")
+        # The same points and fiducials as 3D Slicer markups (LPS), to drag into Slicer.
+        markups = {"digitizer_points": "digitizer_points.mrk.json"}
+        write_markups(cloud.points, tmp / markups["digitizer_points"], name="digitizer")
+        if fm is not None:
+            markups["fiducials_mesh"] = "fiducials_mesh.mrk.json"
+            markups["fiducials_points"] = "fiducials_points.mrk.json"
+            write_markups(fm, tmp / markups["fiducials_mesh"], name="fiducials_mesh")
+            write_markups(fp, tmp / markups["fiducials_points"], name="fiducials_points")
         if reg.passed or allow_poor:
             extra = {"passed": reg.passed, "method": reg.method, "residual_rms_mm": reg.rms_mm}
             save_json(reg.T_mesh_from_points, tmp / "T_mesh_from_points.json", extra=extra)
             save_itk_tfm(reg.T_mesh_from_points, tmp / "T_mesh_from_points.tfm")
-            write_ply(apply_transform(reg.T_mesh_from_points, cloud.points), tmp / "registered_points.ply")
+            registered = apply_transform(reg.T_mesh_from_points, cloud.points)
+            write_ply(registered, tmp / "registered_points.ply")
+            markups["registered_points"] = "registered_points.mrk.json"
+            # The signed residual per point, shown in Slicer's point table (and the report's 3D view).
+            residuals = [f"residual {r:+.4f} mm" for r in np.asarray(reg.residuals_mm, float)]
+            write_markups(registered, tmp / markups["registered_points"], name="registered", descriptions=residuals)
             manifest.outputs = {
                 "transform": "T_mesh_from_points.json",
                 "itk": "T_mesh_from_points.tfm",
                 "points": "registered_points.ply",
                 "residuals": "residuals.png",
             }
+        manifest.outputs["markups"] = markups
         manifest.write(tmp / "manifest.json")
     return reg, manifest
 

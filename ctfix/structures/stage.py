@@ -1,7 +1,8 @@
 """The structures stage: a segmentation in, one closed mesh per structure out.
 
 Writes ``<name>.stl``, ``<name>.ply``, ``qa/<name>.png``, ``structures.json`` and
-``manifest.json`` into the output folder, all staged and moved into place only when every
+``manifest.json`` into the output folder (and, for a label map or TotalSegmentator input,
+``structures.seg.nrrd``, which 3D Slicer opens as a segmentation), all staged and moved into place only when every
 structure succeeded. With a CT, the segmentation's patient geometry is checked against
 it first: disjoint extents are refused; the meshes are made on the segmentation's own
 grid either way, and the manifest records whether the two grids are the same.
@@ -26,6 +27,7 @@ from ctfix.structures.meshing import MeshParams, structure_mesh
 from ctfix.structures.model import Segmentation, file_stems, grid_corners_lps_mm
 from ctfix.structures.qa import write_structure_qa
 from ctfix.structures.readers import read_segmentation
+from ctfix.structures.slicer import write_seg_nrrd
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,36 @@ def compare_geometry(seg: Segmentation, ct_affine: np.ndarray, ct_shape_zyx, seg
         "ct_extent_lps_mm": ct_box,
         "structures_outside_ct": outside,
     }
+
+
+class _FullGridMasks:
+    """The structures' masks on the whole segmentation grid, made one at a time as read.
+
+    A TotalSegmentator run has over a hundred structures: a full-grid mask each, all at
+    once, would take gigabytes; :func:`write_seg_nrrd` needs only one at a time.
+    """
+
+    def __init__(self, seg: Segmentation):
+        self.seg = seg
+
+    def __len__(self) -> int:
+        return len(self.seg.structures)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        s = self.seg.structures[k]  # IndexError past the end ends iteration
+        full = np.zeros(self.seg.shape_zyx, bool)
+        i, j, kk = s.offset_ijk
+        nz, ny, nx = s.mask.shape
+        full[kk : kk + nz, j : j + ny, i : i + nx] = s.mask
+        return full
+
+
+# Slicer's default segment colours, for structures whose source gives none.
+_PALETTE = ((0.5, 0.68, 0.5), (0.94, 0.84, 0.57), (0.69, 0.48, 0.39), (0.44, 0.72, 0.8), (0.85, 0.4, 0.4))
+
+
+def _colors(structures) -> list:
+    return [s.color if s.color is not None else _PALETTE[k % len(_PALETTE)] for k, s in enumerate(structures)]
 
 
 def _record(structure, stem: str, stats: dict, mesh: Mesh) -> dict:
@@ -236,12 +268,19 @@ def run_structures(
             "structures": records,
         }
         (tmp / "structures.json").write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False) + "\n")
+        seg_nrrd = None
+        if seg.format != "seg.nrrd":  # a .seg.nrrd input is itself what Slicer opens
+            seg_nrrd = "structures.seg.nrrd"
+            with manifest.timer("write"):
+                write_seg_nrrd(tmp / seg_nrrd, _FullGridMasks(seg), seg.names, seg.affine, _colors(seg.structures))
         manifest.metrics = {"segmentation": summary["segmentation"], "geometry": geometry, "structures": stats_by_name}
         manifest.outputs = {
             "structures_json": "structures.json",
             "meshes": {r["name"]: {"stl": r["stl"], "ply": r["ply"], "sha256": r["mesh_sha256"]} for r in records},
             "qa": [r["qa"] for r in records],
         }
+        if seg_nrrd is not None:
+            manifest.outputs["seg_nrrd"] = seg_nrrd
         manifest.write(tmp / "manifest.json")
     return {**jsonable(summary), "manifest": manifest.to_dict()}
 
