@@ -27,9 +27,6 @@ def quiet_libraries() -> None:
     warnings.simplefilter("ignore")
     for name in ("pydicom", "trimesh", "numba", "nibabel", "distributed"):
         logging.getLogger(name).setLevel(logging.CRITICAL)
-    open3d = sys.modules.get("open3d")  # imported with the stages; its C++ logger prints colour-coded warnings
-    if open3d is not None:
-        open3d.utility.set_verbosity_level(open3d.utility.VerbosityLevel.Error)
 
 
 def fail(message: str, code: int = 2) -> None:

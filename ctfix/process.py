@@ -24,3 +24,16 @@ def retain_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
     except (OSError, AttributeError):
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, threshold_bytes)) and bool(mallopt(_M_TRIM_THRESHOLD, threshold_bytes))
+
+
+def open3d():
+    """Open3D, imported on first use (it costs about a second), its console logger set to
+    errors only: its colour-coded warnings (e.g. "voxel_size is too small") would reach the
+    user's terminal, and ctfix reports what matters itself. ``CTFIX_DEBUG=1`` keeps them."""
+    import os
+
+    import open3d as o3d
+
+    if not os.environ.get("CTFIX_DEBUG"):
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d

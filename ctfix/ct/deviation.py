@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 
 from ctfix.mesh import Mesh
 from ctfix.mesh.sampling import surface_samples
+from ctfix.process import open3d
 
 
 class DistanceField:
@@ -19,8 +19,11 @@ class DistanceField:
     """
 
     def __init__(self, meshes):
+        o3d = open3d()
+
         if isinstance(meshes, Mesh):
             meshes = [meshes]
+        self._tensor = o3d.core.Tensor
         self.scene = o3d.t.geometry.RaycastingScene()
         # Open3D works in float32: measure relative to a centre to keep precision.
         self.center = np.mean(np.vstack([m.vertices for m in meshes]), axis=0)
@@ -32,8 +35,8 @@ class DistanceField:
                 o3d.core.Tensor.from_numpy(np.ascontiguousarray(m.faces, np.uint32)),
             )
 
-    def _query(self, points_lps_mm: np.ndarray) -> o3d.core.Tensor:
-        return o3d.core.Tensor((np.asarray(points_lps_mm) - self.center).astype(np.float32))
+    def _query(self, points_lps_mm: np.ndarray):
+        return self._tensor((np.asarray(points_lps_mm) - self.center).astype(np.float32))
 
     def distance(self, points_lps_mm: np.ndarray) -> np.ndarray:
         return self.scene.compute_distance(self._query(points_lps_mm)).numpy().astype(np.float64)

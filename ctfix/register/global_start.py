@@ -12,6 +12,7 @@ import numpy as np
 
 from ctfix.covtree import CovarianceTree
 from ctfix.mesh import apply_transform
+from ctfix.process import open3d
 from ctfix.register.icp import ICPParams, icp, signed_residuals
 from ctfix.register.transform import from_rt
 
@@ -44,7 +45,7 @@ def robust_score(tree: CovarianceTree, points: np.ndarray, T: np.ndarray, scale_
 
 def fpfh_candidate(tree: CovarianceTree, points: np.ndarray, seed: int = 0) -> np.ndarray | None:
     """Open3D FPFH + RANSAC initial ``T_mesh_from_points``, or None when it finds none."""
-    import open3d as o3d
+    o3d = open3d()
 
     from ctfix.mesh.sampling import surface_samples
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from ctfix.atomic import atomic_file
 from ctfix.errors import InputError
+from ctfix.process import open3d
 
 POINT_SUFFIXES = (".ply", ".pcd", ".xyz", ".csv", ".txt", ".pts")
 
@@ -62,7 +63,7 @@ def read_points(path: str | os.PathLike) -> PointCloud:
         raise InputError(path, f"not a point cloud file (expected one of {', '.join(POINT_SUFFIXES)})")
     normals = None
     if suffix in (".ply", ".pcd"):
-        import open3d as o3d
+        o3d = open3d()
 
         cloud = o3d.io.read_point_cloud(str(path))
         points = np.asarray(cloud.points, float)

@@ -21,6 +21,7 @@ from ctfix.atomic import atomic_file
 from ctfix.config import Config, option
 from ctfix.mesh import Mesh, apply_transform, face_normals, triangle_normals
 from ctfix.mesh.sampling import sample_faces
+from ctfix.process import open3d
 from ctfix.register.io import write_fiducials_csv, write_ply
 from ctfix.register.transform import from_rt, rotation_about, save_json
 
@@ -219,7 +220,7 @@ def outer_faces(mesh: Mesh) -> np.ndarray:
     phantom's shell. If almost nothing would be left (an inside-out or very open mesh),
     every face is kept.
     """
-    import open3d as o3d
+    o3d = open3d()
 
     tri = mesh.vertices[mesh.faces]
     normal = triangle_normals(tri)
