@@ -1,6 +1,7 @@
 """The run report's 3D view in a real browser, the batch index, and the 3D Slicer files."""
 
 import base64
+import fcntl
 import json
 import os
 import re
@@ -33,8 +34,11 @@ class DevTools:
         self._r, from_child_w = os.pipe()
 
         def wire():  # in the child: Chromium reads commands on fd 3 and answers on fd 4
-            os.dup2(to_child_r, 3)
-            os.dup2(from_child_w, 4)
+            # Lift both ends above 4 first: either may itself be fd 3 or 4.
+            high_r = fcntl.fcntl(to_child_r, fcntl.F_DUPFD, 10)
+            high_w = fcntl.fcntl(from_child_w, fcntl.F_DUPFD, 10)
+            os.dup2(high_r, 3)  # dup2 makes them inheritable; every other pipe end is close-on-exec
+            os.dup2(high_w, 4)
 
         args = [
             exe,
@@ -55,7 +59,7 @@ class DevTools:
             "about:blank",
         ]
         self.proc = subprocess.Popen(
-            args, pass_fds=(3, 4), preexec_fn=wire, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+            args, close_fds=False, preexec_fn=wire, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
         )
         os.close(to_child_r)
         os.close(from_child_w)

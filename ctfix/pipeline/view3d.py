@@ -175,7 +175,9 @@ def build_figure(outdir: str | Path) -> tuple[dict | None, list[str]]:
 
             points, residuals = read_points(ply).points, None
         colour = residuals if residuals is not None else "#1f77b4"
-        lim = float(np.abs(residuals).max()) if residuals is not None and len(residuals) else 1.0
+        # Scale to the bulk of the points: a few outliers (tens of mm) would wash out the rest;
+        # they show at the scale's ends.
+        lim = float(max(2.0 * np.percentile(np.abs(residuals), 90), 0.05)) if residuals is not None else 1.0
         traces.append(
             {
                 "type": "scatter3d",
