@@ -71,7 +71,10 @@ def with_config(**configs: type):
             for f in cli_fields(cls):
                 base, optional = field_type(cls, f.name)
                 spec = spec_of(f)
-                default = typer.Option(f.default, option_name(f.name), *spec.aliases, help=_help(spec))
+                names = [option_name(f.name), *spec.aliases]
+                if base is bool:  # both spellings, so a default of true can be turned off
+                    names = [f"{n}/--no-{n[2:]}" for n in names]
+                default = typer.Option(f.default, *names, help=_help(spec))
                 annotation = Optional[base] if optional else base  # noqa: UP045 - typer reads Optional
                 added.append(
                     inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation)

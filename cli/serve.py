@@ -26,7 +26,10 @@ def serve(
     igtl_host: str = typer.Option("127.0.0.1", "--igtl-host", help="Interface 3D Slicer connects to."),
     igtl_rate_hz: float = typer.Option(30.0, "--igtl-rate-hz", min=1.0, max=1000.0, help="Slicer stream rate, Hz."),
     tool_radius: float = typer.Option(
-        0.0, "--tool-radius", min=0.0, help="Burr radius, mm (for a fixture set: instead of its [tool] radius)."
+        0.0,
+        "--tool-radius",
+        min=0.0,
+        help="Burr radius, mm (for a fixture set: instead of its tool's).",
     ),
     rate: float = typer.Option(
         1000.0, "--rate", min=10.0, help="Control rate, Hz (each request's dt is honoured; see docs/service.md)."

@@ -111,36 +111,46 @@ def scan_dicom_folder(folder: str | os.PathLike, skip_unreadable: bool = False) 
             else:
                 skipped.append(f"{path.name}: not DICOM")
             continue
-        sop_class = ds.get("SOPClassUID") or getattr(ds, "file_meta", {}).get("MediaStorageSOPClassUID")
-        if magic and (sop_class is None or len(ds) == 0):
-            unreadable(path, "corrupt DICOM file (no SOP class; header unreadable)")
-            continue
-        if int(ds.get("NumberOfFrames", 1) or 1) > 1:
-            raise InputError(
-                path,
-                "multi-frame (enhanced) DICOM is not supported yet; convert it to NIfTI "
-                "(e.g. with dcm2niix) and pass that file",
-            )
-        if "Rows" not in ds or "ImagePositionPatient" not in ds or "SeriesInstanceUID" not in ds:
-            if "Image Storage" in getattr(sop_class, "name", ""):
-                # An image object without its geometry: a header cut short, not a report.
-                unreadable(path, "truncated or corrupt DICOM image header (no Rows/ImagePositionPatient/series)")
-            else:
-                skipped.append(f"{path.name}: not a DICOM image slice")
-            continue
-        uid = str(ds.SeriesInstanceUID)
-        series = by_uid.setdefault(
-            uid,
-            DicomSeries(
-                uid,
-                description=str(ds.get("SeriesDescription", "")),
-                modality=str(ds.get("Modality", "")),
-                rows=int(ds.Rows),
-                columns=int(ds.Columns),
-            ),
-        )
-        series.files.append(path)
+        try:
+            _add_slice(path, ds, magic, by_uid, skipped, unreadable)
+        except InputError:
+            raise
+        except Exception as exc:  # pydicom parses values lazily: a corrupt one raises, of many types, on access
+            unreadable(path, f"corrupt DICOM header ({type(exc).__name__}: {exc})")
     return sorted(by_uid.values(), key=lambda s: -s.n_slices), skipped
+
+
+def _add_slice(path: Path, ds, magic: bool, by_uid: dict, skipped: list, unreadable) -> None:
+    """File ``ds`` under its series in ``by_uid``, or note why it is not an image slice."""
+    sop_class = ds.get("SOPClassUID") or getattr(ds, "file_meta", {}).get("MediaStorageSOPClassUID")
+    if magic and (sop_class is None or len(ds) == 0):
+        unreadable(path, "corrupt DICOM file (no SOP class; header unreadable)")
+        return
+    if int(ds.get("NumberOfFrames", 1) or 1) > 1:
+        raise InputError(
+            path,
+            "multi-frame (enhanced) DICOM is not supported yet; convert it to NIfTI "
+            "(e.g. with dcm2niix) and pass that file",
+        )
+    if "Rows" not in ds or "ImagePositionPatient" not in ds or "SeriesInstanceUID" not in ds:
+        if "Image Storage" in getattr(sop_class, "name", ""):
+            # An image object without its geometry: a header cut short, not a report.
+            unreadable(path, "truncated or corrupt DICOM image header (no Rows/ImagePositionPatient/series)")
+        else:
+            skipped.append(f"{path.name}: not a DICOM image slice")
+        return
+    uid = str(ds.SeriesInstanceUID)
+    series = by_uid.setdefault(
+        uid,
+        DicomSeries(
+            uid,
+            description=str(ds.get("SeriesDescription", "")),
+            modality=str(ds.get("Modality", "")),
+            rows=int(ds.Rows),
+            columns=int(ds.Columns),
+        ),
+    )
+    series.files.append(path)
 
 
 def _select_series(folder: Path, series: list[DicomSeries], series_uid: str | None, warnings: list[str]) -> DicomSeries:
@@ -245,15 +255,20 @@ def _read_slice_geometry(files: list[Path]) -> tuple[list[Path], SliceGeometry, 
             "two acquisitions or repeated slices in one series",
         )
     geometry = SliceGeometry(row_cos, col_cos, normal, np.array([col_spacing, row_spacing]), positions[order])
-    meta = {
-        "series_uid": str(first.SeriesInstanceUID),
-        "series_description": str(first.get("SeriesDescription", "")),
-        "manufacturer": str(first.get("Manufacturer", "")),
-        "modality": str(first.get("Modality", "")),
-        "slice_thickness_mm": _optional_float(files[0], first, "SliceThickness"),
-        "gantry_tilt_tag_deg": _optional_float(files[0], first, "GantryDetectorTilt"),
-        "transfer_syntax": str(getattr(first.file_meta, "TransferSyntaxUID", "")),
-    }
+    try:
+        meta = {
+            "series_uid": str(first.SeriesInstanceUID),
+            "series_description": str(first.get("SeriesDescription", "")),
+            "manufacturer": str(first.get("Manufacturer", "")),
+            "modality": str(first.get("Modality", "")),
+            "slice_thickness_mm": _optional_float(files[0], first, "SliceThickness"),
+            "gantry_tilt_tag_deg": _optional_float(files[0], first, "GantryDetectorTilt"),
+            "transfer_syntax": str(getattr(first.file_meta, "TransferSyntaxUID", "")),
+        }
+    except InputError:
+        raise
+    except Exception as exc:  # as in _slice_numbers
+        raise InputError(files[0], f"unreadable DICOM header ({type(exc).__name__}: {exc})") from None
     return [files[i] for i in order], geometry, meta
 
 
@@ -277,7 +292,7 @@ def _slice_numbers(path: Path, ds) -> tuple:
             np.asarray(ds.PixelSpacing, np.float64).reshape(2),
             np.asarray(ds.ImagePositionPatient, np.float64).reshape(3),
         )
-    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+    except Exception as exc:  # pydicom parses values lazily: a corrupt one raises, of many types, on access
         raise InputError(path, f"unreadable DICOM geometry ({type(exc).__name__}: {exc})") from None
     if not all(np.isfinite(a).all() for a in numbers[2:]) or (numbers[3] <= 0).any() or min(numbers[:2]) < 1:
         raise InputError(path, "DICOM geometry is not finite or not positive (orientation, spacing, position, size)")
@@ -289,7 +304,7 @@ def _optional_float(path: Path, ds, tag: str) -> float | None:
         return None
     try:
         value = float(ds.get(tag))
-    except (TypeError, ValueError) as exc:
+    except Exception as exc:  # as in _slice_numbers
         raise InputError(path, f"unreadable DICOM {tag} ({exc})") from None
     return value if np.isfinite(value) else None
 

@@ -83,12 +83,21 @@ def render_mesh_png(mesh_path: Path, png_path: Path, max_faces: int = 20000) -> 
 
 
 def _metrics_tables(metrics: dict) -> str:
-    """Top-level figures in one table, each group of figures (a dict) in its own."""
+    """Top-level figures in one table, each group of figures (a dict) in its own, and each
+    list of records (e.g. one per fixture) as a table with a row per record."""
     scalars = {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}
     parts = [_table(scalars)] if scalars else []
     for key, value in metrics.items():
         if isinstance(value, dict) and value:
             parts.append(f"<h3>{html.escape(str(key))}</h3>" + _table(value))
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            columns = list(dict.fromkeys(k for v in value for k, x in v.items() if not isinstance(x, (dict, list))))
+            head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
+            rows = "".join(
+                "<tr>" + "".join(f"<td>{html.escape(_fmt(v.get(c, '')))}</td>" for c in columns) + "</tr>"
+                for v in value
+            )
+            parts.append(f"<h3>{html.escape(str(key))}</h3><table><tr>{head}</tr>{rows}</table>")
     return "".join(parts)
 
 

@@ -13,11 +13,12 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Callable
 
 from ctfix.atomic import atomic_file
+from ctfix.config import spec_of
 from ctfix.errors import InputError
 from ctfix.manifest import read_manifest, sha256_path
 from ctfix.pipeline.schema import Pipeline
@@ -45,6 +46,17 @@ def stage_key(stage: str, params, inputs: dict[str, str]) -> str:
         default=str,
     )
     return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _named_files(config) -> dict[str, str]:
+    """SHA-256 of the files a config names (a fixture set, fiducials): editing one in place
+    must rerun the stage, not only naming another."""
+    named = {}
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if spec_of(f).path and value is not None and Path(value).is_file():
+            named[f"file:{f.name}"] = sha256_path(value)
+    return named
 
 
 def _is_done(folder: Path, stage: Stage, key: str) -> bool:
@@ -112,6 +124,7 @@ def run_pipeline(
         stage, folder = STAGES[name], outdir / name
         inputs = {a: artefacts.get(a) for a in (*stage.inputs, *stage.optional)}
         hashes = {a: sha256_path(p) if p is not None else "none" for a, p in inputs.items()}
+        hashes.update(_named_files(pipeline.configs[name]))
         key = stage_key(name, pipeline.configs[name], hashes)
         t0 = time.perf_counter()
         if not force and _is_done(folder, stage, key):

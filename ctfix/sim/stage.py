@@ -14,10 +14,10 @@ from ctfix.config import Config, option
 from ctfix.control import ControlConfig
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
-from ctfix.fixtures.mesh import fixture_refusal
+from ctfix.fixtures.mesh import fixture_refusal, scale_refusal
 from ctfix.fixtures.set import load_fixture_set
 from ctfix.manifest import Manifest
-from ctfix.mesh import Mesh, load_mesh
+from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
 from ctfix.sim.run import SimConfig, simulate, write_outputs
 from ctfix.sim.scenarios import SCENARIOS
@@ -27,9 +27,6 @@ from ctfix.stage import Stage
 
 # Beyond this a run is a mistake (hours of simulated time), not a test.
 MAX_TICKS = 10_000_000
-# A fixture mesh is anatomy in millimetres: smaller than this it is likely in metres,
-# farther out than this from the origin its coordinates are garbage.
-MIN_EXTENT_MM, MAX_COORDINATE_MM = 2.0, 1e5
 
 
 @dataclass(frozen=True)
@@ -64,24 +61,6 @@ class EvaluateConfig(Config):
             raise ValueError(f"duration_s x rate_hz = {ticks:,.0f} ticks, more than {MAX_TICKS:,}")
 
 
-def check_millimetres(mesh: Mesh, source) -> None:
-    """Refuse a fixture mesh whose size or place says it is not anatomy in millimetres.
-
-    Raises
-    ------
-    InputError
-        Smaller than ``MIN_EXTENT_MM`` across (in metres?) or coordinates beyond
-        ``MAX_COORDINATE_MM``.
-    """
-    v = mesh.vertices
-    reach = float(np.abs(v).max())
-    if reach > MAX_COORDINATE_MM:
-        raise InputError(source, f"mesh coordinates reach {reach:.3g} mm, beyond {MAX_COORDINATE_MM:g} mm")
-    extent = float(np.ptp(v, axis=0).max())
-    if extent < MIN_EXTENT_MM:
-        raise InputError(source, f"mesh is {extent:.3g} mm across: fixtures need millimetres (is it in metres?)")
-
-
 def load_fixture_tree(path: str | os.PathLike) -> CovarianceTree:
     """A tree ``.npz`` (it embeds its mesh), or a mesh file whose tree is built here.
 
@@ -94,10 +73,12 @@ def load_fixture_tree(path: str | os.PathLike) -> CovarianceTree:
     path = Path(path)
     if path.suffix.lower() == ".npz":
         tree = CovarianceTree.load(path)
-        check_millimetres(tree.mesh, path)
     else:
         mesh = load_mesh(path)
-        check_millimetres(mesh, path)
+        # Before the build: far out, float32 files merge vertices and the mesh only looks open.
+        scale = scale_refusal(mesh.vertices)
+        if scale:
+            raise InputError(path, scale)
         tree = CovarianceTree.build(mesh, source=path)
     refusal = fixture_refusal(tree)
     if refusal:
