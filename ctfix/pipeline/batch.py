@@ -1,25 +1,40 @@
 """Batch runs: find the scans in a folder tree, run the pipeline on each, summarise.
 
-Each scan runs in its own process: a local process pool by default, or the workers of an
-existing Dask distributed cluster (the same function submitted through a
-``dask.distributed.Client``). A failing scan becomes a ``failed`` record with its
-one-line error; the others go on. Stage keys make a rerun skip what is finished.
+Each scan runs in its own process: one spawned for it on this machine (at most
+``workers`` at once), or a task on the workers of an existing Dask distributed cluster.
+Any failure of a scan (an error in the pipeline, its process killed, as the kernel's OOM
+killer does, or past its deadline) is that scan's ``failed`` record with a one-line
+reason, and the others go on. The summary is rewritten after every finished scan, so a
+batch that is itself killed loses nothing finished, and stage keys make a rerun skip
+what is finished. A lock keeps two batches out of one output folder.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
+import hashlib
 import io
 import json
+import math
+import multiprocessing
 import os
+import shutil
+import signal
+import tempfile
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
+import uuid
+from collections import Counter, deque
+from itertools import count
+from multiprocessing.connection import wait as wait_ready
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator, NamedTuple
 
 from ctfix.atomic import atomic_file
 from ctfix.ct.image_file import is_image_file
+from ctfix.errors import InputError
 from ctfix.manifest import read_manifest
 from ctfix.pipeline.stages import STAGES
 from ctfix.stage import metric
@@ -33,6 +48,18 @@ SUMMARY_FIELDS = (
     *(column for stage in STAGES.values() for column in stage.summary),
     "outdir",
 )
+LOCK_NAME = ".ctfix-batch.lock"
+IMAGE_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
+TERMINATE_GRACE_S = 5.0  # after SIGTERM, before SIGKILL
+
+
+class Job(NamedTuple):
+    """One scan of a batch, as its worker receives it (all paths absolute)."""
+
+    pipeline: str
+    overrides: list[str]
+    scan: str
+    outdir: str
 
 
 def find_scans(root: str | os.PathLike) -> list[Path]:
@@ -55,18 +82,40 @@ def find_scans(root: str | os.PathLike) -> list[Path]:
     return sorted(scans)
 
 
-def _scan_outdir(root: Path, scan: Path, outdir: Path) -> Path:
-    rel = scan.relative_to(root) if scan != root else Path(scan.name)
-    name = "__".join(rel.parts)
-    for suffix in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd"):
-        if name.lower().endswith(suffix):
-            name = name[: -len(suffix)]
-            break
-    return outdir / name
+def scan_folder_names(root: str | os.PathLike, scans: list[Path]) -> list[str]:
+    """The output subfolder name of each scan, unique within the batch and the same on
+    every run.
+
+    A name is the scan's path relative to ``root`` with its parts joined by ``__`` and
+    the image suffix dropped. Scans whose names would clash (``scan.nii`` and
+    ``scan.nii.gz``, ``a/b.nii`` and ``a__b.nii``, or names that differ only in case,
+    which a case-insensitive file system merges) each get ``-`` and 8 hex digits of a
+    hash of their relative path appended, as does a name that is one of the batch's own
+    files (``summary.json``, ``summary.csv``, ``index.html``).
+    """
+    root = Path(root)
+    rels = [(s.relative_to(root) if s != root else Path(s.name)).as_posix() for s in scans]
+    names = []
+    for rel in rels:
+        name = rel.replace("/", "__")
+        suffix = next((x for x in IMAGE_SUFFIXES if name.lower().endswith(x)), "")
+        names.append(name[: len(name) - len(suffix)] or name)
+    reserved = {name.casefold() for name in ("summary.json", "summary.csv", "index.html", LOCK_NAME)}
+    attempt = 0
+    while True:
+        seen = Counter(name.casefold() for name in names)
+        clashing = [i for i, name in enumerate(names) if seen[name.casefold()] > 1 or name.casefold() in reserved]
+        if not clashing:
+            return names
+        for i in clashing:
+            # The attempt number in the hash makes every round change the names, so
+            # even a clash of two hashes' first digits ends.
+            names[i] += "-" + hashlib.sha256(f"{attempt}:{rels[i]}".encode()).hexdigest()[:8]
+        attempt += 1
 
 
 def run_one(pipeline_path: str, overrides: list[str], scan: str, outdir: str) -> dict:
-    """Run one scan; never raises: errors become a ``failed`` record."""
+    """Run one scan in this process; never raises: errors become a ``failed`` record."""
     from ctfix.pipeline.run import run_pipeline
     from ctfix.pipeline.schema import load_pipeline
 
@@ -77,9 +126,23 @@ def run_one(pipeline_path: str, overrides: list[str], scan: str, outdir: str) ->
         record["stages_run"] = sum(v["status"] == "ran" for v in report.values())
         record.update(_figures(Path(outdir)))
     except Exception as exc:  # a bad scan must not stop the batch; its error is the record
-        record.update(status="failed", error=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        return _failed(Job(pipeline_path, overrides, scan, outdir), _first_line(exc), time.perf_counter() - t0)
     record["seconds"] = round(time.perf_counter() - t0, 3)
     return record
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def _failed(job: Job, reason: str, seconds: float) -> dict:
+    return {
+        "scan": job.scan,
+        "status": "failed",
+        "error": reason,
+        "outdir": job.outdir,
+        "seconds": round(seconds, 3),
+    }
 
 
 def _figures(outdir: Path) -> dict:
@@ -91,6 +154,177 @@ def _figures(outdir: Path) -> dict:
     }
 
 
+@contextlib.contextmanager
+def batch_lock(outdir: str | os.PathLike) -> Iterator[None]:
+    """Hold the output folder's batch lock for the block.
+
+    The lock is an ``fcntl.flock`` on ``outdir/.ctfix-batch.lock``, a file that names the
+    holder's pid. The kernel releases it when the holder exits, however it exits, so a
+    lock file left by a dead process blocks no one.
+
+    Raises
+    ------
+    ctfix.errors.InputError
+        Another process holds the lock; the message names its pid.
+    """
+    outdir = Path(outdir)
+    fd = os.open(outdir / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise InputError(outdir, f"another ctfix batch (pid {holder}) is writing to this folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _scan_process(job: Job, record_path: str) -> None:
+    """Body of a scan's spawned process: run the scan, leave its record in ``record_path``."""
+    # Ctrl-C reaches the whole process group; the batch stops its scans itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _exit_with_parent()
+    record = run_one(*job)
+    with atomic_file(record_path) as tmp:
+        tmp.write_text(json.dumps(record, default=str))
+
+
+def _exit_with_parent() -> None:
+    """End this process when the batch that spawned it dies.
+
+    A killed batch's lock dies with it; a scan left running would then write into the
+    folder of the next run that took the lock."""
+    parent = multiprocessing.parent_process()
+
+    def watch() -> None:
+        wait_ready([parent.sentinel])  # ready when the parent's end of the pipe closes
+        os._exit(1)
+
+    threading.Thread(target=watch, name="ctfix-exit-with-parent", daemon=True).start()
+
+
+class _LocalScans:
+    """One spawned process per scan (a fresh interpreter: a crash or leak stays with its
+    scan), which writes its record as JSON to a file the batch reads once it exits."""
+
+    def __init__(self, workers: int, records: Path):
+        self.workers = workers
+        self.records = records
+        self.context = multiprocessing.get_context("spawn")
+        self.numbers = count()
+        self.files: dict = {}
+
+    def capacity(self) -> int:
+        return self.workers
+
+    def start(self, job: Job):
+        path = self.records / f"{next(self.numbers)}.json"
+        proc = self.context.Process(target=_scan_process, args=(job, str(path)), name=Path(job.outdir).name)
+        proc.start()
+        self.files[proc] = path
+        return proc
+
+    def wait(self, procs: list, timeout: float) -> list:
+        ready = set(wait_ready([p.sentinel for p in procs], timeout))
+        return [p for p in procs if p.sentinel in ready]
+
+    def result(self, proc, job: Job, seconds: float) -> dict:
+        proc.join()
+        path, code = self.files.pop(proc), proc.exitcode
+        proc.close()
+        if path.exists():  # the scan finished, even if its process was killed on its way out
+            return json.loads(path.read_text())
+        if code < 0:
+            return _failed(job, f"worker died (signal {-code})", seconds)
+        return _failed(job, f"worker exited with code {code} before reporting", seconds)
+
+    def stop(self, proc) -> None:
+        proc.terminate()
+        proc.join(TERMINATE_GRACE_S)
+        if proc.exitcode is None:
+            proc.kill()
+            proc.join()
+        self.files.pop(proc)
+        proc.close()
+
+
+class _DaskScans:
+    """One task per scan on a Dask cluster, at most as many at once as it has threads."""
+
+    def __init__(self, client):
+        self.client = client
+
+    def capacity(self) -> int:
+        # Re-read at every start: workers come and go.
+        return max(1, sum(self.client.nthreads().values()))
+
+    def start(self, job: Job):
+        # The scan's folder in the key shows in the dashboard which scan a task is.
+        key = f"ctfix-batch-{Path(job.outdir).name}-{uuid.uuid4().hex[:8]}"
+        return self.client.submit(run_one, *job, key=key)
+
+    def wait(self, futures: list, timeout: float) -> list:
+        from distributed import CancelledError, wait
+
+        # A timeout is the caller's deadline; a cancelled future is done and reported by result().
+        with contextlib.suppress(TimeoutError, CancelledError):
+            wait(futures, timeout=timeout, return_when="FIRST_COMPLETED")
+        return [f for f in futures if f.done()]
+
+    def result(self, future, job: Job, seconds: float) -> dict:
+        from distributed import KilledWorker
+
+        try:
+            return future.result()
+        except KilledWorker as exc:
+            attempts = exc.allowed_failures + 1
+            return _failed(job, f"KilledWorker after {attempts} attempt{'s' * (attempts != 1)}", seconds)
+        except Exception as exc:  # lost or cancelled by the cluster: this scan's failure, not the batch's
+            return _failed(job, f"{type(exc).__name__}: {_first_line(exc)}", seconds)
+
+    def stop(self, future) -> None:
+        future.cancel()
+
+
+def _run_all(runner, jobs: list[Job], timeout: float, finished: Callable[[dict], None]) -> None:
+    """Run the jobs, at most ``runner.capacity()`` at once; hand each record to
+    ``finished``; stop a job ``timeout`` seconds after its start."""
+    pending, running = deque(jobs), {}  # running: handle -> (job, start)
+    try:
+        while pending or running:
+            while pending and len(running) < runner.capacity():
+                job = pending.popleft()
+                running[runner.start(job)] = (job, time.monotonic())
+            deadline = min(t0 for _, t0 in running.values()) + timeout
+            for handle in runner.wait(list(running), max(0.0, deadline - time.monotonic())):
+                job, t0 = running.pop(handle)
+                finished(runner.result(handle, job, time.monotonic() - t0))
+            now = time.monotonic()
+            for handle, (job, t0) in list(running.items()):
+                if now - t0 >= timeout:
+                    del running[handle]
+                    runner.stop(handle)
+                    finished(_failed(job, f"timed out after {timeout:g} s", now - t0))
+    finally:
+        for handle in running:  # interrupted: no scan outlives the batch
+            runner.stop(handle)
+
+
+@contextlib.contextmanager
+def _dask_scans(scheduler: str) -> Iterator[_DaskScans]:
+    from distributed import Client
+
+    try:
+        client = Client(scheduler)
+    except OSError as exc:  # refused, unreachable or timed out
+        raise InputError(None, f"cannot reach the Dask scheduler ({_first_line(exc)})") from None
+    with client:
+        yield _DaskScans(client)
+
+
 def run_batch(
     pipeline_path: str | os.PathLike,
     scans_root: str | os.PathLike,
@@ -99,63 +333,97 @@ def run_batch(
     scheduler: str | None = None,
     overrides: list[str] = (),
     progress: Callable[[dict, int, int], None] | None = None,
+    scan_timeout: float = 3600.0,
 ) -> list[dict]:
-    """Run a pipeline over every scan below ``scans_root``; write ``summary.json`` and
-    ``summary.csv`` into ``outdir`` and return the records (one per scan, sorted).
+    """Run a pipeline over every scan below ``scans_root``; return the records (one per
+    scan, sorted by scan).
+
+    ``outdir`` gets one subfolder per scan (see :func:`scan_folder_names`), and
+    ``summary.json``, ``summary.csv`` and ``index.html``, rewritten atomically after
+    every finished scan. A scan that fails in any way is a ``failed`` record whose
+    ``error`` says why: its pipeline's error, ``worker died (signal 9)``, ``timed out
+    after 600 s``, ``KilledWorker after 4 attempts`` (Dask). The batch holds
+    :func:`batch_lock` on ``outdir`` throughout; a local scan's process ends when the
+    batch's does. Images inside ``outdir``, when it lies below ``scans_root``, are not scans.
 
     Parameters
     ----------
     workers : int
         Local processes (ignored with ``scheduler``).
     scheduler : str, optional
-        Address of a running Dask scheduler, e.g. ``tcp://127.0.0.1:8786``.
+        Address of a running Dask scheduler, e.g. ``tcp://127.0.0.1:8786``. The
+        connection is made before any folder is created, and waits at most Dask's
+        ``distributed.comm.timeouts.connect`` (30 s unless configured). Dask reruns a
+        scan whose worker died on another worker, up to the scheduler's
+        ``distributed.scheduler.allowed-failures`` times. The lock is this machine's:
+        the tasks of a batch killed mid-run are not stopped on the cluster.
     progress : callable, optional
         Called with each finished record, the number done and the total.
+    scan_timeout : float
+        Seconds a scan may take. Locally, its process is then terminated (killed
+        :data:`TERMINATE_GRACE_S` later if still alive). With Dask, where at most as many
+        scans are submitted as the cluster has threads, the clock starts at submission;
+        the scan is then failed and its task cancelled, but a task already running
+        cannot be stopped, so its worker thread stays busy until the scan ends.
+
+    Returns
+    -------
+    list of dict
+        ``scan``, ``status`` (``ok`` or ``failed``), ``error``, ``outdir``, ``seconds``
+        and, for a finished scan, ``stages_run`` and the stages' summary figures.
+
+    Raises
+    ------
+    ctfix.errors.InputError
+        A bad pipeline, no scans below ``scans_root``, an unreachable scheduler, or
+        another batch writing to ``outdir``; nothing is written in the first three cases.
+    ValueError
+        ``scan_timeout`` is not a finite number > 0.
     """
+    from ctfix.pipeline.report import write_index
+    from ctfix.pipeline.run import remove_stale_staging
     from ctfix.pipeline.schema import load_pipeline
 
+    if not (math.isfinite(scan_timeout) and scan_timeout > 0):
+        raise ValueError(f"scan timeout must be a finite number of seconds > 0, not {scan_timeout}")
     load_pipeline(pipeline_path, list(overrides))  # a bad pipeline fails once, before any scan
     root, outdir = Path(scans_root), Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
     scans = find_scans(root)
+    if outdir.resolve() != root.resolve() and outdir.resolve().is_relative_to(root.resolve()):
+        # An output folder inside the scans' tree: its masks are not scans of the next run.
+        scans = [s for s in scans if not s.resolve().is_relative_to(outdir.resolve())]
+    if not scans:
+        raise InputError(root, "no scans found (NIfTI/NRRD/MHA files or DICOM series folders)")
+    pipeline_path = str(Path(pipeline_path).resolve())
     jobs = [
-        (
-            str(Path(pipeline_path).resolve()),
-            list(overrides),
-            str(s.resolve()),
-            str(_scan_outdir(root, s, outdir).resolve()),
-        )
-        for s in scans
+        Job(pipeline_path, list(overrides), str(scan.resolve()), str((outdir / name).resolve()))
+        for scan, name in zip(scans, scan_folder_names(root, scans))
     ]
     notify = progress or (lambda record, done, total: None)
-    records = []
-    if scheduler:
-        from distributed import Client
-        from distributed import as_completed as dask_completed
+    records: list[dict] = []
 
-        with Client(scheduler, timeout="30s") as client:
-            futures = [client.submit(run_one, *job, pure=False) for job in jobs]
-            for future in dask_completed(futures):
-                records.append(future.result())
-                notify(records[-1], len(records), len(jobs))
-    else:
-        # One process per scan (a fresh interpreter each): a crash or leak stays with its scan.
-        with ProcessPoolExecutor(
-            max_workers=max(1, workers), mp_context=get_context("spawn"), max_tasks_per_child=1
-        ) as pool:
-            futures = [pool.submit(run_one, *job) for job in jobs]
-            for future in as_completed(futures):
-                records.append(future.result())
-                notify(records[-1], len(records), len(jobs))
-    records.sort(key=lambda r: r["scan"])
-    write_summary(records, outdir)
-    from ctfix.pipeline.report import write_index
+    def finished(record: dict) -> None:
+        records.append(record)
+        records.sort(key=lambda r: r["scan"])
+        write_summary(records, outdir)
+        write_index(outdir, records)
+        notify(record, len(records), len(jobs))
 
-    write_index(outdir, records)
+    with contextlib.ExitStack() as stack:
+        runner = stack.enter_context(_dask_scans(scheduler)) if scheduler else None
+        outdir.mkdir(parents=True, exist_ok=True)
+        stack.enter_context(batch_lock(outdir))
+        remove_stale_staging(outdir)  # what a killed batch left: no one else writes here now
+        if runner is None:
+            records_dir = Path(tempfile.mkdtemp(prefix=".batch-records.", suffix=".tmp", dir=outdir))
+            stack.callback(shutil.rmtree, records_dir, ignore_errors=True)
+            runner = _LocalScans(max(1, workers), records_dir)
+        _run_all(runner, jobs, scan_timeout, finished)
     return records
 
 
 def write_summary(records: list[dict], outdir: Path) -> None:
+    """Write ``summary.json`` and ``summary.csv`` (columns :data:`SUMMARY_FIELDS`), each atomically."""
     with atomic_file(outdir / "summary.json") as tmp:
         tmp.write_text(json.dumps(records, indent=2, default=str) + "\n")
     buf = io.StringIO()
