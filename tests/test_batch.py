@@ -1,19 +1,36 @@
-"""ctfix batch: a local process pool and a real Dask scheduler with workers on 127.0.0.1."""
+"""ctfix batch: a local process per scan and a real Dask scheduler with workers on
+127.0.0.1; faults (a worker killed, a scan past its deadline, the batch itself killed, a
+second batch on one folder, no scans, no scheduler) end as records or one-line errors."""
 
 import json
+import math
+import os
 import shutil
+import signal
+import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import psutil
 import pytest
 from conftest import ROOT, run_cli
 
+from ctfix.ct.phantom import PhantomParams, synthesize
+from ctfix.errors import InputError
+from ctfix.pipeline.batch import LOCK_NAME, batch_lock, run_batch, scan_folder_names
+from ctfix.volume import write_image
 
-@pytest.fixture()
-def scans(tmp_path, phantom_path):
-    root = tmp_path / "scans"
+CTFIX = Path(sys.executable).with_name("ctfix")
+# Segment only, to a fixed face count in one step, with no smoothing: seconds per scan.
+TINY_PIPELINE = 'name = "tiny"\nstages = ["segment"]\n\n[segment]\ntarget_faces = 2000\nsmoothing = "none"\n'
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory, phantom_path):
+    root = tmp_path_factory.mktemp("phantoms") / "scans"
     (root / "site2").mkdir(parents=True)
     (root / "empty_dicom").mkdir()
     shutil.copy(phantom_path, root / "good1.nii.gz")
@@ -29,9 +46,16 @@ def _statuses(summary_path: Path) -> dict:
 ARGS = ["--set", "evaluate.duration_s=0.2", "--json"]
 
 
-def test_local_pool_reports_failures_and_reruns_skip(tmp_path, scans):
-    out = tmp_path / "batch"
-    proc = run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", out, "--workers", "2", *ARGS)
+@pytest.fixture(scope="module")
+def local_batch(tmp_path_factory, scans):
+    """The default pipeline over ``scans`` on the local pool, once: the Dask test compares
+    its summary with this one."""
+    out = tmp_path_factory.mktemp("local") / "batch"
+    return out, run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", out, "--workers", "2", *ARGS)
+
+
+def test_local_pool_reports_failures_and_reruns_skip(scans, local_batch):
+    out, proc = local_batch
     assert proc.returncode == 1  # some scans failed; the summary still lists all of them
     status = _statuses(out / "summary.json")
     assert {k: v[0] for k, v in status.items()} == {
@@ -54,9 +78,193 @@ def test_local_pool_reports_failures_and_reruns_skip(tmp_path, scans):
     }
 
 
-def test_dask_cluster_gives_the_same_summary(tmp_path, scans):
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The tiny pipeline and a function that writes the coarse phantom (30 x 36 x 17
+    voxels of 4 x 4 x 6 mm) under each of the given names below a folder."""
+    folder = tmp_path_factory.mktemp("tiny")
+    pipeline = folder / "tiny.toml"
+    pipeline.write_text(TINY_PIPELINE)
+    volume = synthesize(replace(PhantomParams(), shape_ijk=(30, 36, 17), spacing_mm=(4.0, 4.0, 6.0)))
+
+    def make(root: Path, *names: str) -> Path:
+        for name in names:
+            (root / name).parent.mkdir(parents=True, exist_ok=True)
+            write_image(volume.hu, volume.affine, root / name)
+        return root
+
+    return pipeline, make
+
+
+@pytest.fixture()
+def background():
+    """Start ``ctfix batch`` in the background; whatever is still running at the end is killed."""
+    started = []
+
+    def start(*args) -> subprocess.Popen:
+        cmd = [str(CTFIX), "batch", *map(str, args)]
+        started.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+        return started[-1]
+
+    yield start
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+
+
+def _wait_for(what, timeout=120.0, every=0.05):
+    """Poll ``what()`` until it returns something true; return that."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = what()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"gave up after {timeout} s waiting for {what}")
+
+
+def _scan_processes(batch: subprocess.Popen) -> list:
+    """The batch's scan processes (its spawned children, not multiprocessing's resource tracker)."""
+    found = []
+    for child in psutil.Process(batch.pid).children():
+        try:
+            if "spawn_main" in " ".join(child.cmdline()):
+                found.append(child)
+        except psutil.NoSuchProcess:
+            pass
+    return found
+
+
+def _records(out: Path) -> list:
+    try:
+        return json.loads((out / "summary.json").read_text())
+    except FileNotFoundError:
+        return []
+
+
+def test_a_worker_killed_mid_scan_fails_that_scan_alone(tmp_path, tiny, background):
+    pipeline, make = tiny
+    scans, out = make(tmp_path / "scans", "a_victim.nii.gz", "b.nii.gz"), tmp_path / "out"
+    # One worker: the scans run in order, so the only scan process is the victim's until it ends.
+    batch = background(pipeline, scans, "-o", out, "--workers", "1", "--json")
+    victim = _wait_for(lambda: _scan_processes(batch))[0]
+    _wait_for(lambda: (out / "a_victim").is_dir())  # its pipeline has begun
+    victim.send_signal(signal.SIGKILL)  # as the kernel's OOM killer does
+    stdout, stderr = batch.communicate(timeout=300)
+    assert batch.returncode == 1, stderr.decode()
+    assert _statuses(out / "summary.json") == {
+        "a_victim.nii.gz": ("failed", "worker died (signal 9)"),
+        "b.nii.gz": ("ok", ""),
+    }
+    assert json.loads(stdout) == json.loads((out / "summary.json").read_text())
+    assert (out / "b" / "segment" / "bone.stl").is_file()
+    assert "a_victim.nii.gz" in (out / "index.html").read_text()
+
+
+def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny):
+    pipeline, make = tiny
+    scans, out = make(tmp_path / "scans", "slow.nii.gz"), tmp_path / "out"
+    t0 = time.monotonic()
+    proc = run_cli("batch", pipeline, scans, "-o", out, "--scan-timeout", "0.5", "--json")
+    assert proc.returncode == 1, proc.stderr
+    (record,) = json.loads(proc.stdout)
+    assert record["status"] == "failed" and record["error"] == "timed out after 0.5 s"
+    assert 0.5 <= record["seconds"] < time.monotonic() - t0
+    assert _statuses(out / "summary.json") == {"slow.nii.gz": ("failed", "timed out after 0.5 s")}
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="scan timeout must be a finite number of seconds > 0"):
+            run_batch(pipeline, scans, tmp_path / "never", scan_timeout=bad)
+    assert not (tmp_path / "never").exists()
+
+
+def test_a_killed_batch_keeps_what_finished_and_a_rerun_completes_it(tmp_path, tiny, background):
+    pipeline, make = tiny
+    # Two scans whose plain folder names clash: each must keep its own folder.
+    scans, out = make(tmp_path / "scans", "scan.nii", "scan.nii.gz"), tmp_path / "out"
+    batch = background(pipeline, scans, "-o", out, "--workers", "1", "-q")
+    _wait_for(lambda: _records(out))  # scan.nii is done
+    orphan = _wait_for(lambda: _scan_processes(batch))[0]  # scan.nii.gz has started
+    batch.send_signal(signal.SIGKILL)
+    batch.wait(timeout=30)
+    orphan.wait(timeout=30)  # its process ends with the batch, rather than write on unsupervised
+    assert _statuses(out / "summary.json") == {"scan.nii": ("ok", "")}
+    assert (out / "summary.csv").read_text().count("\n") == 2 and "scan.nii," in (out / "summary.csv").read_text()
+    # The dead batch's lock file is still there, naming it; it must not block the rerun.
+    assert (out / LOCK_NAME).read_text().strip() == str(batch.pid)
+    again = json.loads(run_cli("batch", pipeline, scans, "-o", out, "--json", check=True).stdout)
+    assert {Path(r["scan"]).name: (r["status"], r["stages_run"], Path(r["outdir"]).name) for r in again} == {
+        "scan.nii": ("ok", 0, "scan-513f71a6"),  # finished before the kill: skipped
+        "scan.nii.gz": ("ok", 1, "scan-df4a4214"),
+    }
+    for r in again:  # each folder holds its own scan's result
+        manifest = json.loads((Path(r["outdir"]) / "segment" / "manifest.json").read_text())
+        assert manifest["inputs"]["ct"]["path"] == r["scan"]
+    assert json.loads((out / "summary.json").read_text()) == again
+    assert not list(out.rglob(".*.tmp*"))  # the killed batch's staging and record files are gone
+
+
+def test_a_second_batch_on_a_locked_folder_is_refused_naming_the_holder(tmp_path, tiny):
+    pipeline, make = tiny
+    scans, out = make(tmp_path / "scans", "a.nii.gz"), tmp_path / "out"
+    out.mkdir()
+    with batch_lock(out):
+        proc = run_cli("batch", pipeline, scans, "-o", out)
+        with pytest.raises(InputError, match=f"another ctfix batch \\(pid {os.getpid()}\\) is writing"):
+            run_batch(pipeline, scans, out)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert f"another ctfix batch (pid {os.getpid()}) is writing to this folder" in proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]  # no scan ran, no summary
+
+
+def test_scans_whose_names_clash_get_their_own_folders():
+    # End to end (scan.nii beside scan.nii.gz) in the killed-batch test above.
+    root = Path("/data")
+    scans = ("A.nrrd", "a.mha", "a__b.nii", "a/b.nii", "c/d.nii.gz", "summary.json.nii", "e.nii", ".nii.gz")
+    names = scan_folder_names(root, [root / n for n in scans])
+    assert len({n.casefold() for n in names}) == len(scans)  # unique, even on a case-insensitive disk
+    # No clash: the plain name, as before. A clash with the batch's own summary.json, or
+    # an empty name, is resolved too. The hash is of the relative path: the same on every run.
+    assert names[4:] == ["c__d", "summary.json-7ecf17ed", "e", ".nii.gz"]
+    assert [n.rsplit("-", 1)[0] for n in names[:4]] == ["A", "a", "a__b", "a__b"]
+
+
+def test_a_folder_with_no_scans_is_an_error_and_writes_nothing(tmp_path, tiny):
+    pipeline, make = tiny
+    (tmp_path / "scans").mkdir()
+    proc = run_cli("batch", pipeline, tmp_path / "scans", "-o", tmp_path / "out")
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert f"{tmp_path / 'scans'}: no scans found" in proc.stderr
+    assert not (tmp_path / "out").exists()
+    # An earlier batch's output inside the tree holds images, but they are not scans.
+    make(tmp_path / "scans", "out/a/segment/mask.nii.gz")
+    with pytest.raises(InputError, match="no scans found"):
+        run_batch(pipeline, tmp_path / "scans", tmp_path / "scans" / "out")
+    assert sorted(p.name for p in (tmp_path / "scans" / "out").iterdir()) == ["a"]
+
+
+def test_an_unreachable_scheduler_is_one_line_and_no_folder(tmp_path, tiny, monkeypatch):
     pytest.importorskip("distributed")
-    sched_file = tmp_path / "scheduler.json"
+    pipeline, make = tiny
+    scans = make(tmp_path / "scans", "a.nii.gz")
+    with socket.socket() as sock:  # a free loopback port; nothing listens once it is closed
+        sock.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{sock.getsockname()[1]}"
+    monkeypatch.setenv("DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT", "1s")
+    proc = run_cli("batch", pipeline, scans, "-o", tmp_path / "out", "--scheduler", address)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "cannot reach the Dask scheduler" in proc.stderr and address in proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.fixture(scope="module")
+def dask_cluster(tmp_path_factory):
+    """A Dask scheduler on 127.0.0.1 and two one-thread workers under nannies; a task
+    whose worker dies twice is a KilledWorker (allowed-failures 1, to keep it short)."""
+    pytest.importorskip("distributed")
+    from distributed import Client
+
+    sched_file = tmp_path_factory.mktemp("dask") / "scheduler.json"
     dask = Path(sys.executable).with_name("dask")
     scheduler = subprocess.Popen(
         [
@@ -72,32 +280,19 @@ def test_dask_cluster_gives_the_same_summary(tmp_path, scans):
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        env={**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"},
     )
     worker = None
     try:
-        for _ in range(300):
-            if sched_file.exists() and sched_file.stat().st_size:
-                break
-            time.sleep(0.1)
+        _wait_for(lambda: sched_file.exists() and sched_file.stat().st_size, timeout=30, every=0.1)
         address = json.loads(sched_file.read_text())["address"]
         worker = subprocess.Popen(
             [str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        from distributed import Client
-
         with Client(address, timeout="30s") as client:
-            client.wait_for_workers(2, timeout=60)
-        local, remote = tmp_path / "local", tmp_path / "dask"
-        run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", local, *ARGS)
-        proc = run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", remote, "--scheduler", address, *ARGS)
-        assert proc.returncode == 1
-        a, b = _statuses(local / "summary.json"), _statuses(remote / "summary.json")
-        assert {k: v[0] for k, v in a.items()} == {k: v[0] for k, v in b.items()}
-        assert {k: v[1].replace(str(local), "").replace(str(remote), "") for k, v in a.items()} == {
-            k: v[1].replace(str(local), "").replace(str(remote), "") for k, v in b.items()
-        }
+            yield address, client
     finally:
         for proc in (worker, scheduler):
             if proc is not None:
@@ -106,3 +301,56 @@ def test_dask_cluster_gives_the_same_summary(tmp_path, scans):
                     proc.wait(timeout=20)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+def test_dask_cluster_gives_the_same_summary(tmp_path, scans, local_batch, dask_cluster):
+    address, client = dask_cluster
+    client.wait_for_workers(2, timeout=60)
+    local, remote = local_batch[0], tmp_path / "dask"
+    proc = run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", remote, "--scheduler", address, *ARGS)
+    assert proc.returncode == 1
+    a, b = _statuses(local / "summary.json"), _statuses(remote / "summary.json")
+    assert {k: v[0] for k, v in a.items()} == {k: v[0] for k, v in b.items()}
+    assert {k: v[1].replace(str(local), "").replace(str(remote), "") for k, v in a.items()} == {
+        k: v[1].replace(str(local), "").replace(str(remote), "") for k, v in b.items()
+    }
+
+
+def test_dask_a_scan_that_kills_every_worker_fails_alone(tmp_path, tiny, dask_cluster, background):
+    address, client = dask_cluster
+    client.wait_for_workers(2, timeout=60)
+    pipeline, make = tiny
+    scans, out = make(tmp_path / "scans", "good.nii.gz", "victim.nii.gz"), tmp_path / "out"
+    batch = background(pipeline, scans, "-o", out, "--scheduler", address, "--json")
+
+    def victims_worker():
+        for worker, keys in client.processing().items():
+            if any("victim" in str(key) for key in keys):
+                return worker
+
+    killed = []
+    while batch.poll() is None:  # kill whichever worker runs the victim, every time
+        worker = victims_worker()
+        if worker is None:
+            time.sleep(0.05)
+            continue
+        os.kill(client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
+        killed.append(worker)
+        _wait_for(lambda gone=worker: gone not in client.scheduler_info()["workers"], timeout=60)
+    stdout, stderr = batch.communicate()
+    assert batch.returncode == 1, stderr.decode()
+    assert len(killed) == 2  # allowed-failures 1: a second death ends the task
+    assert _statuses(out / "summary.json") == {
+        "good.nii.gz": ("ok", ""),
+        "victim.nii.gz": ("failed", "KilledWorker after 2 attempts"),
+    }
+
+
+def test_dask_a_scan_past_its_deadline_is_failed(tmp_path, tiny, dask_cluster):
+    address, client = dask_cluster
+    client.wait_for_workers(2, timeout=60)
+    pipeline, make = tiny
+    scans, out = make(tmp_path / "scans", "slow.nii.gz"), tmp_path / "out"
+    proc = run_cli("batch", pipeline, scans, "-o", out, "--scheduler", address, "--scan-timeout", "0.5", "--json")
+    assert proc.returncode == 1, proc.stderr
+    assert _statuses(out / "summary.json") == {"slow.nii.gz": ("failed", "timed out after 0.5 s")}
