@@ -354,3 +354,15 @@ def test_dask_a_scan_past_its_deadline_is_failed(tmp_path, tiny, dask_cluster):
     proc = run_cli("batch", pipeline, scans, "-o", out, "--scheduler", address, "--scan-timeout", "0.5", "--json")
     assert proc.returncode == 1, proc.stderr
     assert _statuses(out / "summary.json") == {"slow.nii.gz": ("failed", "timed out after 0.5 s")}
+
+
+def test_segmentations_beside_scans_are_not_scans(tmp_path):
+    from ctfix.pipeline.batch import find_scans
+
+    (tmp_path / "a").mkdir()
+    for name in ("ct.nii.gz", "ct_structures.nii.gz", "ct_structures.ctbl", "ct_structures.json", "x.seg.nrrd"):
+        (tmp_path / "a" / name).write_bytes(b"")
+    (tmp_path / "b").mkdir()
+    for name in ("labels.nii.gz", "labels.ctbl", "seg.seg.nrrd"):
+        (tmp_path / "b" / name).write_bytes(b"")
+    assert find_scans(tmp_path) == [tmp_path / "a" / "ct.nii.gz"]

@@ -62,10 +62,21 @@ class Job(NamedTuple):
     outdir: str
 
 
+def is_segmentation(path: Path) -> bool:
+    """A segmentation, not a scan: a 3D Slicer ``.seg.nrrd``, or a label map with a Slicer
+    colour table beside it (``<stem>.ctbl``, as ``ctfix phantom`` writes its structures)."""
+    name = path.name.lower()
+    if name.endswith(".seg.nrrd"):
+        return True
+    stem = path.name.split(".")[0]
+    return (path.parent / f"{stem}.ctbl").is_file()
+
+
 def find_scans(root: str | os.PathLike) -> list[Path]:
-    """Scans below ``root``: every NIfTI/NRRD/MHA file, and every folder that holds
-    files but no image file (a DICOM series), or nothing at all (an empty series folder,
-    reported as a failure rather than passed over)."""
+    """Scans below ``root``: every NIfTI/NRRD/MHA file that is not a segmentation
+    (:func:`is_segmentation`), and every folder that holds files but no image file (a
+    DICOM series), or nothing at all (an empty series folder, reported as a failure
+    rather than passed over)."""
     root = Path(root)
     if root.is_file():
         return [root]
@@ -73,9 +84,10 @@ def find_scans(root: str | os.PathLike) -> list[Path]:
     for folder, dirs, files in os.walk(root):
         dirs.sort()
         here = Path(folder)
-        images = [f for f in sorted(files) if is_image_file(Path(f))]
+        images = [f for f in sorted(files) if is_image_file(Path(f)) and not is_segmentation(here / f)]
         scans.extend(here / f for f in images)
-        others = [f for f in files if not is_image_file(Path(f))]
+        # Label tables and sidecars beside images do not make a folder a DICOM series.
+        others = [f for f in files if not is_image_file(Path(f)) and not f.lower().endswith((".json", ".ctbl"))]
         if here != root and ((others and not images) or (not files and not dirs)):
             scans.append(here)
             dirs[:] = []  # a series folder is one scan
