@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import zipfile
 import os
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import NamedTuple
