@@ -152,7 +152,8 @@ def segments(draw, mesh):
         s = draw(st.floats(0.0, 1.0))
         a, b = inside - s * length * u, inside + (1 - s) * length * u
     elif kind in ("parallel_edge", "on_edge", "near_parallel_edge"):
-        offset = np.zeros(3) if kind == "on_edge" else draw(unit) * draw(st.floats(0.0, 3.0))
+        size = draw(st.one_of(st.floats(0.0, 3.0), st.sampled_from([1e-8, 1e-6])))  # nearly touching too
+        offset = np.zeros(3) if kind == "on_edge" else draw(unit) * size
         direction = edge
         if kind == "near_parallel_edge":
             direction = edge + draw(unit) * draw(st.sampled_from([1e-9, 1e-7, 1e-5])) * np.linalg.norm(edge)
@@ -258,13 +259,17 @@ def test_shaft_parallel_to_an_edge_reports_the_edge():
 
 
 def test_slivers_stay_exact():
-    # A point and a short segment on a 1 mm by 1.4e-6 mm sliver: the distance is 0.
-    tri = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1e-6, 1e-6, 0.750001]])
-    tree = CovarianceTree.build(Mesh(tri, np.array([[0, 1, 2]])))
-    p = tri.mean(axis=0)
-    for b in (p, p + [0.0, 0.0, 1e-3]):
-        found = tree.features_near_segment(p, b, 1.0)
-        assert found.kind.tolist() == [FEATURE_FACE] and found.distance[0] <= 1e-15
+    # Segments from a point on a 1e-6 mm wide sliver: the distance is 0, also with a
+    # radius far below the point tests' error there (found by the property tests).
+    for tri, radius in (
+        (np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1e-6, 1e-6, 0.750001]]), 1.0),
+        (np.array([[0.0, 1.0, 1.0], [0.0, 0.0, 0.0], [1e-6, 0.750001, 0.750001]]), 5.960464477539063e-08),
+    ):
+        tree = CovarianceTree.build(Mesh(tri, np.array([[0, 1, 2]])))
+        p = tri.mean(axis=0)
+        for b in (p, p + [0.0, 0.0, 1e-3], tri[2]):
+            found = tree.features_near_segment(p, b, radius)
+            assert found.kind.tolist() == [FEATURE_FACE] and found.distance[0] <= 1e-15
 
 
 def test_nearly_parallel_lines_stay_exact():
@@ -281,6 +286,20 @@ def test_nearly_parallel_lines_stay_exact():
         assert region == REGION_E01 and abs(u - 0.5) <= 1e-3
         _, _, d_ref = segment_triangle_distances(a, b, tri, np.array([[0, 1, 2]]))
         assert abs(d_ref[0] - 1e-6) <= 1e-13, (angle, d_ref[0] - 1e-6)
+
+
+def test_nearly_parallel_nearly_touching_picks_the_closer_end():
+    # Found by the property tests: a shaft 1.3e-8 mm from an edge, parallel to it to
+    # 1e-9, the distance rising 1e-9 mm along it. The slopes at the ends are within their
+    # rounding, so they settle nothing; the closer end decides.
+    tri = np.array([[0.0, 0.0, 0.0], [0.0, 2.0, 9.0], [0.0, 0.0, 0.0]])
+    a, b = np.array([0.0, 0.0, 5.960464477539063e-08]), np.array([0.0, 1.0, 4.500000064214417])
+    t = np.ascontiguousarray(tri.reshape(1, 9).T)
+    *_, u, d2, _ = closest_segment_triangle(*a, *b, t, 0)
+    want = 5.960464477539063e-08 * 2 / np.sqrt(85)  # a's distance to the edge's line
+    assert u == 0.0 and abs(np.sqrt(d2) - want) <= 1e-15
+    _, _, d_ref = segment_triangle_distances(a, b, tri, np.array([[0, 1, 2]]))
+    assert abs(d_ref[0] - want) <= 1e-15
 
 
 @pytest.fixture(scope="module")

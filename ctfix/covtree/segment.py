@@ -7,6 +7,13 @@ segment counterpart of :func:`ctfix.covtree.query.features_kernel`, with the sam
 semantics: a feature found through several triangles is reported once, and a degenerate
 segment (``a == b``) gives the features within the radius of that point.
 
+Exact in float64: every candidate pair lies on the segment and on the triangle, and the
+closest pair is always among them (:func:`_run_pairs`). Triangles are tested a run at a
+time in SIMD loops, like the point query's: each end's closest point settles most
+triangles (the squared distance along the segment is convex), and only the rest are
+searched for a pair inside the segment. Where the closest points are not unique (the
+segment parallel to a face or an edge) one pair is reported.
+
 Rows of ``out_f`` (see :func:`segment_outputs`), columns:
 
 ====== ==========================================================================
@@ -35,7 +42,6 @@ from ctfix.covtree.geometry import (
     REGION_FACE,
     REGION_V0,
     RUN,
-    RUN_ROWS,
     _segment,
     closest_on_triangle,
     closest_on_triangles,
@@ -46,6 +52,13 @@ from ctfix.covtree.topology import DEGENERATE_AREA2
 # Columns of the kernel's float output rows (see the module notes).
 SEGMENT_COLUMNS = 11
 COL_POINT, COL_DISTANCE, COL_NORMAL, COL_SEGMENT_POINT, COL_T = 0, 3, 4, 7, 10
+# Rows of a run's pair scratch: both closest points, segment parameter, squared
+# distance, region and (for the triangles' pairs) their state.
+PAIR_ROWS = 10
+# The SIMD pass of _interior_pairs over a span of a run costs about a fifth per triangle
+# of a pass over one triangle at a time (16 and 76 ns measured): it is taken when the
+# triangles that need it fill at least this fraction of their span.
+SPAN_FILL = 0.2
 
 
 @dataclass
@@ -105,40 +118,303 @@ class SegmentFeatures:
 def segment_outputs(capacity: int) -> tuple:
     """Output buffers for :func:`segment_features_kernel`: ``(out_f, out_i)``.
 
-    ``out_f`` is (capacity, :data:`SEGMENT_COLUMNS`) float64, ``out_i`` (capacity, 4) int64.
+    ``capacity`` features fit; ``out_f`` is (capacity + 1, :data:`SEGMENT_COLUMNS`)
+    float64 and ``out_i`` (capacity + 1, 4) int64: the extra row absorbs writes past the
+    capacity (as :func:`~ctfix.covtree.query.feature_outputs`).
     """
-    return np.empty((capacity, SEGMENT_COLUMNS)), np.empty((capacity, 4), np.int64)
+    return np.empty((capacity + 1, SEGMENT_COLUMNS)), np.empty((capacity + 1, 4), np.int64)
 
 
-def segment_workspace() -> np.ndarray:
-    """Scratch for :func:`segment_features_kernel`: both ends' point tests of a run."""
-    return np.empty((2, RUN_ROWS * RUN))
+@njit(cache=True)
+def segment_workspace():
+    """Scratch for :func:`segment_features_kernel` (one run of triangles at a time): rows
+    for each end's point tests, the triangles' pairs, interior pairs of a span, of one.
+    Callable from numba code too."""
+    return np.empty((5, PAIR_ROWS * RUN))
 
 
 @njit(cache=True, inline="always")
-def _onto_face(px, py, pz, cx, cy, cz, region, t, s):
-    """``c`` again as the projection of p onto the plane when it is a face interior.
+def _onto_face(px, py, pz, cx, cy, cz, face, t, s):
+    """``(c, |p - c|^2)`` with c the projection of p onto the plane of triangle s when
+    ``face`` (c is then a face interior), else c as given: a select, not a branch.
 
     Ericson's barycentrics lose digits on slivers (9e-7 mm measured for a point on a
     1 mm long, 1.4e-6 mm wide one); the projection along the face normal does not.
     """
-    if region == REGION_FACE:
-        v0x, v0y, v0z = t[0, s], t[1, s], t[2, s]
-        e1x, e1y, e1z = t[3, s] - v0x, t[4, s] - v0y, t[5, s] - v0z
-        e2x, e2y, e2z = t[6, s] - v0x, t[7, s] - v0y, t[8, s] - v0z
-        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-        h = ((px - v0x) * nx + (py - v0y) * ny + (pz - v0z) * nz) / (nx * nx + ny * ny + nz * nz)
-        cx, cy, cz = px - h * nx, py - h * ny, pz - h * nz
+    v0x, v0y, v0z = t[0, s], t[1, s], t[2, s]
+    e1x, e1y, e1z = t[3, s] - v0x, t[4, s] - v0y, t[5, s] - v0z
+    e2x, e2y, e2z = t[6, s] - v0x, t[7, s] - v0y, t[8, s] - v0z
+    nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+    h = ((px - v0x) * nx + (py - v0y) * ny + (pz - v0z) * nz) / (nx * nx + ny * ny + nz * nz)
+    cx = px - h * nx if face else cx
+    cy = py - h * ny if face else cy
+    cz = pz - h * nz if face else cz
     return cx, cy, cz, (px - cx) ** 2 + (py - cy) ** 2 + (pz - cz) ** 2
+
+
+# A triangle's state in a run: dropped (beyond the limit), settled (its pair known),
+# waiting for b's test, or with a pair to look for inside the segment.
+DROPPED, SETTLED, PENDING, INTERIOR = 0.0, 1.0, 2.0, 3.0
+# Relative rounding of a slope (p - c) . d, with c computed from p and the triangle's
+# vertices: ~64 ulps of the coordinates' size, with a margin.
+SLOPE_EPS = 1e-13
+
+
+@njit(cache=True, inline="always")
+def _slope(px, py, pz, cx, cy, cz, dx, dy, dz, d_len):
+    """``((p - c) . d, its rounding bound)``: half the derivative of the squared distance
+    to the triangle along d at p, when c is p's closest point on it."""
+    size = abs(px) + abs(py) + abs(pz) + abs(cx) + abs(cy) + abs(cz)
+    return (px - cx) * dx + (py - cy) * dy + (pz - cz) * dz, SLOPE_EPS * size * d_len
+
+
+@njit(cache=True)
+def _fix_flagged(px, py, pz, t, s0, n, pt):
+    """Rows of a run's point test (:func:`closest_on_triangles`) that it left to the
+    scalar test (zero-area triangles and slivers, region -1) get it."""
+    for k in range(n):
+        if pt[4 * RUN + k] < 0.0:
+            pt[k], pt[RUN + k], pt[2 * RUN + k], region = closest_on_triangle(px, py, pz, t, s0 + k)
+            pt[4 * RUN + k] = region
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _settle_a(ax, ay, az, dx, dy, dz, d_len, limit, t, s0, n, pa, pair):
+    """Each triangle's pair at ``a`` and whether it settles the triangle; returns how
+    many wait for ``b`` (SIMD loop, selects for branches).
+
+    ``g(u)``, the squared distance from ``a + u d`` to the triangle, is convex with
+    derivative ``2 (p - c(p)) . d``. Where it rises leaving ``a`` (beyond the slope's
+    rounding, :func:`_slope`), the pair at ``a`` is the closest, since a pair closest to
+    each other on each of two convex sets is closest overall: most triangles near a shaft
+    that points away from them are settled so, with the point test of ``a`` alone. Where
+    it does not fall leaving ``a``, it stays above ``g(0)``, and a triangle beyond the
+    limit there is dropped.
+
+    ``pa`` holds ``a``'s point test (rows 0-4) and receives the slope and its rounding
+    bound (rows 5, 6); ``pair`` receives the pair at ``a`` and the state (rows as in
+    :func:`_interior_pairs`, state in row 9).
+    """
+    pending = 0
+    point = d_len == 0.0
+    for k in range(min(n, RUN)):  # never past the rows: numba does not check
+        s = np.uint64(s0 + k)
+        region = pa[4 * RUN + k]
+        cx, cy, cz, g = _onto_face(ax, ay, az, pa[k], pa[RUN + k], pa[2 * RUN + k], region == REGION_FACE, t, s)
+        slope, tol = _slope(ax, ay, az, cx, cy, cz, dx, dy, dz, d_len)
+        drop = (point | (slope > -tol)) & (g - 4.0 * tol > limit)
+        state = DROPPED if drop else (SETTLED if point | (slope > tol) else PENDING)
+        pending += state == PENDING
+        pa[5 * RUN + k], pa[6 * RUN + k] = slope, tol
+        pair[k], pair[RUN + k], pair[2 * RUN + k] = cx, cy, cz
+        pair[3 * RUN + k], pair[4 * RUN + k], pair[5 * RUN + k] = ax, ay, az
+        pair[6 * RUN + k], pair[7 * RUN + k], pair[8 * RUN + k], pair[9 * RUN + k] = 0.0, g, region, state
+    return pending
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _settle_b(bx, by, bz, dx, dy, dz, d_len, limit, t, s0, n, pa, pb, pair):
+    """For the triangles waiting for ``b`` (:func:`_settle_a`): the pair at ``b``, and
+    whether it settles them or drops them; returns ``(count, first, end)`` of those left
+    with a pair to look for inside the segment (SIMD loop, selects for branches).
+
+    Where ``g`` falls arriving at ``b``, the pair at ``b`` is the closest. Where it surely
+    falls leaving ``a`` and rises arriving at ``b``, the tangents at both ends bound it
+    from below, and a triangle whose bound exceeds the limit is dropped. The rest keep
+    the closer end's pair (``a``'s on a tie) to compare with :func:`_interior_pairs`; a
+    slope within its rounding (a segment nearly parallel to a face or an edge and nearly
+    touching it) settles nothing.
+    """
+    count, first, end = 0, RUN, 0
+    for k in range(min(n, RUN)):
+        s = np.uint64(s0 + k)
+        region = pb[4 * RUN + k]
+        cx, cy, cz, gb = _onto_face(bx, by, bz, pb[k], pb[RUN + k], pb[2 * RUN + k], region == REGION_FACE, t, s)
+        slope_b, tol_b = _slope(bx, by, bz, cx, cy, cz, dx, dy, dz, d_len)
+        slope_a, tol_a, ga = pa[5 * RUN + k], pa[6 * RUN + k], pair[7 * RUN + k]
+        # The tangents g(0) + 2 slope_a u and g(1) + 2 slope_b (u - 1) meet at g's lower
+        # bound; the slack keeps rounding from dropping a triangle on the limit.
+        u = (gb - ga - 2.0 * slope_b) / (2.0 * (slope_a - slope_b))
+        bound = ga + 2.0 * slope_a * u - 1e-9 * (limit + ga + gb) - 4.0 * (tol_a + tol_b)
+        drop = (slope_a < -tol_a) & (slope_b > tol_b) & (bound > limit)
+        settled = slope_b < -tol_b
+        waiting = pair[9 * RUN + k] == PENDING
+        use_b = waiting & (settled | (gb < ga))
+        inside = waiting & (not settled) & (not drop)
+        state = (SETTLED if settled else (DROPPED if drop else INTERIOR)) if waiting else pair[9 * RUN + k]
+        count += inside
+        first = min(first, k if inside else RUN)
+        end = max(end, k + 1 if inside else 0)
+        pair[k] = cx if use_b else pair[k]
+        pair[RUN + k] = cy if use_b else pair[RUN + k]
+        pair[2 * RUN + k] = cz if use_b else pair[2 * RUN + k]
+        pair[3 * RUN + k] = bx if use_b else pair[3 * RUN + k]
+        pair[4 * RUN + k] = by if use_b else pair[4 * RUN + k]
+        pair[5 * RUN + k] = bz if use_b else pair[5 * RUN + k]
+        pair[6 * RUN + k] = 1.0 if use_b else pair[6 * RUN + k]
+        pair[7 * RUN + k] = gb if use_b else pair[7 * RUN + k]
+        pair[8 * RUN + k] = region if use_b else pair[8 * RUN + k]
+        pair[9 * RUN + k] = state
+    return count, first, end
+
+
+@njit(cache=True, inline="always")
+def _better(better, d2, x, y, z, px, py, pz, w, region, pair):
+    """``(d2, x, y, z, px, py, pz, w, region)`` if ``better``, else ``pair``: selects."""
+    return (
+        (d2 if better else pair[0]),
+        (x if better else pair[1]),
+        (y if better else pair[2]),
+        (z if better else pair[3]),
+        (px if better else pair[4]),
+        (py if better else pair[5]),
+        (pz if better else pair[6]),
+        (w if better else pair[7]),
+        (region if better else pair[8]),
+    )
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _interior_pairs(ax, ay, az, bx, by, bz, t, s0, s1, out):
+    """Closest pairs of segment ab and the triangles in slots ``[s0, s1)`` among those
+    with a point inside the segment, into column ``k`` of ``out``'s rows for slot ``s0 + k``.
+
+    The candidates, each a pair on the segment and on the triangle:
+
+    1. where the segment crosses the face (distance 0: the crossing of the plane, inside
+       the three edges' planes; none for a zero-area triangle);
+    2. each vertex of the triangle against the segment;
+    3. each edge against the segment where both closest points are interior.
+
+    A point inside the segment closest to the triangle is where the segment crosses
+    the face (1), or faces a point of its boundary (2, 3), or lies over the face parallel
+    to it, where a boundary point (3) or an end (:func:`_settle_b`) is as close. Ties
+    go to the earlier candidate. Written as selects, not branches, so the loop compiles to
+    SIMD code (as :func:`~ctfix.covtree.geometry.closest_on_triangles`; divisions by zero
+    in unselected lanes are harmless).
+
+    Step 3 puts the edge point where the line of the segment crosses the plane through
+    the edge that holds the common perpendicular (normal ``(d x e) x e``), rather than
+    solving the 2x2 normal equations: for nearly parallel lines that plane only turns
+    about the edge by rounding, so the error stays far below the distances involved,
+    where the normal equations lose digits as 1 / sin^2 of the angle. Exactly parallel
+    lines have no such pair (an end of one is then a closest point).
+
+    Parameters
+    ----------
+    out : numpy.ndarray
+        (PAIR_ROWS * RUN,) flat; row r of column j at ``r * RUN + j``: closest point on
+        the triangle (rows 0-2), on the segment (3-5), segment parameter (6), squared
+        distance (7, ``inf`` without a candidate), region code as a float (8).
+    """
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    inv_dd = 1.0 / (dx * dx + dy * dy + dz * dz)
+    for k in range(min(s1 - s0, RUN)):  # never past ``out``: numba does not check
+        s = np.uint64(s0 + k)
+        v0x, v0y, v0z = t[0, s], t[1, s], t[2, s]
+        v1x, v1y, v1z = t[3, s], t[4, s], t[5, s]
+        v2x, v2y, v2z = t[6, s], t[7, s], t[8, s]
+        # 1: the crossing of the plane, kept when inside the three edges' planes.
+        e1x, e1y, e1z = v1x - v0x, v1y - v0y, v1z - v0z
+        e2x, e2y, e2z = v2x - v0x, v2y - v0y, v2z - v0z
+        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        nn = nx * nx + ny * ny + nz * nz
+        ha = (ax - v0x) * nx + (ay - v0y) * ny + (az - v0z) * nz
+        hb = (bx - v0x) * nx + (by - v0y) * ny + (bz - v0z) * nz
+        w = ha / (ha - hb)
+        px, py, pz = ax + w * dx, ay + w * dy, az + w * dz
+        inside = (((ha < 0.0) & (hb > 0.0)) | ((hb < 0.0) & (ha > 0.0))) & (nn > DEGENERATE_AREA2)
+        for j in range(3):
+            fx, fy, fz = t[3 * j, s], t[3 * j + 1, s], t[3 * j + 2, s]
+            gx, gy, gz = t[(3 * j + 3) % 9, s], t[(3 * j + 4) % 9, s], t[(3 * j + 5) % 9, s]
+            ex, ey, ez = gx - fx, gy - fy, gz - fz
+            rx, ry, rz = px - fx, py - fy, pz - fz
+            side = (ey * rz - ez * ry) * nx + (ez * rx - ex * rz) * ny + (ex * ry - ey * rx) * nz
+            inside &= side >= 0.0
+        h = ((px - v0x) * nx + (py - v0y) * ny + (pz - v0z) * nz) / nn
+        best = (h * h) * nn if inside else np.inf
+        cx, cy, cz, sx, sy, sz, u, region = px - h * nx, py - h * ny, pz - h * nz, px, py, pz, w, REGION_FACE
+        # 2: each vertex against the segment.
+        for j in range(3):
+            vx, vy, vz = t[3 * j, s], t[3 * j + 1, s], t[3 * j + 2, s]
+            w = min(max(((vx - ax) * dx + (vy - ay) * dy + (vz - az) * dz) * inv_dd, 0.0), 1.0)
+            px, py, pz = ax + w * dx, ay + w * dy, az + w * dz
+            d2 = (vx - px) ** 2 + (vy - py) ** 2 + (vz - pz) ** 2
+            best, cx, cy, cz, sx, sy, sz, u, region = _better(
+                d2 < best, d2, vx, vy, vz, px, py, pz, w, REGION_V0 + j, (best, cx, cy, cz, sx, sy, sz, u, region)
+            )
+        # 3: each edge against the segment, both points interior.
+        for j in range(3):
+            fx, fy, fz = t[3 * j, s], t[3 * j + 1, s], t[3 * j + 2, s]
+            ex, ey, ez = t[(3 * j + 3) % 9, s] - fx, t[(3 * j + 4) % 9, s] - fy, t[(3 * j + 5) % 9, s] - fz
+            qx, qy, qz = dy * ez - dz * ey, dz * ex - dx * ez, dx * ey - dy * ex  # d x e
+            mx, my, mz = qy * ez - qz * ey, qz * ex - qx * ez, qx * ey - qy * ex  # (d x e) x e
+            den = dx * mx + dy * my + dz * mz
+            w = ((fx - ax) * mx + (fy - ay) * my + (fz - az) * mz) / den
+            px, py, pz = ax + w * dx, ay + w * dy, az + w * dz
+            v = ((px - fx) * ex + (py - fy) * ey + (pz - fz) * ez) / (ex * ex + ey * ey + ez * ez)
+            x, y, z = fx + v * ex, fy + v * ey, fz + v * ez
+            d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
+            better = (den != 0.0) & (w > 0.0) & (w < 1.0) & (v > 0.0) & (v < 1.0) & (d2 < best)
+            best, cx, cy, cz, sx, sy, sz, u, region = _better(
+                better, d2, x, y, z, px, py, pz, w, REGION_E01 + j, (best, cx, cy, cz, sx, sy, sz, u, region)
+            )
+        # Rows at compile-time offsets from one base (as closest_on_triangles): with a
+        # column offset too, LLVM cannot tell the rows' stores apart and does not vectorise.
+        out[k], out[RUN + k], out[2 * RUN + k] = cx, cy, cz
+        out[3 * RUN + k], out[4 * RUN + k], out[5 * RUN + k] = sx, sy, sz
+        out[6 * RUN + k], out[7 * RUN + k], out[8 * RUN + k] = u, best, region
+
+
+@njit(cache=True)
+def _run_pairs(ax, ay, az, bx, by, bz, limit, t, s0, s1, scratch):
+    """The closest pair of segment ab and each triangle in slots ``[s0, s1)`` (at most
+    :data:`RUN`), into ``scratch[2]``'s rows (as :func:`_interior_pairs`'s, state in row
+    9: ``DROPPED`` for a triangle surely beyond ``limit`` (squared distance), else
+    ``SETTLED``).
+
+    Both ends are tested against all the triangles at once with the point query's
+    branch-free test (``b`` only when a triangle waits for it), :func:`_settle_a` and
+    :func:`_settle_b` settle what they can, and :func:`_interior_pairs` looks for pairs
+    inside the segment for the rest, over the span that holds them when they fill
+    :data:`SPAN_FILL` of it, else one at a time.
+    """
+    n = min(s1 - s0, RUN)
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    d_len = np.sqrt(dx * dx + dy * dy + dz * dz)
+    pa, pb, pair, inner, one = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
+    closest_on_triangles(ax, ay, az, t, s0, s0 + n, pa)
+    _fix_flagged(ax, ay, az, t, s0, n, pa)
+    if _settle_a(ax, ay, az, dx, dy, dz, d_len, limit, t, s0, n, pa, pair) == 0:
+        return
+    closest_on_triangles(bx, by, bz, t, s0, s0 + n, pb)
+    _fix_flagged(bx, by, bz, t, s0, n, pb)
+    count, first, end = _settle_b(bx, by, bz, dx, dy, dz, d_len, limit, t, s0, n, pa, pb, pair)
+    if count == 0:
+        return
+    # Interior pairs land in column k - first of ``inner``.
+    if count >= SPAN_FILL * (end - first):
+        _interior_pairs(ax, ay, az, bx, by, bz, t, s0 + first, s0 + end, inner)
+    else:
+        for k in range(first, end):
+            if pair[9 * RUN + k] == INTERIOR:
+                _interior_pairs(ax, ay, az, bx, by, bz, t, s0 + k, s0 + k + 1, one)
+                for r in range(PAIR_ROWS - 1):
+                    inner[r * RUN + k - first] = one[r * RUN]
+    for k in range(first, end):
+        if pair[9 * RUN + k] == INTERIOR:
+            if inner[7 * RUN + k - first] < pair[7 * RUN + k]:  # else the closer end's (ties: the end's)
+                for r in range(PAIR_ROWS - 1):
+                    pair[r * RUN + k] = inner[r * RUN + k - first]
+            pair[9 * RUN + k] = SETTLED
 
 
 @njit(cache=True)
 def closest_segment_triangle(ax, ay, az, bx, by, bz, t, s):
     """Closest points between segment ab and triangle ``t[:, s]``, exact in float64.
 
-    The scalar form of what :func:`segment_features_kernel` computes per triangle (there
-    the ends' tests are the branch-free run tests of the point query); see
-    :func:`_segment_pair`.
+    What :func:`segment_features_kernel` computes for each triangle
+    (:func:`_run_pairs` over this one). Allocates its scratch (the kernel does not).
 
     Returns
     -------
@@ -147,107 +423,10 @@ def closest_segment_triangle(ax, ay, az, bx, by, bz, t, s):
         segment, the segment parameter of ``s``, the squared distance and the region code
         (``REGION_*`` of :mod:`ctfix.covtree.geometry`) of the feature holding ``c``.
     """
-    cax, cay, caz, ra = closest_on_triangle(ax, ay, az, t, s)
-    cax, cay, caz, ga = _onto_face(ax, ay, az, cax, cay, caz, ra, t, s)
-    slope_a = (ax - cax) * (bx - ax) + (ay - cay) * (by - ay) + (az - caz) * (bz - az)
-    if slope_a >= 0.0:  # also a segment that is a point
-        return cax, cay, caz, ax, ay, az, 0.0, ga, ra
-    cbx, cby, cbz, rb = closest_on_triangle(bx, by, bz, t, s)
-    cbx, cby, cbz, gb = _onto_face(bx, by, bz, cbx, cby, cbz, rb, t, s)
-    return _segment_pair(ax, ay, az, bx, by, bz, t, s, slope_a, cax, cay, caz, ga, ra, cbx, cby, cbz, gb, rb, np.inf)
-
-
-@njit(cache=True, inline="always")
-def _segment_pair(ax, ay, az, bx, by, bz, t, s, slope_a, cax, cay, caz, ga, ra, cbx, cby, cbz, gb, rb, limit):
-    """Closest pair of segment ab and triangle s, given each end's closest point (face
-    interiors projected by :func:`_onto_face`), when the distance falls leaving ``a``
-    (``slope_a < 0``).
-
-    ``g(u)``, the squared distance from ``a + u (b - a)`` to the triangle, is convex with
-    derivative ``2 (p - c(p)) . (b - a)``, twice ``slope_a`` at ``a``. Where it does not
-    fall leaving ``a``, the pair at ``a`` is the closest (a pair closest to each other on
-    each of two convex sets is closest overall): the callers settle that case, most
-    triangles near a shaft that points away from them, with the point test of ``a``
-    alone. Where it does not fall leaving ``b`` backwards, the pair at ``b``. Otherwise the tangents
-    at both ends bound ``g`` from below; a triangle whose bound exceeds ``limit`` is
-    dropped (``d2 = inf``). What remains has its closest point inside the segment, and
-    the pair is the best of these candidates, each a pair on the segment and on the
-    triangle:
-
-    1. each end against the triangle (given);
-    2. where the segment crosses the triangle's plane, that point against the triangle
-       (distance 0 when it crosses the face; skipped for a zero-area triangle);
-    3. each vertex of the triangle against the segment;
-    4. each edge against the segment where both closest points are interior.
-
-    An interior point of the segment closest to the triangle is where the segment crosses
-    the face (2), or faces a point of its boundary (3, 4), or lies over the face parallel
-    to it, where a boundary point (4) or an end (1) is as close. Ties go to the earlier
-    candidate.
-
-    Step 4 puts the edge point where the line of the segment crosses the plane through
-    the edge that holds the common perpendicular (normal ``(d x e) x e``), rather than
-    solving the 2x2 normal equations: for nearly parallel lines that plane only turns
-    about the edge by rounding, so the error stays far below the distances involved,
-    where the normal equations lose digits as 1 / sin^2 of the angle. Exactly parallel
-    lines skip step 4 (an end of one is then a closest point).
-    """
-    dx, dy, dz = bx - ax, by - ay, bz - az
-    slope_b = (bx - cbx) * dx + (by - cby) * dy + (bz - cbz) * dz
-    if slope_b <= 0.0:
-        return cbx, cby, cbz, bx, by, bz, 1.0, gb, rb
-    # The tangents g(0) + 2 slope_a u and g(1) + 2 slope_b (u - 1) meet at g's lower bound;
-    # the slack keeps rounding from dropping a triangle on the limit.
-    u = (gb - ga - 2.0 * slope_b) / (2.0 * (slope_a - slope_b))
-    if ga + 2.0 * slope_a * u > limit * (1.0 + 1e-9) + 1e-9 * (ga + gb):
-        return cax, cay, caz, ax, ay, az, 0.0, np.inf, ra
-    if ga <= gb:
-        best, cx, cy, cz, sx, sy, sz, u, region = ga, cax, cay, caz, ax, ay, az, 0.0, ra
-    else:
-        best, cx, cy, cz, sx, sy, sz, u, region = gb, cbx, cby, cbz, bx, by, bz, 1.0, rb
-    v0x, v0y, v0z = t[0, s], t[1, s], t[2, s]
-    e1x, e1y, e1z = t[3, s] - v0x, t[4, s] - v0y, t[5, s] - v0z
-    e2x, e2y, e2z = t[6, s] - v0x, t[7, s] - v0y, t[8, s] - v0z
-    nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-    if nx * nx + ny * ny + nz * nz > DEGENERATE_AREA2:
-        ha = (ax - v0x) * nx + (ay - v0y) * ny + (az - v0z) * nz
-        hb = (bx - v0x) * nx + (by - v0y) * ny + (bz - v0z) * nz
-        # Strictly opposite sides: an end in the plane is candidate 1 already, and
-        # ha - hb cannot cancel.
-        if (ha < 0.0 < hb) or (hb < 0.0 < ha):
-            w = ha / (ha - hb)
-            px, py, pz = ax + w * dx, ay + w * dy, az + w * dz
-            x, y, z, reg = closest_on_triangle(px, py, pz, t, s)
-            x, y, z, d2 = _onto_face(px, py, pz, x, y, z, reg, t, s)
-            if d2 < best:
-                best, cx, cy, cz, sx, sy, sz, u, region = d2, x, y, z, px, py, pz, w, reg
-    for k in range(3):
-        vx, vy, vz = t[3 * k, s], t[3 * k + 1, s], t[3 * k + 2, s]
-        w, x, y, z = _segment(vx, vy, vz, ax, ay, az, bx, by, bz)
-        d2 = (vx - x) ** 2 + (vy - y) ** 2 + (vz - z) ** 2
-        if d2 < best:
-            best, cx, cy, cz, sx, sy, sz, u, region = d2, vx, vy, vz, x, y, z, w, REGION_V0 + k
-    for k in range(3):
-        j = (k + 1) % 3
-        fx, fy, fz = t[3 * k, s], t[3 * k + 1, s], t[3 * k + 2, s]
-        ex, ey, ez = t[3 * j, s] - fx, t[3 * j + 1, s] - fy, t[3 * j + 2, s] - fz
-        qx, qy, qz = dy * ez - dz * ey, dz * ex - dx * ez, dx * ey - dy * ex  # d x e
-        mx, my, mz = qy * ez - qz * ey, qz * ex - qx * ez, qx * ey - qy * ex  # (d x e) x e
-        den = dx * mx + dy * my + dz * mz
-        if den == 0.0:
-            continue  # parallel (or a zero-length edge): the ends decide
-        w = ((fx - ax) * mx + (fy - ay) * my + (fz - az) * mz) / den
-        if not (0.0 < w < 1.0):
-            continue
-        px, py, pz = ax + w * dx, ay + w * dy, az + w * dz
-        v = ((px - fx) * ex + (py - fy) * ey + (pz - fz) * ez) / (ex * ex + ey * ey + ez * ez)
-        if not (0.0 < v < 1.0):
-            continue
-        x, y, z = fx + v * ex, fy + v * ey, fz + v * ez
-        d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
-        if d2 < best:
-            best, cx, cy, cz, sx, sy, sz, u, region = d2, x, y, z, px, py, pz, w, REGION_E01 + k
-    return cx, cy, cz, sx, sy, sz, u, best, region
+    scratch = segment_workspace()
+    _run_pairs(ax, ay, az, bx, by, bz, np.inf, t, s, s + 1, scratch)
+    p = scratch[2]
+    return p[0], p[RUN], p[2 * RUN], p[3 * RUN], p[4 * RUN], p[5 * RUN], p[6 * RUN], p[7 * RUN], int(p[8 * RUN])
 
 
 @njit(cache=True, inline="always")
@@ -299,96 +478,60 @@ def _box_within(nodes_f, node, ax, ay, az, bx, by, bz, radius):
     return np.sqrt((cx - x) ** 2 + (cy - y) ** 2 + (cz - z) ** 2) + np.sqrt(half2) <= radius
 
 
-@njit(cache=True, inline="always")
-def _end_pair(px, py, pz, out, k, t, s):
-    """Row k of a run's point test (:func:`closest_on_triangles`) for triangle s:
-    ``(cx, cy, cz, squared distance, region)``; slivers and zero-area triangles, which
-    it leaves, get the scalar test."""
-    region = int(out[4 * RUN + k])
-    if region < 0:
-        cx, cy, cz, region = closest_on_triangle(px, py, pz, t, s)
-    else:
-        cx, cy, cz = out[k], out[RUN + k], out[2 * RUN + k]
-    return cx, cy, cz, (px - cx) ** 2 + (py - cy) ** 2 + (pz - cz) ** 2, region
+@njit(cache=True, error_model="numpy")
+def _scan_segment_run(ax, ay, az, bx, by, bz, limit, start, end, tri, tri_feat, seen, scratch, out_f, out_i, count):
+    """Record the features of the triangles in slots ``[start, end)`` (:func:`_run_pairs`
+    per run of :data:`RUN`); returns the count.
+
+    As the point query's ``_scan_run``: a near triangle's row (both closest points,
+    parameter, squared distance; feature, slot, region) is written at ``count``, which
+    advances only when its feature is new, without a branch (it could not be predicted).
+    :func:`_finish_segment_rows` completes the rows.
+    """
+    cap = out_f.shape[0] - 1
+    pair = scratch[2]
+    for s0 in range(start, end, RUN):
+        s1 = min(s0 + RUN, end)
+        _run_pairs(ax, ay, az, bx, by, bz, limit, tri, s0, s1, scratch)
+        for k in range(s1 - s0):
+            d2 = pair[7 * RUN + k]
+            near = (pair[9 * RUN + k] != DROPPED) & (d2 <= limit)
+            s = np.uint64(s0 + k)
+            region = np.uint64(pair[8 * RUN + k])
+            feature = np.uint64(tri_feat[s, region])
+            was = seen[feature]
+            seen[feature] = was | near
+            row = np.uint64(min(count, cap))
+            out_f[row, 0], out_f[row, 1], out_f[row, 2], out_f[row, 3] = pair[k], pair[RUN + k], pair[2 * RUN + k], d2
+            out_f[row, 7], out_f[row, 8], out_f[row, 9] = pair[3 * RUN + k], pair[4 * RUN + k], pair[5 * RUN + k]
+            out_f[row, 10] = pair[6 * RUN + k]
+            out_i[row, 0], out_i[row, 1], out_i[row, 2] = feature, s, region
+            count += near & (not was)
+    return count
 
 
 @njit(cache=True)
-def _scan_segment_run(
-    ax,
-    ay,
-    az,
-    bx,
-    by,
-    bz,
-    limit,
-    start,
-    end,
-    tri,
-    tri_feat,
-    feat_normals,
-    offsets,
-    perm,
-    seen,
-    scratch,
-    out_f,
-    out_i,
-    count,
-):
-    """Record the features of the triangles in slots ``[start, end)``; returns the count.
-
-    The ends are tested against a run of triangles at once with the point query's
-    branch-free test (``b`` only when some triangle of the run needs it: see
-    :func:`_segment_pair`); :func:`_segment_pair` then settles each triangle.
-    """
-    dx, dy, dz = bx - ax, by - ay, bz - az
-    point = dx == 0.0 and dy == 0.0 and dz == 0.0
-    # Ericson's face interiors are off by up to ~1e-6 mm on slivers (see _onto_face):
-    # a triangle is dropped unprojected only beyond that.
-    far = limit * (1.0 + 1e-6) + 1e-12
-    for s0 in range(start, end, RUN):
-        s1 = min(s0 + RUN, end)
-        closest_on_triangles(ax, ay, az, tri, s0, s1, scratch[0])
-        need_b = False
-        if not point:
-            for k in range(s1 - s0):
-                # A row the run test left (-1) has no point yet: assume it needs b.
-                slope = (
-                    (ax - scratch[0, k]) * dx + (ay - scratch[0, RUN + k]) * dy + (az - scratch[0, 2 * RUN + k]) * dz
-                )
-                need_b |= (slope < 0.0) | (scratch[0, 4 * RUN + k] < 0.0)
-            if need_b:
-                closest_on_triangles(bx, by, bz, tri, s0, s1, scratch[1])
-        for k in range(s1 - s0):
-            s = s0 + k
-            cax, cay, caz, ga, ra = _end_pair(ax, ay, az, scratch[0], k, tri, s)
-            slope_a = (ax - cax) * dx + (ay - cay) * dy + (az - caz) * dz
-            if slope_a >= 0.0 and ga > far:
-                continue  # settled at a, and beyond the limit even for a sliver's error
-            cax, cay, caz, ga = _onto_face(ax, ay, az, cax, cay, caz, ra, tri, s)
-            slope_a = (ax - cax) * dx + (ay - cay) * dy + (az - caz) * dz
-            if slope_a >= 0.0:  # also a segment that is a point
-                cx, cy, cz, sx, sy, sz, u, d2, region = cax, cay, caz, ax, ay, az, 0.0, ga, ra
-            else:
-                if need_b:
-                    cbx, cby, cbz, gb, rb = _end_pair(bx, by, bz, scratch[1], k, tri, s)
-                else:  # only where projecting a's point turned its slope
-                    cbx, cby, cbz, rb = closest_on_triangle(bx, by, bz, tri, s)
-                cbx, cby, cbz, gb = _onto_face(bx, by, bz, cbx, cby, cbz, rb, tri, s)
-                cx, cy, cz, sx, sy, sz, u, d2, region = _segment_pair(
-                    ax, ay, az, bx, by, bz, tri, s, slope_a, cax, cay, caz, ga, ra, cbx, cby, cbz, gb, rb, limit
-                )
-            if d2 > limit:
-                continue
-            feature = tri_feat[s, region]
-            if seen[feature]:
-                continue
-            seen[feature] = True
-            if count < out_f.shape[0]:
-                _write_row(
-                    count, feature, s, region, cx, cy, cz, sx, sy, sz, u, d2, feat_normals, offsets, perm, out_f, out_i
-                )
-            count += 1
-    return count
+def _finish_segment_rows(count, feat_normals, offsets, perm, seen, out_f, out_i):
+    """Complete the rows :func:`_scan_segment_run` recorded and clear their ``seen`` flags:
+    distance, constraint normal and ``(feature, kind, id within kind, face)``."""
+    for row in range(min(count, out_f.shape[0] - 1)):
+        feature, s, region = out_i[row, 0], out_i[row, 1], out_i[row, 2]
+        seen[feature] = False
+        d = np.sqrt(out_f[row, 3])
+        out_f[row, 3] = d
+        if region == REGION_FACE or d <= ON_SURFACE_MM:
+            out_f[row, 4] = feat_normals[feature, 0]
+            out_f[row, 5] = feat_normals[feature, 1]
+            out_f[row, 6] = feat_normals[feature, 2]
+        else:
+            inv = 1.0 / d
+            out_f[row, 4] = (out_f[row, 7] - out_f[row, 0]) * inv
+            out_f[row, 5] = (out_f[row, 8] - out_f[row, 1]) * inv
+            out_f[row, 6] = (out_f[row, 9] - out_f[row, 2]) * inv
+        kind = 2 * (region >= 1) - (region >= 4)  # face 0, vertex 1-3 -> 2, edge 4-6 -> 1
+        out_i[row, 1], out_i[row, 2], out_i[row, 3] = kind, feature - offsets[kind], perm[s]
+    if count >= out_f.shape[0]:
+        seen[:] = False  # features past the capacity were not kept: clear them all
 
 
 @njit(cache=True)
@@ -416,7 +559,7 @@ def segment_features_kernel(
     """Every feature whose closest point to segment ab lies within ``radius``, once each.
 
     Each triangle within ``radius`` of the segment contributes the feature holding its
-    closest point (:func:`_segment_pair`); a feature found through several triangles is
+    closest point (:func:`_scan_segment_run`); a feature found through several triangles is
     reported once, from the first. Nodes are pruned by a slab test of the segment
     against their oriented box grown by ``radius``; a node wholly within ``radius``, or
     holding at most :data:`SCAN_SLOTS` triangles, has all its triangles tested without
@@ -437,13 +580,13 @@ def segment_features_kernel(
     scratch : numpy.ndarray
         From :func:`segment_workspace`.
     out_f, out_i : numpy.ndarray
-        From :func:`segment_outputs`; rows as in the module notes.
+        From :func:`segment_outputs` (``cap + 1`` rows); rows as in the module notes.
 
     Returns
     -------
     int
-        Number of features; when it exceeds ``len(out_f)`` only the first ``len(out_f)``
-        are written (call again with larger buffers).
+        Number of features; when it exceeds ``cap`` only the first ``cap`` are written
+        (call again with larger buffers).
     """
     limit = radius * radius
     count = 0
@@ -472,30 +615,11 @@ def segment_features_kernel(
             run_end = end
         else:
             count = _scan_segment_run(
-                ax, ay, az, bx, by, bz, limit, run_start, run_end, tri, tri_feat, feat_normals, offsets, perm, seen,
-                scratch, out_f, out_i, count,
-            )  # fmt: skip
+                ax, ay, az, bx, by, bz, limit, run_start, run_end, tri, tri_feat, seen, scratch, out_f, out_i, count
+            )
             run_start, run_end = start, end
     count = _scan_segment_run(
-        ax, ay, az, bx, by, bz, limit, run_start, run_end, tri, tri_feat, feat_normals, offsets, perm, seen, scratch,
-        out_f, out_i, count,
-    )  # fmt: skip
-    for row in range(min(count, out_f.shape[0])):
-        seen[out_i[row, 0]] = False
-    if count > out_f.shape[0]:
-        seen[:] = False  # features past the capacity were not kept: clear them all
+        ax, ay, az, bx, by, bz, limit, run_start, run_end, tri, tri_feat, seen, scratch, out_f, out_i, count
+    )
+    _finish_segment_rows(count, feat_normals, offsets, perm, seen, out_f, out_i)
     return count
-
-
-@njit(cache=True, inline="always")
-def _write_row(row, feature, s, region, cx, cy, cz, sx, sy, sz, u, d2, feat_normals, offsets, perm, out_f, out_i):
-    d = np.sqrt(d2)
-    out_f[row, 0], out_f[row, 1], out_f[row, 2], out_f[row, 3] = cx, cy, cz, d
-    if region == REGION_FACE or d <= ON_SURFACE_MM:
-        nx, ny, nz = feat_normals[feature, 0], feat_normals[feature, 1], feat_normals[feature, 2]
-    else:
-        nx, ny, nz = (sx - cx) / d, (sy - cy) / d, (sz - cz) / d
-    out_f[row, 4], out_f[row, 5], out_f[row, 6] = nx, ny, nz
-    out_f[row, 7], out_f[row, 8], out_f[row, 9], out_f[row, 10] = sx, sy, sz, u
-    kind = 2 * (region >= 1) - (region >= 4)  # face 0, vertex 1-3 -> 2, edge 4-6 -> 1
-    out_i[row, 0], out_i[row, 1], out_i[row, 2], out_i[row, 3] = feature, kind, feature - offsets[kind], perm[s]
