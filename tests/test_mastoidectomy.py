@@ -50,7 +50,9 @@ def test_the_tool_keeps_every_margin_measured_independently(run):
     traj = np.load(out / "evaluate" / "trajectory.npz")
     metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
     names = [str(n) for n in traj["fixture_names"]]
-    fixture_set = load_fixture_set(PIPELINE.with_name("mastoidectomy.fixtures.toml"), structures_dir=out / "structures")
+    fixture_set = load_fixture_set(
+        PIPELINE.parent / "fixture_sets" / "mastoidectomy.toml", structures_dir=out / "structures"
+    )
     assert names == fixture_set.names
     r = fixture_set.tool.burr_radius_mm
     tips = traj["tip_mm"]
