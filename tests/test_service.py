@@ -478,7 +478,7 @@ def test_sigterm_stops_cleanly_and_reports_what_it_served(server, context):
 
 def test_startup_problems_are_one_line_errors(tmp_path, sphere_path, registration):
     open_mesh = tmp_path / "open.stl"
-    box = trimesh.creation.box()
+    box = trimesh.creation.box(extents=(20.0, 20.0, 20.0))  # millimetres, so the open face is the problem
     trimesh.Trimesh(box.vertices, box.faces[:-1]).export(str(open_mesh))
     cases = [
         ((tmp_path / "missing.stl",), "missing.stl: no such file"),
