@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import numpy as np
 
 FACE, EDGE, VERTEX = 0, 1, 2
@@ -90,10 +92,24 @@ def winding_number(points, vertices, faces):
     return np.array(out)
 
 
+def _sub(p, q):
+    return [x - y for x, y in zip(p, q)]
+
+
+def _dot(p, q):
+    return sum(x * y for x, y in zip(p, q))
+
+
+def _cross(p, q):
+    return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
+
+
+def _sign(x) -> int:
+    return (x > 0) - (x < 0)
+
+
 def _exact_orient(a, b, c, d) -> int:
-    u, w, t = [[y - x for x, y in zip(a, p)] for p in (b, c, d)]
-    det = u[0] * (w[1] * t[2] - w[2] * t[1]) + u[1] * (w[2] * t[0] - w[0] * t[2]) + u[2] * (w[0] * t[1] - w[1] * t[0])
-    return (det > 0) - (det < 0)
+    return _sign(_dot(_sub(d, a), _cross(_sub(b, a), _sub(c, a))))
 
 
 def _exact_pierces(p, q, a, b, c) -> bool:
@@ -103,18 +119,179 @@ def _exact_pierces(p, q, a, b, c) -> bool:
     return all(x > 0 for x in s) or all(x < 0 for x in s)
 
 
-def crossing_pairs(vertices, faces) -> np.ndarray:
-    """Every pair of faces where an edge of one passes through the inside of the other,
-    in exact rational arithmetic over all pairs (small meshes only)."""
-    from fractions import Fraction
+def _open_interval(tri, normal, origin, den, direction):
+    """The open interval of s where ``(origin + s direction) / den`` (integers, den > 0) is
+    strictly inside the triangle (all three barycentric coordinates > 0): (lo, hi), None
+    for +-infinity."""
+    lo = hi = None
+    for k in range(3):
+        p, q = tri[(k + 1) % 3], tri[(k + 2) % 3]
+        # Vertex k's barycentric coordinate (times |n|^2) at x is (p - x) x (q - x) . n,
+        # which is p x q . n + (q - p) x x . n: affine in x, so in s (times den > 0).
+        edge = _sub(q, p)
+        alpha = den * _dot(_cross(p, q), normal) + _dot(_cross(edge, origin), normal)
+        beta = _dot(_cross(edge, direction), normal)
+        if beta == 0:
+            if alpha <= 0:
+                return 0, 0  # empty
+        elif beta > 0:
+            lo = Fraction(-alpha, beta) if lo is None else max(lo, Fraction(-alpha, beta))
+        else:
+            hi = Fraction(-alpha, beta) if hi is None else min(hi, Fraction(-alpha, beta))
+    return lo, hi
 
-    tri = [[[Fraction(float(x)) for x in vertices[k]] for k in face] for face in faces]
+
+def _overlap(i, j) -> bool:
+    """Whether open intervals (lo, hi) (None: unbounded) share a point."""
+    los = [x for x in (i[0], j[0]) if x is not None]
+    his = [x for x in (i[1], j[1]) if x is not None]
+    return not los or not his or max(los) < min(his)
+
+
+def _interiors_meet(A, nA, B, nB) -> bool:
+    """Relative interiors of two triangles in crossing planes share a point: both lie on
+    the planes' common line, where each triangle's interior is an open interval."""
+    d = _cross(nA, nB)
+    # A point of the common line, nA.x = nA.a0, nB.x = nB.b0, d.x = 0, by Cramer's rule:
+    # x = origin / det with integers.
+    rows, rhs = [nA, nB, d], [_dot(nA, A[0]), _dot(nB, B[0]), 0]
+    det = _dot(rows[0], _cross(rows[1], rows[2]))  # |d|^2 > 0
+    origin = []
+    for c in range(3):
+        m = [[rhs[r] if k == c else rows[r][k] for k in range(3)] for r in range(3)]
+        origin.append(_dot(m[0], _cross(m[1], m[2])))
+    return _overlap(_open_interval(A, nA, origin, det, d), _open_interval(B, nB, origin, det, d))
+
+
+def _edge_meets_interior(p, q, B, nB) -> bool:
+    """The open segment pq (in B's plane) meets B's relative interior."""
+    lo, hi = _open_interval(B, nB, p, 1, _sub(q, p))
+    return _overlap((lo, hi), (0, 1))
+
+
+def _across_line(x, origin, axis):
+    """The component of x - origin across the line (times |axis|^2, to stay integer)."""
+    y = _sub(x, origin)
+    return _sub([c * _dot(axis, axis) for c in y], [c * _dot(y, axis) for c in axis])
+
+
+def _in_open_sector(x, p, q, axis) -> bool:
+    """x strictly inside the sector swept counter-clockwise (about ``axis``) from p to q;
+    all three are vectors perpendicular to the axis."""
+    turn = _dot(_cross(p, q), axis)
+    if turn > 0:
+        return _dot(_cross(p, x), axis) > 0 and _dot(_cross(x, q), axis) > 0
+    if turn < 0:  # more than a half turn: outside the closed sector from q to p
+        return not (_dot(_cross(q, x), axis) >= 0 and _dot(_cross(x, p), axis) >= 0)
+    if _dot(p, q) < 0:  # a half turn
+        return _dot(_cross(p, x), axis) > 0
+    return False  # p and q in one direction: no sector
+
+
+def crossing_pairs(vertices, faces, pairs=None) -> np.ndarray:
+    """Every pair of crossing faces, in exact rational arithmetic over all pairs (small
+    meshes only) or over the candidate ``pairs`` given ((K, 2) face ids).
+
+    Definition, from the geometry: faces A and B in crossing planes cross when (1) their
+    relative interiors share a point; or (2) an edge of one lies in the other's plane, its
+    open segment meets the other's interior, and a face across that edge (same two vertex
+    ids) lies strictly on the other side of that plane; or (3) an edge of each lies on one
+    line, the open edges overlap, the edges are not the same vertex-id pair, and faces
+    across them make the two pairs of half-planes about the line strictly alternate. A
+    zero-area face crosses a face that an edge of it pierces strictly (ends strictly on
+    both sides, line strictly inside). Coplanar faces never cross.
+    """
+    faces = np.asarray(faces)
+    # Exact integers: every float times the largest power-of-two denominator among them
+    # (the definition does not change under scaling; ints are much faster than Fractions).
+    ratios = [[float(x).as_integer_ratio() for x in p] for p in np.asarray(vertices, float)]
+    scale = max((d for p in ratios for _, d in p), default=1)
+    pts = [[n * (scale // d) for n, d in p] for p in ratios]
+    tri = [[pts[k] for k in face] for face in faces]
+    normal = [_cross(_sub(t[1], t[0]), _sub(t[2], t[0])) for t in tri]
+    across = {}  # vertex-id pair -> [(face, third vertex id)]
+    for i, face in enumerate(faces):
+        for k in range(3):
+            u, w = int(face[k]), int(face[(k + 1) % 3])
+            across.setdefault(frozenset((u, w)), []).append((i, int(face[(k + 2) % 3])))
+
+    def edges(i):
+        return [(int(faces[i][k]), int(faces[i][(k + 1) % 3]), int(faces[i][(k + 2) % 3])) for k in range(3)]
+
+    def flat_crossing(i, j) -> bool:
+        # (2): an edge of face i in face j's plane, inside it, with i's surface going on
+        # across it to the other side.
+        nB, b0 = normal[j], tri[j][0]
+        for u, w, t in edges(i):
+            if _dot(nB, _sub(pts[u], b0)) != 0 or _dot(nB, _sub(pts[w], b0)) != 0:
+                continue
+            if not _edge_meets_interior(pts[u], pts[w], tri[j], nB):
+                continue
+            side = _sign(_dot(nB, _sub(pts[t], b0)))
+            for other, t2 in across[frozenset((u, w))]:
+                if other != i and side * _sign(_dot(nB, _sub(pts[t2], b0))) < 0:
+                    return True
+        return False
+
+    def collinear_crossing(i, j) -> bool:
+        # (3): edges on one line, overlapping, fans about it alternating.
+        for u, w, a in edges(i):
+            axis = _sub(pts[w], pts[u])
+            for r, s, b in edges(j):
+                if {u, w} == {r, s}:
+                    continue
+                if any(_cross(axis, _sub(pts[x], pts[u])) != [0, 0, 0] for x in (r, s)):
+                    continue
+                n2 = _dot(axis, axis)
+                t0, t1 = (Fraction(_dot(_sub(pts[x], pts[u]), axis), n2) for x in (r, s))
+                if not _overlap((min(t0, t1), max(t0, t1)), (0, 1)):
+                    continue
+                for i2, a2 in across[frozenset((u, w))]:
+                    for j2, b2 in across[frozenset((r, s))]:
+                        if i2 == i or j2 == j:
+                            continue
+                        dirs = [_across_line(pts[x], pts[u], axis) for x in (a, a2, b, b2)]
+                        if any(x == [0, 0, 0] for x in dirs):
+                            continue
+                        p, p2, q, q2 = dirs
+                        if (_in_open_sector(q, p, p2, axis) and _in_open_sector(q2, p2, p, axis)) or (
+                            _in_open_sector(q2, p, p2, axis) and _in_open_sector(q, p2, p, axis)
+                        ):
+                            return True
+        return False
+
+    def cross(i, j) -> bool:
+        A, B = tri[i], tri[j]
+        if normal[i] == [0, 0, 0] or normal[j] == [0, 0, 0]:
+            return any(_exact_pierces(P[r], P[(r + 1) % 3], *Q) for P, Q in ((A, B), (B, A)) for r in range(3))
+        if _cross(normal[i], normal[j]) == [0, 0, 0]:
+            return False  # parallel or coplanar
+        for P, n, q in ((A, normal[j], B[0]), (B, normal[i], A[0])):
+            sides = {_sign(_dot(n, _sub(p, q))) for p in P}
+            if sides in ({1}, {-1}):
+                return False  # strictly on one side of the other's plane: apart
+        return (
+            _interiors_meet(A, normal[i], B, normal[j])
+            or flat_crossing(i, j)
+            or flat_crossing(j, i)
+            or collinear_crossing(i, j)
+        )
+
+    if pairs is None:
+        pairs = [(i, j) for i in range(len(tri)) for j in range(i + 1, len(tri))]
+    out = sorted((min(i, j), max(i, j)) for i, j in pairs if cross(int(i), int(j)))
+    return np.array(out, np.int64).reshape(-1, 2)
+
+
+def box_overlapping_pairs(vertices, faces) -> np.ndarray:
+    """Every pair of faces whose bounding boxes meet (touching counts), by brute force:
+    the candidates to hand :func:`crossing_pairs` for a mesh too big for all pairs."""
+    tri = np.asarray(vertices, float)[np.asarray(faces)]
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
     out = []
-    for i in range(len(tri)):
-        for j in range(i + 1, len(tri)):
-            A, B = tri[i], tri[j]
-            if any(_exact_pierces(P[r], P[(r + 1) % 3], *Q) for P, Q in ((A, B), (B, A)) for r in range(3)):
-                out.append((i, j))
+    for i in range(len(tri) - 1):
+        meet = np.all((lo[i + 1 :] <= hi[i]) & (lo[i] <= hi[i + 1 :]), axis=1)
+        out.extend((i, i + 1 + j) for j in np.flatnonzero(meet))
     return np.array(out, np.int64).reshape(-1, 2)
 
 
