@@ -9,11 +9,17 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+from ctfix.errors import InputError
 
-def _umask_mode() -> int:
+
+def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return mask
+
+
+def _umask_mode() -> int:
+    return 0o666 & ~_umask()
 
 
 def _suffix(path: Path) -> str:
@@ -50,28 +56,46 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
 
 @contextlib.contextmanager
 def staged_dir(outdir: str | os.PathLike) -> Iterator[Path]:
-    """Yield a fresh temporary folder; on success move its contents into ``outdir``.
+    """Yield a fresh sibling folder; on success it replaces ``outdir`` whole.
 
-    Nothing appears in ``outdir`` unless the block succeeds, so a failed or interrupted
-    stage leaves no half-written output. Files already in ``outdir`` with other names
-    are kept; files with the same names are replaced one by one with ``os.replace``.
+    Nothing of a stage appears unless the whole stage succeeded, and the previous result
+    stays in place until the new one is complete: the new folder is swapped in by renames
+    (the old one renamed aside, the new one renamed in, the old one deleted), so the
+    folder never holds old and new files side by side.
 
     Parameters
     ----------
     outdir : str or os.PathLike
-        The final folder; created (with parents) only on success.
+        The final folder (its parents are created). An existing one is replaced only if
+        it is empty or an earlier ctfix output (it holds a ``manifest.json``).
+
+    Raises
+    ------
+    InputError
+        ``outdir`` holds files that are not a ctfix output, which the swap would delete.
     """
     outdir = Path(outdir)
     parent = outdir.parent
     parent.mkdir(parents=True, exist_ok=True)
+    if outdir.is_dir() and any(outdir.iterdir()) and not (outdir / "manifest.json").is_file():
+        raise InputError(
+            outdir, "holds files that are not a ctfix output (no manifest.json); give a new or empty folder"
+        )
     tmp = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.", suffix=".tmp", dir=parent))
     try:
         yield tmp
-        outdir.mkdir(exist_ok=True)
-        for src in sorted(tmp.rglob("*")):
-            if src.is_file():
-                dst = outdir / src.relative_to(tmp)
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(src, dst)
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp creates 0700; give what mkdir would
+        if outdir.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.", suffix=".old.tmp", dir=parent))
+            os.rmdir(old)
+            os.rename(outdir, old)
+            try:
+                os.rename(tmp, outdir)
+            except BaseException:
+                os.rename(old, outdir)
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, outdir)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

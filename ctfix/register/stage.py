@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,6 +97,7 @@ def run_register(
     targets: str | os.PathLike | None = None,
     whole_mesh: bool = False,
     allow_poor: bool = False,
+    scan_dir: str | os.PathLike | None = None,
 ) -> tuple[Registration, Manifest]:
     """Register a point file to a mesh file and write every output into ``outdir``.
 
@@ -109,10 +113,15 @@ def run_register(
     whole_mesh : bool
         Register against every shell, cavities included (default: the outer surface,
         which is all a probe or scanner can touch).
+    scan_dir : path, optional
+        A folder (a simulated scan and its truth) copied into ``outdir/scan`` with the
+        rest, so the whole output folder is swapped in at once.
     """
     manifest = Manifest(stage="register")
     manifest.add_input("mesh", mesh_path)
     manifest.add_input("points", points_path)
+    if scan_dir is not None:  # recorded where it will be, not where it was written
+        manifest.inputs["points"]["path"] = str(Path(outdir) / "scan" / Path(points_path).name)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path)
     cloud = read_points(points_path)
@@ -144,6 +153,8 @@ def run_register(
     manifest.metrics = {**reg.summary(), "n_points": int(len(cloud.points)), "registered_faces": surface.n_faces}
     manifest.warnings.extend([] if reg.passed else [f"registration failed: {r}" for r in reg.reasons])
     with staged_dir(outdir) as tmp:
+        if scan_dir is not None:
+            shutil.copytree(scan_dir, tmp / "scan")
         write_residual_plot(reg, tmp / "residuals.png")
         # The same points and fiducials as 3D Slicer markups (LPS), to drag into Slicer.
         markups = {"digitizer_points": "digitizer_points.mrk.json"}
@@ -184,24 +195,28 @@ def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Ma
         The registration failed its verdict and ``allow_poor`` is off.
     """
     folder = Path(folder)
-    points = inputs.get("points")
-    if points is None:
-        with staged_dir(folder / "scan") as tmp:
-            write_scan(scan_from_config(load_mesh(inputs["mesh"]), config.scan()), tmp / "points.ply")
-        points = folder / "scan" / "points.ply"
-    reg, manifest = run_register(
-        inputs["mesh"],
-        points,
-        folder,
-        config.method,
-        config.fiducials_mesh,
-        config.fiducials_points,
-        config.targets,
-        config.whole_mesh,
-        config.allow_poor,
-    )
+    points, scan_dir = inputs.get("points"), None
+    with contextlib.ExitStack() as stack:
+        if points is None:
+            # Written beside the output folder, then copied into it with the rest.
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            scan_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(suffix=".tmp", dir=folder.parent)))
+            write_scan(scan_from_config(load_mesh(inputs["mesh"]), config.scan()), scan_dir / "points.ply")
+        reg, manifest = run_register(
+            inputs["mesh"],
+            points if scan_dir is None else scan_dir / "points.ply",
+            folder,
+            config.method,
+            config.fiducials_mesh,
+            config.fiducials_points,
+            config.targets,
+            config.whole_mesh,
+            config.allow_poor,
+            scan_dir,
+        )
     if not reg.passed and not config.allow_poor:
-        raise RegistrationFailed(points, f"registration failed: {'; '.join(reg.reasons)}")
+        named = points if scan_dir is None else folder / "scan" / "points.ply"
+        raise RegistrationFailed(named, f"registration failed: {'; '.join(reg.reasons)}")
     return manifest
 
 

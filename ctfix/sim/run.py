@@ -373,7 +373,7 @@ def simulate(
 __all__ = ["SimConfig", "SimResult", "simulate"]
 
 
-def write_outputs(result: SimResult, mesh, outdir) -> None:
+def write_outputs(result: SimResult, mesh, outdir, manifest=None) -> None:
     """Write ``trajectory.npz``, ``metrics.json`` and the plots into ``outdir`` atomically.
 
     Parameters
@@ -383,6 +383,8 @@ def write_outputs(result: SimResult, mesh, outdir) -> None:
         Drawn under the tip's path: the mesh, or a fixture set's meshes
         (:attr:`ctfix.fixtures.set.FixtureSet.meshes`).
     outdir : path
+    manifest : ctfix.manifest.Manifest, optional
+        Written as ``manifest.json`` with the rest.
     """
     import json
     from pathlib import Path
@@ -402,3 +404,5 @@ def write_outputs(result: SimResult, mesh, outdir) -> None:
                 logs["fixture_switches"] = result.fixture_switches
             f.write_text(json.dumps(jsonable({**result.metrics, **logs}), indent=2) + "\n")
         write_plots(result, mesh, tmp, deadline_us=1e6 / result.metrics["rate_hz"])
+        if manifest is not None:
+            manifest.write(tmp / "manifest.json")

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ctfix.atomic import staged_dir
 from ctfix.config import Config, option
 from ctfix.control import ControlConfig
 from ctfix.covtree import CovarianceTree
@@ -132,15 +131,13 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
         truth = registration_error(inputs.get("scan_truth"), inputs.get("registration"))
         result, meshes = simulate(tree, sim, control, T_true_from_registered=truth), tree.mesh
         manifest.add_input("tree", inputs["tree"])
-    write_outputs(result, meshes, folder)
     manifest.metrics = result.metrics
     manifest.outputs = {
         "metrics": "metrics.json",
         "trajectory": "trajectory.npz",
         "plots": ["distance.png", "ticks.png", "path.png"],
     }
-    with staged_dir(folder) as tmp:
-        manifest.write(tmp / "manifest.json")
+    write_outputs(result, meshes, folder, manifest)
     return manifest
 
 
