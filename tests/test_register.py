@@ -256,7 +256,7 @@ def test_cli_phantom_scan_and_register(tmp_path, segmented_phantom):
     bad.write_text("x,y,z\n" + "\n".join(f"{500 + i},{i % 7},{i % 5}" for i in range(50)) + "\n")
     proc = run_cli("register", out / "bone.ply", bad, "-o", tmp_path / "r2", "--method", "icp")
     assert proc.returncode == 4 and "registration failed" in proc.stderr
-    assert not (tmp_path / "r2" / "T_mesh_from_points.json").exists()
+    assert not (tmp_path / "r2").exists()  # nothing at all: no manifest that could pass for a registration
     proc = run_cli("register", out / "bone.ply", bad, "-o", tmp_path / "r3", "--method", "icp", "--allow-poor")
     assert proc.returncode == 0 and (tmp_path / "r3" / "T_mesh_from_points.json").exists()
 

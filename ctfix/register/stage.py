@@ -105,8 +105,8 @@ def run_register(
     ``registered_points.ply``, ``residuals.png`` and ``manifest.json``, and 3D Slicer
     markups: ``registered_points.mrk.json``, ``digitizer_points.mrk.json`` and, with
     fiducials, ``fiducials_mesh.mrk.json`` and ``fiducials_points.mrk.json``. A failed
-    registration writes only ``manifest.json`` and ``residuals.png`` (with the verdict),
-    unless ``allow_poor``: its transform must not reach the runtime.
+    registration writes nothing, unless ``allow_poor``: its transform must not reach the
+    runtime, and a folder without one must not pass for a registration.
 
     Parameters
     ----------
@@ -116,6 +116,19 @@ def run_register(
     scan_dir : path, optional
         A folder (a simulated scan and its truth) copied into ``outdir/scan`` with the
         rest, so the whole output folder is swapped in at once.
+
+    Returns
+    -------
+    reg : Registration
+    manifest : Manifest
+        What was written to ``manifest.json``.
+
+    Raises
+    ------
+    RegistrationFailed
+        The verdict failed and ``allow_poor`` is off; nothing is written.
+    InputError
+        Unreadable or unusable mesh, points or fiducials.
     """
     manifest = Manifest(stage="register")
     manifest.add_input("mesh", mesh_path)
@@ -152,6 +165,8 @@ def run_register(
     manifest.parameters = {"method": method, "whole_mesh": whole_mesh, "allow_poor": allow_poor}
     manifest.metrics = {**reg.summary(), "n_points": int(len(cloud.points)), "registered_faces": surface.n_faces}
     manifest.warnings.extend([] if reg.passed else [f"registration failed: {r}" for r in reg.reasons])
+    if not reg.passed and not allow_poor:
+        raise RegistrationFailed(manifest.inputs["points"]["path"], f"registration failed: {'; '.join(reg.reasons)}")
     with staged_dir(outdir) as tmp:
         if scan_dir is not None:
             shutil.copytree(scan_dir, tmp / "scan")
@@ -192,7 +207,7 @@ def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Ma
     Raises
     ------
     RegistrationFailed
-        The registration failed its verdict and ``allow_poor`` is off.
+        The registration failed its verdict and ``allow_poor`` is off (nothing written).
     """
     folder = Path(folder)
     points, scan_dir = inputs.get("points"), None
@@ -202,7 +217,7 @@ def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Ma
             folder.parent.mkdir(parents=True, exist_ok=True)
             scan_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(suffix=".tmp", dir=folder.parent)))
             write_scan(scan_from_config(load_mesh(inputs["mesh"]), config.scan()), scan_dir / "points.ply")
-        reg, manifest = run_register(
+        _, manifest = run_register(
             inputs["mesh"],
             points if scan_dir is None else scan_dir / "points.ply",
             folder,
@@ -214,9 +229,6 @@ def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Ma
             config.allow_poor,
             scan_dir,
         )
-    if not reg.passed and not config.allow_poor:
-        named = points if scan_dir is None else folder / "scan" / "points.ply"
-        raise RegistrationFailed(named, f"registration failed: {'; '.join(reg.reasons)}")
     return manifest
 
 
