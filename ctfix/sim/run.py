@@ -11,6 +11,7 @@ from ctfix.control import FIXTURE, ControlConfig, FixtureController, TickResult
 from ctfix.covtree import CovarianceTree
 from ctfix.fixtures import InsertionAxis, MeshFixture, Plane
 from ctfix.fixtures.mesh import segment_clearance_mm
+from ctfix.mesh import apply_transform
 from ctfix.robot.markI import MarkI, MarkIGeometry
 from ctfix.sim.scenarios import Scenario, make_scenario
 
@@ -141,7 +142,7 @@ class Placement:
         return cls(model, real, q, T_robot_from_mesh, np.linalg.inv(T_robot_from_mesh))
 
     def to_mesh(self, p_robot: np.ndarray) -> np.ndarray:
-        return self.T_mesh_from_robot[:3, :3] @ p_robot + self.T_mesh_from_robot[:3, 3]
+        return apply_transform(self.T_mesh_from_robot, p_robot)
 
 
 def drive(
@@ -314,7 +315,7 @@ def simulate(
     def measure(i: int, tip_mesh: np.ndarray, res: TickResult) -> None:
         sd[i] = tree.closest_point(tip_mesh).signed_distance
         if T_true_from_registered is not None:
-            sd_true[i] = tree.closest_point(E[:3, :3] @ tip_mesh + E[:3, 3]).signed_distance
+            sd_true[i] = tree.closest_point(apply_transform(E, tip_mesh)).signed_distance
 
     trace = drive(controller, place, scenario, config, measure, axis)
     r = control.tool_radius_mm
