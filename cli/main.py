@@ -331,10 +331,12 @@ def phantom_scan(
     config: ScanConfig = None,
 ):
     """Simulate a digitizer scan of a mesh in a random pose; write points and the truth beside them."""
+    from ctfix.atomic import check_not_input
     from ctfix.mesh import load_mesh
     from ctfix.register.scan import scan_from_config, write_scan
 
     with user_errors():
+        check_not_input(output, [mesh])
         written = write_scan(scan_from_config(load_mesh(mesh), config), output)
     out_console.print(f"wrote {output} ({config.points} points) with {', '.join(p.name for p in written[1:])}")
 

@@ -7,10 +7,11 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ctfix.atomic import staged_dir
+from ctfix.atomic import check_not_input, check_output_folder, staged_dir
 from ctfix.config import Config, option
 from ctfix.covtree.timing import time_queries
 from ctfix.covtree.tree import CovarianceTree
+from ctfix.errors import InputError
 from ctfix.manifest import Manifest
 from ctfix.mesh import load_mesh
 from ctfix.mesh.intersect import self_intersecting_pairs
@@ -65,8 +66,18 @@ def build_tree(config: BuildConfig, mesh_path: str | os.PathLike) -> tuple[Covar
 
 
 def write_tree(tree: CovarianceTree, manifest: Manifest, tree_path: str | os.PathLike) -> Path:
-    """Save the tree and, beside it, its manifest (``<stem>.manifest.json``), atomically."""
+    """Save the tree and, beside it, its manifest (``<stem>.manifest.json``), atomically.
+
+    Raises
+    ------
+    InputError
+        ``tree_path`` does not end in ``.npz`` (what ``simulate`` and ``serve`` read as a
+        tree), or is the mesh it was built on.
+    """
     tree_path = Path(tree_path)
+    if tree_path.suffix.lower() != ".npz":
+        raise InputError(tree_path, "a tree file is written as .npz; give a name ending in .npz")
+    check_not_input(tree_path, [record["path"] for record in manifest.inputs.values()])
     manifest.outputs["tree"] = tree_path.name
     tree.save(tree_path)
     manifest.write(tree_path.with_name(tree_path.name.removesuffix(".npz") + ".manifest.json"))
@@ -75,6 +86,7 @@ def write_tree(tree: CovarianceTree, manifest: Manifest, tree_path: str | os.Pat
 
 def run_stage(config: BuildConfig, inputs: dict, folder, progress=None) -> Manifest:
     """The registered stage: ``tree.npz`` and ``manifest.json`` in ``folder``."""
+    check_output_folder(folder, [inputs["mesh"]])
     tree, manifest = build_tree(config, inputs["mesh"])
     manifest.outputs["tree"] = "tree.npz"
     with staged_dir(folder) as tmp:

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from ctfix.atomic import staged_dir
+from ctfix.atomic import check_output_folder, staged_dir
 from ctfix.config import Config, option
 from ctfix.ct.ingest import read_volume
 from ctfix.ct.qa import cut_slices, write_overlays
@@ -101,6 +101,7 @@ def run_chain(
         Any input or processing problem; nothing is left in ``outdir``.
     """
     notify = progress or (lambda step: None)
+    check_output_folder(outdir, [input_path])
     manifest = Manifest(stage="segment", parameters=asdict(config))
     seg_params, surface_params, repair_params = config.params()
     notify("ingest")

@@ -19,6 +19,7 @@ import numpy as np
 
 from ctfix.atomic import atomic_file
 from ctfix.config import Config, option
+from ctfix.errors import InputError
 from ctfix.mesh import Mesh, apply_transform, face_normals, triangle_normals
 from ctfix.mesh.sampling import sample_faces
 from ctfix.process import open3d
@@ -172,8 +173,15 @@ def write_scan(scan: Scan, output: str | os.PathLike) -> list[Path]:
     -------
     list of Path
         The files written.
+
+    Raises
+    ------
+    InputError
+        ``output`` is not ``.ply``, ``.csv`` or ``.xyz``.
     """
     output = Path(output)
+    if output.suffix.lower() not in (".ply", ".csv", ".xyz"):
+        raise InputError(output, "a scan is written as .ply, .csv or .xyz; give one of those suffixes")
     output.parent.mkdir(parents=True, exist_ok=True)
     stem = output.with_suffix("")
     if output.suffix.lower() == ".ply":

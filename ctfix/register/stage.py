@@ -5,14 +5,13 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ctfix.atomic import staged_dir
+from ctfix.atomic import check_output_folder, staged_dir, staging_folder
 from ctfix.config import Config, option
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError, ProcessingError
@@ -130,6 +129,7 @@ def run_register(
     InputError
         Unreadable or unusable mesh, points or fiducials.
     """
+    check_output_folder(outdir, [mesh_path, points_path, fiducials_mesh, fiducials_points, targets])
     manifest = Manifest(stage="register")
     manifest.add_input("mesh", mesh_path)
     manifest.add_input("points", points_path)
@@ -214,8 +214,8 @@ def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Ma
     with contextlib.ExitStack() as stack:
         if points is None:
             # Written beside the output folder, then copied into it with the rest.
-            folder.parent.mkdir(parents=True, exist_ok=True)
-            scan_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(suffix=".tmp", dir=folder.parent)))
+            check_output_folder(folder, [inputs["mesh"]])
+            scan_dir = stack.enter_context(staging_folder(folder))
             write_scan(scan_from_config(load_mesh(inputs["mesh"]), config.scan()), scan_dir / "points.ply")
         _, manifest = run_register(
             inputs["mesh"],

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ctfix.atomic import check_output_folder
 from ctfix.config import Config, option
 from ctfix.control import ControlConfig
 from ctfix.covtree import CovarianceTree
@@ -102,6 +103,7 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
     folder; its burr radius replaced by ``tool_radius_mm`` when that is set); otherwise
     against the ``tree`` input's mesh.
     """
+    check_output_folder(folder, [inputs.get("tree"), config.fixtures])
     sim = SimConfig(
         scenario=config.scenario,
         duration_s=config.duration_s,
