@@ -10,9 +10,10 @@ W weighs rotation against translation and E damps the rotational joints more tha
 delta stage, which keeps a 6-DOF fixture from answering a tip constraint with a jerk of
 the wrist. A failed or infeasible solve commands ``dq = 0`` and says why.
 
-A fixture may defer rows that this tick's motion is unlikely to reach (``Rows.lazy``):
-the QP is solved without them, the deferred rows the solution violates are added and
-it is solved again. A solution of the smaller problem that satisfies every deferred
+A fixture may defer rows that this tick's motion is unlikely to reach (``Rows.lazy``),
+and a tick with more rows than ``max_rows`` defers its loosest: the QP is solved
+without them, the deferred rows the solution violates are added and it is solved
+again, until none is violated. A solution of the smaller problem that satisfies every deferred
 row is the optimum of the whole problem, whose feasible set it contains, so this is
 exact; the QP stays small when a burr and margin put hundreds of features in reach.
 
@@ -43,8 +44,10 @@ FREE, FIXTURE = "free", "fixture"
 # Rows whose gap exceeds this many times the tick's expected tip motion (the commanded
 # translation plus a recovery push), over eta, are deferred: solved without, checked after.
 LAZY_REACH_FACTOR = 2.0
-# Rounds that add only the deferred rows a solution violates; the last adds all that remain.
-LAZY_ROUNDS = 3
+# A tool point that moved farther than this many times the last tick's reach bound (plus
+# the slack, for rounding and the bound's first-order error) did not get there by the
+# commanded motion: the reported pose jumped, and the tick stops the robot.
+JUMP_FACTOR, JUMP_SLACK_MM = 1.5, 0.01
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,9 @@ class ControlConfig:
         ``"daqp"`` (exact active set) or ``"osqp"``.
     max_rows : int
         Constraint rows the solver is padded to (OSQP) and the most a tick may use.
+    max_recovery_mm : float
+        Deepest past a fixture's margin the tool may be pushed back from at the recovery
+        speed; deeper (on the forbidden side by more than this), the tick stops the robot.
     """
 
     rate_hz: float = 1000.0
@@ -92,6 +98,7 @@ class ControlConfig:
     damping: tuple = (1e-6, 1e-6, 1e-6, 10.0, 10.0)
     solver: str = "daqp"
     max_rows: int = 256
+    max_recovery_mm: float = 2.0
 
     def __post_init__(self):
         # The shaft's sizes are checked as a ToolModel's (a one-line ValueError naming the
@@ -110,6 +117,26 @@ class ControlConfig:
             shaft_radius_mm=self.shaft_radius_mm,
             shaft_length_mm=self.shaft_length_mm,
         )
+
+
+def _defer_loosest(A, lower, upper, lazy: Rows | None, keep: int) -> tuple:
+    """Keep every two-sided row and the ``keep`` tightest one-sided rows (smallest
+    ``upper``: recovery pushes first); defer the rest with ``lazy``.
+
+    A one-sided row ``A dq <= upper`` with ``upper >= 0`` holds at ``dq = 0``, as every
+    deferred row must (:class:`~ctfix.fixtures.base.Rows`); the controller adds back any
+    that the solution violates, so deferring is exact.
+    """
+    one_sided = np.isneginf(lower) & (upper >= 0.0)
+    candidates = np.flatnonzero(one_sided)
+    if len(candidates) <= keep:
+        return A, lower, upper, lazy
+    order = candidates[np.argsort(upper[candidates], kind="stable")]
+    deferred = np.zeros(len(upper), bool)
+    deferred[order[keep:]] = True
+    extra = Rows(A[deferred], lower[deferred], upper[deferred])
+    lazy = extra if lazy is None else Rows.stack([extra, lazy])
+    return A[~deferred], lower[~deferred], upper[~deferred], lazy
 
 
 @dataclass
@@ -220,6 +247,9 @@ class FixtureController:
         self.ticks = 0
         self.fixture_names = [n for f in self.fixtures for n in getattr(f, "names", [type(f).__name__])]
         self._engaged = np.zeros(len(self.fixture_names), bool)
+        # The last tick's tip and shaft end (robot frame) and how far each could move (mm).
+        self._last_points: np.ndarray | None = None
+        self._last_reach = np.zeros(2)
 
     def desired_from_wrench(self, wrench: np.ndarray) -> np.ndarray:
         """Admittance: (6,) force N and torque N mm to a (6,) tool displacement this tick."""
@@ -275,10 +305,12 @@ class FixtureController:
             eta=c.eta,
             qdot_max=self.robot.qdot_max,
             near_mm=LAZY_REACH_FACTOR * (float(np.linalg.norm(dx_desired[:3])) + c.v_max_mm_s * c.dt) / c.eta,
+            max_recovery_mm=c.max_recovery_mm,
         )
         if c.shaft_length_mm > 0.0:
             state.axis = self.robot.tool_axis(q)
             state.shaft_length, state.shaft_radius = c.shaft_length_mm, c.shaft_radius_mm
+        jump = self._jump(state)
         parts = [f.rows(state) for f in self.fixtures]
         if len(parts) == 1 and parts[0].clearances is not None:
             clearances, engaged_each = parts[0].clearances, parts[0].engaged_members
@@ -301,22 +333,24 @@ class FixtureController:
         rows = Rows.stack([self.limits.rows(state)] + parts)
         self.ticks += 1
         report = (clearance, nearest, clearances, engaged_each)
-        if len(rows) > c.max_rows:
-            reason = f"{len(rows)} constraint rows exceed max_rows={c.max_rows}"
-            return self._stop(t0, reason, len(rows), *report)
+        stop = jump or next((p.stop for p in parts if p.stop is not None), None)
+        if stop is not None:
+            return self._stop(t0, stop, len(rows), *report)
         H, f = quadratic_cost(J, dx_desired, self.W, self.E)
         A, lower, upper, lazy = rows.A, rows.lower, rows.upper, rows.lazy
+        if len(upper) > c.max_rows:
+            A, lower, upper, lazy = _defer_loosest(A, lower, upper, lazy, c.max_rows // 2)
         result = self.solver.solve(H, f, A, lower, upper)
-        for round_ in range(LAZY_ROUNDS + 1):
-            if not result.ok or lazy is None:
-                break
-            add = lazy.A @ result.dq > lazy.upper if round_ < LAZY_ROUNDS else np.ones(len(lazy), bool)
+        # Each round adds the deferred rows the solution violates (at least one), so the
+        # loop ends with a solution that satisfies every row: the whole problem's optimum.
+        while result.ok and lazy is not None:
+            add = lazy.A @ result.dq > lazy.upper
             if not add.any():
                 break
             A, lower, upper = np.vstack([A, lazy.A[add]]), np.r_[lower, lazy.lower[add]], np.r_[upper, lazy.upper[add]]
             lazy = None if add.all() else Rows(lazy.A[~add], lazy.lower[~add], lazy.upper[~add])
             if len(upper) > c.max_rows:
-                reason = f"{len(upper)} constraint rows exceed max_rows={c.max_rows}"
+                reason = f"{len(upper)} constraint rows bind at once, more than max_rows={c.max_rows}"
                 return self._stop(t0, reason, len(upper), *report)
             result = self.solver.solve(H, f, A, lower, upper)
         if not result.ok:
@@ -346,6 +380,38 @@ class FixtureController:
             *report[2:],
             cap,
             self._shaft_clearances(parts) if c.shaft_length_mm > 0.0 else None,
+        )
+
+    def _jump(self, state: TickState) -> str | None:
+        """Why the tool points cannot have got here from the last tick, or None; records
+        this tick's points and reach for the next.
+
+        Between two ticks the tip moves by at most the last tick's reach bound
+        (:meth:`~ctfix.fixtures.base.TickState.reach_mm`: the joint speed limits), the
+        shaft's far end by the shaft's. A pose that moved farther was not reached by the
+        commanded motion (a glitch, a wrong joint order, a robot that moved on its own).
+        """
+        if state.qdot_max is None:
+            return None
+        points = [state.tip]
+        reach = [state.reach_mm()]
+        if state.has_shaft:
+            points.append(state.tip - state.shaft_length * np.asarray(state.axis, float))
+            reach.append(state.shaft_reach_mm())
+        points = np.array(points)
+        last, last_reach = self._last_points, self._last_reach
+        self._last_points, self._last_reach = points, np.array(reach)
+        if last is None or len(last) != len(points):
+            return None
+        moved = np.sqrt(((points - last) ** 2).sum(axis=1))
+        allowed = JUMP_FACTOR * last_reach + JUMP_SLACK_MM
+        k = int(np.argmax(moved - allowed))
+        if moved[k] <= allowed[k]:
+            return None
+        what = "tool tip" if k == 0 else "shaft end"
+        return (
+            f"{what} moved {moved[k]:.3f} mm since the last tick, more than the {last_reach[k]:.3f} mm "
+            "the joint speed limits allow: the reported pose jumped"
         )
 
     def _shaft_clearances(self, parts: list[Rows]) -> np.ndarray:

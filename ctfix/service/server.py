@@ -32,7 +32,6 @@ import numpy as np
 import zmq
 
 from ctfix.control import FIXTURE, FREE, FixtureController
-from ctfix.fixtures.mesh import MeshFixtures
 from ctfix.service.protocol import (
     DEFAULT_ROBOT_ADDRESS,
     BadRequest,
@@ -330,21 +329,11 @@ class TickService:
         the trees' query buffers are shared with the fixtures in use)."""
         probe = FixtureController(self.robot, fixtures, self.controller.config)
         res = probe.tick(q, np.zeros(6))
+        if res.fail_safe:
+            return f"at the tool's current pose: {res.status}"
         if res.mode == FIXTURE or res.recovering:
             name = self.fixture_names[res.nearest_fixture] if res.nearest_fixture >= 0 else "a fixture"
             return f"it would put {name} {res.clearance_mm:.3f} mm from the tool at its current pose"
-        # Deeper past a margin than the travel box, a mesh fixture sees no feature and does
-        # not engage: the tool would be free on the forbidden side.
-        tip = self.robot.tip(q)
-        for f in fixtures:
-            if not isinstance(f, MeshFixtures):
-                continue
-            p = f.to_mesh(tip)
-            for name, tree, (sign, margin, _, _) in zip(f.names, f.trees, f.params):
-                clearance = sign * tree.closest_point(p, warm_start=False).signed_distance - margin
-                clearance -= self.config.tool_radius_mm
-                if clearance < 0:
-                    return f"it would put the tool {-clearance:.3f} mm past the margin of {name} at its current pose"
         return None
 
     def _registration_refused(self, why: str) -> tuple[bool, str]:

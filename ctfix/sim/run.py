@@ -36,6 +36,11 @@ class SimConfig:
         Give the controller the true tip position each tick.
     travel_box_mm : float
         Smallest mesh fixture travel box half extent beyond the tool radius.
+    start_fixture : str, optional
+        ``forbidden`` with a fixture set: the fixture whose forbidden side the tool
+        starts on (default: the first).
+    start_depth_mm : float
+        ``forbidden``: how far past the margin the tool starts.
     """
 
     scenario: str = "random"
@@ -45,6 +50,8 @@ class SimConfig:
     calibration_error_mm: float = 0.0
     tracked: bool = True
     travel_box_mm: float = 1.0
+    start_fixture: str | None = None
+    start_depth_mm: float = 1.0
 
 
 @dataclass
@@ -289,7 +296,9 @@ def simulate(
     """
     rng = np.random.default_rng(config.seed)
     if scenario is None:
-        scenario = make_scenario(config.scenario, tree, config.duration_s, rng, config.max_speed_mm_s, control.tool)
+        scenario = make_scenario(
+            config.scenario, tree, config.duration_s, rng, config.max_speed_mm_s, control.tool, config.start_depth_mm
+        )
     place = Placement.at_start(scenario, config, geometry)
     model, q = place.model, place.q0
     home_tip = place.real.tip(q)

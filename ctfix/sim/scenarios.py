@@ -18,7 +18,7 @@ from ctfix.covtree import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, Covariance
 from ctfix.fixtures.mesh import segment_clearance_mm
 from ctfix.fixtures.tool import ToolModel
 
-SCENARIOS = ("approach", "slide", "corner", "insertion", "plane", "random", "lever")
+SCENARIOS = ("approach", "slide", "corner", "insertion", "plane", "random", "lever", "forbidden")
 # The hand's sideways push on the handle in the random scenario with a shaft, and in
 # lever: a lateral force at the tip and a torque that tilts the tool (N, N mm).
 LATERAL_FORCE_N = (0.3, 2.0)
@@ -150,6 +150,81 @@ def _sharpest_vertex(tree: CovarianceTree) -> int:
     return int(np.argmax(deficit))
 
 
+def forbidden_point(
+    tree: CovarianceTree, sign: float, offset_mm: float, depth_mm: float, rng: np.random.Generator, tries: int = 32
+) -> tuple[np.ndarray, np.ndarray]:
+    """A point ``depth_mm`` past a fixture's margin on its forbidden side, and the way deeper.
+
+    The clearance ``sign * d - offset_mm`` (``d`` the signed distance) is continuous, so
+    along a path from a point on the allowed side through a surface point to a point
+    deeper than ``depth_mm`` bisection finds one at ``-depth_mm``: into a keep-out mesh
+    the path ends at its deepest interior point (:func:`~ctfix.fixtures.set.deepest_point`),
+    out of a keep-in mesh it runs along the face normal.
+
+    Parameters
+    ----------
+    tree : CovarianceTree
+    sign : float
+        +1 keep-out, -1 keep-in.
+    offset_mm : float
+        Margin plus burr radius.
+    depth_mm : float
+        > 0, mm past the margin.
+    rng : numpy.random.Generator
+        Picks the surface points tried.
+    tries : int
+
+    Returns
+    -------
+    point : numpy.ndarray
+        (3,) the start, mesh frame.
+    deeper : numpy.ndarray
+        (3,) a point farther onto the forbidden side, for the first push.
+
+    Raises
+    ------
+    ValueError
+        No point of that depth (a keep-out structure thinner than it).
+    """
+    from ctfix.fixtures.set import deepest_point
+
+    def clearance(x):
+        return sign * tree.closest_point(x).signed_distance - offset_mm
+
+    if sign > 0:
+        core, core_depth, _ = deepest_point(tree, need_mm=depth_mm - offset_mm + 1e-3)
+        if core_depth + offset_mm < depth_mm:
+            raise ValueError(
+                f"no point is {depth_mm:g} mm past the margin: the mesh is at most {core_depth + offset_mm:.3f} mm deep"
+            )
+    topo = tree.topology
+    for _ in range(tries):
+        f = int(rng.integers(topo.n_faces))
+        c = tree.mesh.vertices[tree.mesh.faces[f]].mean(axis=0)
+        n = topo.face_normals[f]
+        outside = c + sign * (offset_mm + 1.0) * n
+        end = core if sign > 0 else c + (depth_mm + offset_mm + 5.0) * n
+        path = [outside, c, end]
+        lengths = np.array([np.linalg.norm(path[1] - path[0]), np.linalg.norm(path[2] - path[1])])
+
+        def at(u, path=path, lengths=lengths):
+            s = u * lengths.sum()
+            if s <= lengths[0]:
+                return path[0] + (path[1] - path[0]) * (s / lengths[0])
+            return path[1] + (path[2] - path[1]) * ((s - lengths[0]) / max(lengths[1], 1e-12))
+
+        lo, hi = 0.0, 1.0
+        if not (clearance(at(lo)) > -depth_mm > clearance(at(hi))):
+            continue
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if clearance(at(mid)) > -depth_mm else (lo, mid)
+        point = at(hi)
+        deeper = end if sign > 0 else point + 10.0 * n
+        return point, deeper
+    raise ValueError(f"found no point {depth_mm:g} mm past the margin in {tries} tries")
+
+
 def make_scenario(
     name: str,
     tree: CovarianceTree,
@@ -157,20 +232,27 @@ def make_scenario(
     rng: np.random.Generator,
     max_speed_mm_s: float = 50.0,
     tool: ToolModel | None = None,
+    start_depth_mm: float = 1.0,
 ) -> Scenario:
     """Build one of :data:`SCENARIOS` on the mesh of ``tree``.
 
     ``tool`` (default: a point tip) shapes ``lever`` (:func:`_lever`) and, with a shaft,
     gives the ``random`` pushes sideways pushes on the handle (:func:`_lateral_pushes`).
+    ``forbidden`` starts the tip ``start_depth_mm`` inside the burr's margin of the mesh
+    (:func:`forbidden_point`) and pushes it deeper, then as ``random``.
 
     Raises
     ------
     ValueError
-        Unknown scenario name.
+        Unknown scenario name, or no start that deep.
     """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
     tool = ToolModel() if tool is None else tool
+    if name == "forbidden":
+        start, deeper = forbidden_point(tree, 1.0, tool.burr_radius_mm, start_depth_mm, rng)
+        rest = make_scenario("random", tree, duration_s, rng, max_speed_mm_s, tool)
+        return _starting_deeper(name, start, deeper, rest, duration_s)
     if name == "lever":
         lever = _lever(tree, tool, rng)
         lever.segments[0].t_end = duration_s
@@ -219,6 +301,17 @@ def make_scenario(
     if tool.has_shaft:
         _lateral_pushes(segments, rng)
     return Scenario(name, c + 5.0 * n, n, segments)
+
+
+def _starting_deeper(name: str, start, deeper, rest: Scenario, duration_s: float) -> Scenario:
+    """``rest``'s pushes after a first second pulling from ``start`` toward ``deeper``."""
+    first = min(1.0, duration_s)
+    segments = [Segment(first, deeper, 20.0)]
+    for seg in rest.segments:
+        if seg.t_end > first:
+            segments.append(seg)
+    normal = (start - deeper) / max(np.linalg.norm(start - deeper), 1e-12)
+    return Scenario(name, np.asarray(start, float), normal, segments)
 
 
 def set_start(
@@ -284,8 +377,13 @@ def make_set_scenario(
     start: np.ndarray | None = None,
     reach_mm: float = 60.0,
     tool: ToolModel | None = None,
+    forbidden: tuple[int, float] | None = None,
 ) -> Scenario:
     """The ``random`` scenario for a fixture set: push toward every fixture in turn.
+
+    With ``forbidden = (k, depth_mm)`` it is the ``forbidden`` scenario: the tip starts
+    ``depth_mm`` past fixture ``k``'s margin on its forbidden side (:func:`forbidden_point`)
+    and is pulled deeper for the first second, then pushed as in ``random``.
 
     Each segment takes the next fixture of a shuffled round (so each keep-out margin and
     each keep-in wall is pushed at), a random face, edge or vertex of it within
@@ -311,6 +409,11 @@ def make_set_scenario(
         Named ``random``, in the structures' frame.
     """
     tool = ToolModel() if tool is None else tool
+    deeper = None
+    if forbidden is not None:
+        k, depth_mm = forbidden
+        tree, sign, offset = fixture_set.trees[k], fixture_set.signs[k], fixture_set.offsets_mm[k]
+        start, deeper = forbidden_point(tree, sign, offset, depth_mm, rng)
     start = set_start(fixture_set, rng, tool=tool) if start is None else np.asarray(start, float)
     trees, signs = fixture_set.trees, fixture_set.signs
     segments, t, order = [], 0.0, []
@@ -329,6 +432,8 @@ def make_set_scenario(
         segments.append(Segment(t, p - 3.0 * signs[k] * nn, float(rng.uniform(5.0, max_speed_mm_s))))
     if tool.has_shaft:
         _lateral_pushes(segments, rng)
+    if deeper is not None:
+        return _starting_deeper("forbidden", start, deeper, Scenario("random", start, start, segments), duration_s)
     g = fixture_set.clearances_mm(start)
     nearest = int(np.argmin(g))
     c = trees[nearest].closest_point(start)

@@ -74,9 +74,17 @@ def simulate_set(
     control = fixture_set.control_config(control)
     rng = np.random.default_rng(config.seed)
     if scenario is None:
-        if config.scenario != "random":
-            raise ValueError(f"a fixture set runs the random scenario, not {config.scenario!r}")
-        scenario = make_set_scenario(fixture_set, config.duration_s, rng, config.max_speed_mm_s, tool=control.tool)
+        if config.scenario not in ("random", "forbidden"):
+            raise ValueError(f"a fixture set runs the random or forbidden scenario, not {config.scenario!r}")
+        forbidden = None
+        if config.scenario == "forbidden":
+            name = config.start_fixture or fixture_set.names[0]
+            if name not in fixture_set.names:
+                raise ValueError(f"start fixture {name!r} is not in the set ({', '.join(fixture_set.names)})")
+            forbidden = (fixture_set.names.index(name), config.start_depth_mm)
+        scenario = make_set_scenario(
+            fixture_set, config.duration_s, rng, config.max_speed_mm_s, tool=control.tool, forbidden=forbidden
+        )
     fixture_set.check_start(scenario.start)
     place = Placement.at_start(scenario, config, geometry)
     controller = FixtureController(
@@ -113,6 +121,12 @@ def simulate_set(
         "tick_us": tick_metrics(trace),
         "min_clearance_mm": float(nearest.min()),
         "ticks_near_a_margin": int((nearest <= NEAR_MARGIN_MM).sum()),
+        "start_tip_mm": start_tip.tolist(),
+        # Ticks that began on a fixture's forbidden side and were answered as free motion
+        # (0 by the side rule: docs/method.md).
+        "free_on_forbidden_side_ticks": int(
+            ((before.min(axis=1) < -1e-6) & (trace.mode == 0) & ~trace.fail.astype(bool)).sum()
+        ),
         "penetration_mm": {
             "max": float(penetration.max()),
             "mean": float(penetration.mean()),

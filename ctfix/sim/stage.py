@@ -53,6 +53,18 @@ class EvaluateConfig(Config):
     fixtures: str | None = option(
         None, "Fixture set (TOML): drive against every structure of it instead of the mesh.", path=True
     )
+    start_fixture: str | None = option(
+        None, "The forbidden scenario: the fixture whose forbidden side the tool starts on (default: the first)."
+    )
+    start_depth_mm: float = option(
+        1.0, "The forbidden scenario: how far past the margin the tool starts, mm.", gt=0.0, le=100.0
+    )
+    max_recovery_mm: float = option(
+        2.0,
+        "Deepest past a margin the tool is pushed back from; deeper, the robot is stopped (fail-safe).",
+        gt=0.0,
+        le=100.0,
+    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -109,6 +121,8 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
         duration_s=config.duration_s,
         seed=config.seed,
         calibration_error_mm=config.calibration_error_mm,
+        start_fixture=config.start_fixture,
+        start_depth_mm=config.start_depth_mm,
     )
     control = ControlConfig(
         rate_hz=config.rate_hz,
@@ -116,6 +130,7 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
         shaft_radius_mm=config.shaft_radius_mm,
         shaft_length_mm=config.shaft_length_mm,
         solver=config.solver,
+        max_recovery_mm=config.max_recovery_mm,
     )
     manifest = Manifest(stage="evaluate", parameters=asdict(config))
     if config.fixtures is not None:
