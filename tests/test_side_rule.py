@@ -9,10 +9,13 @@ stops the robot for that tick. Every side is checked against Open3D's signed dis
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import trimesh
 import zmq
+from conftest import run_cli
 from test_fixture_set import SCENE_TOML, open3d_clearance, scene_meshes, write_set
 from test_service import Server, exchange, request, save_registration
 
@@ -248,3 +251,38 @@ def test_ctfix_serve_never_answers_free_on_the_forbidden_side(tmp_path, ball):
         finally:
             sock.close(linger=0)
             server.kill()
+
+
+def test_the_service_serves_a_long_dt_beside_a_structure(ball):
+    """dt = 0.1 s (the documented longest) with the tool pushed at the ball: every reply is
+    a real answer, none a fail-safe for too many rows."""
+    mesh, tree = ball
+    controller, centre = ball_controller(tree, "keep_out", -1.0)
+    clock = iter(np.arange(0.0, 100.0, 0.05)).__next__
+    service = TickService(controller, controller.fixtures[0].T_mesh_from_robot, clock=clock)
+    q = ROBOT.home()
+    for seq in range(30):
+        reply = decode_reply(service.handle(encode_request(seq, 0.1, q, [-20.0, 3.0, 0.0, 0.0, 0.0, 0.0])))
+        assert reply.status in (Status.ENGAGED, Status.RECOVERING, Status.FREE), reply
+        q = q + reply.dq
+        assert open3d_sd(mesh, ROBOT.tip(q) - centre)[0] - OFFSET_MM >= -TOLERANCE_MM
+    assert service.counts.fail_safe_stops == 0
+
+
+def test_ctfix_simulate_forbidden_start(tmp_path, ball):
+    """Through the CLI: 1 mm into the ball, pushed back out (the deep case is above)."""
+    depth_mm, stopped = 1.0, False
+    mesh, _ = ball
+    mesh.export(tmp_path / "ball.stl")
+    out = tmp_path / "sim"
+    args = ("simulate", tmp_path / "ball.stl", "-o", out, "--scenario", "forbidden", "--start-depth-mm", depth_mm)
+    run_cli(*args, "--duration", 0.3, "--tool-radius", BURR_MM, check=True)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scenario"] == "forbidden"
+    assert (metrics["fail_safe_stops"] == metrics["ticks"]) if stopped else (metrics["fail_safe_stops"] == 0)
+    traj = np.load(out / "trajectory.npz")
+    if not stopped:
+        # Pushed back out at the recovery speed: out of the ball's margin within depth / v_max.
+        sd = open3d_sd(mesh, traj["tip_mm"])
+        back = int(np.ceil(depth_mm / ControlConfig().v_max_mm_s / ControlConfig().dt)) + 5
+        assert (sd[back:] - BURR_MM >= -TOLERANCE_MM).all()
