@@ -16,6 +16,7 @@ import numpy as np
 from scipy import ndimage
 
 from ctfix.errors import InputError
+from ctfix.text import name_refusal, quoted
 from ctfix.volume import Mask
 
 # Relative tolerance on the affine: columns at least this long (mm), and their
@@ -159,17 +160,51 @@ def check_affine(affine: np.ndarray, path: str | os.PathLike) -> np.ndarray:
     return affine
 
 
-def select_names(available: list[str], select, path: str | os.PathLike) -> list[str]:
-    """The names to read: all of ``available`` or the ones asked for, in the order asked.
+def check_names(names: list[str], path: str | os.PathLike, where: list[str]) -> None:
+    """Refuse names a fixture could not bind to exactly: one that is not one line of
+    printable text (:func:`ctfix.text.name_refusal`), or one that several structures share.
+
+    Parameters
+    ----------
+    names : list of str
+        Every name in the source, selected or not.
+    path : str or os.PathLike
+        The file errors name.
+    where : list of str
+        Where each name comes from, for the message (``"Segment3"``, ``"label 2"``).
 
     Raises
     ------
     InputError
-        A name that is not there (the message lists the names there), or one that several
-        structures share.
+        Listing every shared name with where each of its copies comes from, or naming
+        the first unusable name.
+    """
+    for name, origin in zip(names, where):
+        refusal = name_refusal(name)
+        if refusal:
+            raise InputError(path, f"the name of {origin} {refusal}: {quoted(name)}")
+    origins: dict[str, list[str]] = {}
+    for name, origin in zip(names, where):
+        origins.setdefault(name, []).append(origin)
+    shared = {name: o for name, o in origins.items() if len(o) > 1}
+    if shared:
+        listed = "; ".join(f"{name!r}: {', '.join(o)}" for name, o in shared.items())
+        raise InputError(
+            path, f"several structures share a name ({listed}): rename them so that each name is one structure"
+        )
+
+
+def select_names(available: list[str], select, path: str | os.PathLike) -> list[str]:
+    """The names to read: all of ``available`` (unique, see :func:`check_names`) or the
+    ones asked for, in the order asked.
+
+    Raises
+    ------
+    InputError
+        A name that is not there (the message lists the names there).
     """
     if select is None:
-        return list(dict.fromkeys(available))
+        return list(available)
     if isinstance(select, str):
         select = [select]
     wanted = list(dict.fromkeys(select))
@@ -179,9 +214,6 @@ def select_names(available: list[str], select, path: str | os.PathLike) -> list[
         raise InputError(
             path, f"no structure named {', '.join(map(repr, missing))}; the structures there are: {listed}"
         )
-    shared = [n for n in wanted if available.count(n) > 1]
-    if shared:
-        raise InputError(path, f"several structures are named {shared[0]!r}; rename them in the source to select one")
     return wanted
 
 
@@ -264,6 +296,19 @@ def make_structure(name, label, source, mask_zyx, affine, box, layer=0, color=No
         layer=int(layer),
         color=None if color is None else tuple(float(c) for c in color),
     )
+
+
+def present_labels(labels: np.ndarray) -> list[int]:
+    """The positive values of an integer label array, ascending (one pass over it)."""
+    labels = np.asarray(labels)
+    if labels.size == 0 or labels.max() <= 0:
+        return []
+    if labels.dtype.kind == "b":
+        return [1]
+    if labels.max() <= MAX_FIND_OBJECTS_LABEL:
+        boxes = ndimage.find_objects(np.where(labels < 0, 0, labels) if labels.min() < 0 else labels)
+        return [v for v, box in enumerate(boxes, start=1) if box is not None]
+    return [int(v) for v in np.unique(labels) if v > 0]
 
 
 def bounding_box(mask_zyx: np.ndarray) -> tuple | None:

@@ -6,7 +6,10 @@
   header extension (``<Label Key="1" ...><![CDATA[name]]></Label>``);
 - any label map (NIfTI, NRRD, MHA) with a table beside it: ``<stem>.json``
   (``{"1": "facial_nerve"}``) or a 3D Slicer colour table ``<stem>.ctbl`` / ``<stem>.txt``
-  (``value name r g b a`` lines, ``#`` comments).
+  (``value name r g b a`` lines, ``#`` comments); several tables beside one map must agree.
+
+Names are UTF-8 text on one line, unique within a segmentation (a fixture names exactly one
+structure).
 
 Geometry comes from SimpleITK's readers (LPS, as :mod:`ctfix.ct.ingest` reads a CT), so a
 segmentation and the CT it was made on agree to the last digit.
@@ -23,7 +26,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from ctfix.errors import InputError
-from ctfix.structures.model import Segmentation, check_affine, crop_labels, select_names
+from ctfix.structures.model import Segmentation, check_affine, check_names, crop_labels, select_names
 from ctfix.structures.slicer import is_seg_nrrd, read_seg_nrrd
 from ctfix.volume import affine_from_itk
 
@@ -150,11 +153,14 @@ def nifti_xml_table(path: str | os.PathLike) -> tuple[dict, dict] | None:
         table, colors = {}, {}
         for attrs, cdata, text in _LABEL_XML.findall(content):
             fields = {k.decode(): v.decode("utf-8", "replace") for k, v in _ATTRIBUTE.findall(attrs)}
-            name = (cdata or text).decode("utf-8", "replace").strip()
             try:
                 value = int(fields["Key"])
             except (KeyError, ValueError):
                 raise InputError(path, "the NIfTI label table has a <Label> without an integer Key") from None
+            try:
+                name = (cdata or text).decode("utf-8").strip()
+            except UnicodeDecodeError:
+                raise InputError(path, f"the NIfTI label table's name of label {value} is not UTF-8 text") from None
             table[value] = name
             try:
                 colors[value] = tuple(float(fields[c]) for c in ("Red", "Green", "Blue"))
@@ -165,14 +171,47 @@ def nifti_xml_table(path: str | os.PathLike) -> tuple[dict, dict] | None:
     return None
 
 
-def sidecar_table(path: str | os.PathLike) -> Path | None:
-    """``<stem>.json``, ``<stem>.ctbl`` or ``<stem>.txt`` beside a label map (first found)."""
+def sidecar_tables(path: str | os.PathLike) -> list[Path]:
+    """Every ``<stem>.json``, ``<stem>.ctbl`` and ``<stem>.txt`` beside a label map, in that order."""
     path = Path(path)
-    for suffix in TABLE_SUFFIXES:
-        candidate = path.with_name(image_stem(path) + suffix)
-        if candidate.is_file():
-            return candidate
-    return None
+    candidates = (path.with_name(image_stem(path) + suffix) for suffix in TABLE_SUFFIXES)
+    return [c for c in candidates if c.is_file()]
+
+
+def agreeing_tables(tables: list[tuple[str, dict, dict]], path: str | os.PathLike) -> tuple[dict, dict]:
+    """One label table from several that must say the same.
+
+    Parameters
+    ----------
+    tables : list of tuple
+        ``(where, {value: name}, {value: rgb})`` per table found, the first one the
+        reference.
+    path : str or os.PathLike
+        The label map, for the message.
+
+    Returns
+    -------
+    tuple of dict
+        The names, and the colours of the first table that has any.
+
+    Raises
+    ------
+    InputError
+        Two tables that name a label differently, or where only one names it; the
+        message names both tables and the first label they disagree on.
+    """
+    (first, names, _), colors = tables[0], next((c for _, _, c in tables if c), {})
+    for other, other_names, _ in tables[1:]:
+        for value in sorted(set(names) | set(other_names)):
+            a, b = names.get(value), other_names.get(value)
+            if a != b:
+                said = " and ".join(
+                    f"{n!r} in {w}" if n is not None else f"absent from {w}" for w, n in ((first, a), (other, b))
+                )
+                raise InputError(
+                    path, f"its label tables disagree: label {value} is {said}; make them agree or keep one"
+                )
+    return names, colors
 
 
 def read_label_table(path: str | os.PathLike) -> tuple[dict, dict]:
@@ -242,33 +281,35 @@ def read_label_table(path: str | os.PathLike) -> tuple[dict, dict]:
 
 
 def read_label_map(path: str | os.PathLike, select=None) -> Segmentation:
-    """Read a label map and its table (NIfTI header XML first, then a sidecar file).
+    """Read a label map and its table: the NIfTI header's XML, or a sidecar file.
 
-    Labels present in the image but missing from the table are read as ``label_<value>``
-    (with a warning), so no voxel is silently dropped.
+    When there are several (XML and ``<stem>.json``, or ``<stem>.json`` and
+    ``<stem>.ctbl``), they must name every label alike. Labels present in the image but
+    missing from the table are read as ``label_<value>`` (with a warning), so no voxel is
+    silently dropped.
 
     Raises
     ------
     InputError
-        No table, unreadable image or table, unknown or empty selected name.
+        No table, tables that disagree (naming both), unreadable image or table, a name
+        that is not one line of text or that two labels share, an unknown or empty
+        selected name.
     """
     path = Path(path)
     xml = nifti_xml_table(path)
-    table_path = None
-    if xml is not None:
-        table, colors = xml
-        fmt = "nifti_label_xml"
-    else:
-        table_path = sidecar_table(path)
-        if table_path is None:
-            stem = image_stem(path)
-            raise InputError(
-                path,
-                f'a label map needs a label table: {stem}.json ({{"1": "name"}}) or a 3D Slicer colour '
-                f"table {stem}.ctbl / {stem}.txt beside it (none found)",
-            )
-        table, colors = read_label_table(table_path)
-        fmt = "label_map"
+    sidecars = sidecar_tables(path)
+    found = [] if xml is None else [("its NIfTI header", *xml)]
+    found += [(str(t), *read_label_table(t)) for t in sidecars]
+    if not found:
+        stem = image_stem(path)
+        raise InputError(
+            path,
+            f'a label map needs a label table: {stem}.json ({{"1": "name"}}) or a 3D Slicer colour '
+            f"table {stem}.ctbl / {stem}.txt beside it (none found)",
+        )
+    table, colors = agreeing_tables(found, path)
+    fmt = "nifti_label_xml" if xml is not None else "label_map"
+    table_path = None if xml is not None else sidecars[0]
     labels, affine = read_label_image(path)
     warnings: list[str] = []
     present = np.unique(labels)
@@ -278,8 +319,7 @@ def read_label_map(path: str | os.PathLike, select=None) -> Segmentation:
         warnings.append(f"labels {', '.join(map(str, unnamed))} are not in the table; read as label_<value>")
         table = {**table, **{v: f"label_{v}" for v in unnamed}}
     names = list(table.values())
-    if len(set(names)) < len(names):
-        warnings.append("several labels share a name; their files get numbered suffixes")
+    check_names(names, path, [f"label {v}" for v in table])
     chosen = None if select is None else select_names(names, select, path)
     structures = crop_labels(labels, affine, table, str(path), chosen, path, 0, colors, warnings)
     if chosen is not None:
@@ -307,6 +347,7 @@ def read_mask_folder(folder: str | os.PathLike, select=None) -> Segmentation:
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.name.lower().endswith((".nii.gz", ".nii")))
     if not files:
         raise InputError(folder, "no <name>.nii.gz masks in the folder")
+    check_names([image_stem(p) for p in files], folder, [p.name for p in files])
     by_name = {image_stem(p): p for p in files}
     chosen = select_names(list(by_name), select, folder)
     structures, warnings = [], []
