@@ -405,6 +405,8 @@ def run(
         report = run_pipeline(
             config, input_path, outdir, points=points, segmentation=segmentation, force=force, progress=show
         )
+    for stage_name, stage_report in report.items():
+        warn([f"{stage_name}: {w}" for w in stage_report["warnings"]])
     if as_json:
         print_json(report)
     elif not quiet:

@@ -97,13 +97,16 @@ def run_pipeline(
     Returns
     -------
     dict
-        Per stage: ``status`` (``ran`` or ``skipped``), ``seconds``, ``folder``; the
-        run's ``report.html`` is rewritten at the end.
+        Per stage: ``status`` (``ran`` or ``skipped``), ``seconds``, ``folder``,
+        ``warnings`` (its manifest's, when it ran); the run's ``report.html`` is rewritten
+        at the end.
 
     Raises
     ------
     ctfix.CtfixError
-        The failing stage's error; earlier stages' outputs stay (they are complete).
+        A missing input (the CT, ``points``, ``segmentation``) before anything is
+        written; otherwise the failing stage's error, and earlier stages' outputs stay
+        (they are complete).
     """
     outdir, input_path = Path(outdir), Path(input_path)
     notify = progress or (lambda stage, what: None)
@@ -113,6 +116,9 @@ def run_pipeline(
         for artefact in STAGES[name].inputs:
             if artefact in EXTERNAL and artefacts[artefact] is None:
                 raise InputError(None, f"stage {name} needs --{artefact}")
+    for artefact, given_path in artefacts.items():
+        if given_path is not None and not given_path.exists():  # refused before any stage writes
+            raise InputError(given_path, "no such file or folder" + ("" if artefact == "ct" else f" (--{artefact})"))
     if artefacts["points"] is not None and "register" in pipeline.stages:
         from ctfix.register.io import read_points
 
@@ -129,12 +135,17 @@ def run_pipeline(
         t0 = time.perf_counter()
         if not force and _is_done(folder, stage, key):
             notify(name, "skip")
-            report[name] = {"status": "skipped", "seconds": 0.0, "folder": str(folder)}
+            report[name] = {"status": "skipped", "seconds": 0.0, "folder": str(folder), "warnings": []}
         else:
             notify(name, "run")
-            stage.run(pipeline.configs[name], inputs, folder, None)
+            manifest = stage.run(pipeline.configs[name], inputs, folder, None)
             _record_key(folder, key)
-            report[name] = {"status": "ran", "seconds": time.perf_counter() - t0, "folder": str(folder)}
+            report[name] = {
+                "status": "ran",
+                "seconds": time.perf_counter() - t0,
+                "folder": str(folder),
+                "warnings": list(manifest.warnings),
+            }
         for artefact, file in {**stage.outputs, **stage.extras}.items():
             artefacts[artefact] = folder / file if (folder / file).exists() else None
     from ctfix.pipeline.report import write_report

@@ -4,8 +4,10 @@ Writes ``<name>.stl``, ``<name>.ply``, ``qa/<name>.png``, ``structures.json`` an
 ``manifest.json`` into the output folder (and, for a label map or TotalSegmentator input,
 ``structures.seg.nrrd``, which 3D Slicer opens as a segmentation), all staged and moved into place only when every
 structure succeeded. With a CT, the segmentation's patient geometry is checked against
-it first: disjoint extents are refused; the meshes are made on the segmentation's own
-grid either way, and the manifest records whether the two grids are the same.
+it first: disjoint extents, or a structure with no voxel on the CT, are refused; a structure
+partly off the CT is a warning stating how much of it is on it. The meshes are made on the
+segmentation's own grid either way, and the manifest records whether the two grids are the same.
+``structures.json`` records each mesh file's SHA-256, which fixture sets check.
 """
 
 from __future__ import annotations
@@ -17,10 +19,10 @@ from typing import Callable
 
 import numpy as np
 
-from ctfix.atomic import check_output_folder, staged_dir
+from ctfix.atomic import staged_dir
 from ctfix.config import Config, option
 from ctfix.errors import InputError
-from ctfix.manifest import Manifest, jsonable
+from ctfix.manifest import Manifest, jsonable, sha256_path
 from ctfix.mesh import Mesh, save_mesh
 from ctfix.stage import Stage
 from ctfix.structures.meshing import MeshParams, structure_mesh
@@ -89,13 +91,14 @@ def compare_geometry(seg: Segmentation, ct_affine: np.ndarray, ct_shape_zyx, seg
     dict
         ``ct``, ``grids_match`` (same shape, affines within ``GRID_MATCH_MM``),
         ``segmentation_inside_ct``, ``segmentation_extent_lps_mm`` and ``ct_extent_lps_mm``
-        (axis-aligned ``[min, max]`` of the voxel-face corners), and
-        ``structures_outside_ct`` (names whose crop reaches beyond the CT).
+        (axis-aligned ``[min, max]`` of the voxel-face corners), ``structures_outside_ct``
+        (names whose crop reaches beyond the CT) and ``fraction_on_ct`` (for those, the
+        fraction of their voxels inside the CT).
 
     Raises
     ------
     InputError
-        When the two extents do not overlap at all.
+        When the two extents do not overlap at all, or a structure has no voxel on the CT.
     """
     seg_corners = seg.corners_lps_mm()
     ct_corners = grid_corners_lps_mm(ct_affine, ct_shape_zyx)
@@ -116,7 +119,17 @@ def compare_geometry(seg: Segmentation, ct_affine: np.ndarray, ct_shape_zyx, seg
         ijk = corners @ inv[:3, :3].T + inv[:3, 3]
         return bool(np.all((ijk >= -0.5 - 1e-6) & (ijk <= n_ijk - 0.5 + 1e-6)))
 
-    outside = [s.name for s in seg.structures if not inside_ct(grid_corners_lps_mm(s.affine, s.mask.shape))]
+    # Per structure reaching beyond the CT: the fraction of its voxels whose centres are inside it.
+    beyond = [s for s in seg.structures if not inside_ct(grid_corners_lps_mm(s.affine, s.mask.shape))]
+    on_ct = {s.name: f for s in beyond if (f := voxels_inside_fraction(s, inv, n_ijk)) < 1.0}
+    off = [name for name, f in on_ct.items() if f == 0.0]
+    if off:
+        raise InputError(
+            seg_path,
+            f"{', '.join(off)} {'lies' if len(off) == 1 else 'lie'} wholly off the CT {ct_path} (LPS "
+            f"{np.round(ct_box, 1).tolist()} mm): the segmentation belongs to another scan or another frame "
+            "(if it was made on a larger scan, select the structures on this one)",
+        )
     return {
         "ct": str(ct_path),
         "grids_match": tuple(seg.shape_zyx) == tuple(ct_shape_zyx)
@@ -124,8 +137,29 @@ def compare_geometry(seg: Segmentation, ct_affine: np.ndarray, ct_shape_zyx, seg
         "segmentation_inside_ct": inside_ct(seg_corners),
         "segmentation_extent_lps_mm": seg_box,
         "ct_extent_lps_mm": ct_box,
-        "structures_outside_ct": outside,
+        "structures_outside_ct": list(on_ct),
+        "fraction_on_ct": on_ct,
     }
+
+
+def voxels_inside_fraction(structure, ct_from_lps: np.ndarray, ct_n_ijk: np.ndarray) -> float:
+    """Fraction of a structure's voxels whose centres lie inside a CT grid (voxel faces).
+
+    Parameters
+    ----------
+    structure : Structure
+    ct_from_lps : numpy.ndarray
+        4x4 LPS mm to the CT's (i, j, k) index.
+    ct_n_ijk : numpy.ndarray
+        (3,) the CT's voxel counts along i, j, k.
+    """
+    kji = np.argwhere(structure.mask)
+    if not len(kji):
+        return 0.0
+    ijk = kji[:, ::-1].astype(np.float64) @ structure.affine[:3, :3].T + structure.affine[:3, 3]
+    ct_ijk = ijk @ ct_from_lps[:3, :3].T + ct_from_lps[:3, 3]
+    inside = np.all((ct_ijk >= -0.5) & (ct_ijk <= ct_n_ijk - 0.5), axis=1)
+    return float(inside.mean())
 
 
 class _FullGridMasks:
@@ -158,7 +192,7 @@ def _colors(structures) -> list:
     return [s.color if s.color is not None else _PALETTE[k % len(_PALETTE)] for k, s in enumerate(structures)]
 
 
-def _record(structure, stem: str, stats: dict, mesh: Mesh) -> dict:
+def _record(structure, stem: str, stats: dict, mesh: Mesh, files_sha256: dict) -> dict:
     return {
         "name": structure.name,
         "file_stem": stem,
@@ -176,6 +210,7 @@ def _record(structure, stem: str, stats: dict, mesh: Mesh) -> dict:
         "ply": f"{stem}.ply",
         "qa": f"qa/{stem}.png",
         "mesh_sha256": mesh.sha256(),
+        "sha256": files_sha256,
     }
 
 
@@ -215,7 +250,6 @@ def run_structures(
         Any input or meshing problem; nothing is written into ``outdir`` then.
     """
     notify = progress or (lambda name: None)
-    check_output_folder(outdir, [seg_path, ct_path])
     parameters = {"select": None if select is None else list(select), "ct": None if ct_path is None else str(ct_path)}
     manifest = Manifest(stage="structures", parameters={**parameters, "meshing": asdict(params)})
     with manifest.timer("read"):
@@ -234,8 +268,10 @@ def run_structures(
             del ct
         manifest.add_input("ct", ct_path)
         if geometry["structures_outside_ct"]:
+            parts = ", ".join(f"{name} {100 * f:.0f} %" for name, f in geometry["fraction_on_ct"].items())
             manifest.warnings.append(
-                f"structures reaching beyond the CT: {', '.join(geometry['structures_outside_ct'])}"
+                f"the segmentation lies only partly on the CT {ct_path}: structures reaching beyond it, with the "
+                f"share of their voxels on it: {parts}"
             )
     stems = file_stems(seg.names)
     records, stats_by_name = [], {}
@@ -252,7 +288,8 @@ def run_structures(
                 save_mesh(mesh, tmp / f"{stem}.ply")
             with manifest.timer("qa"):
                 write_structure_qa(structure, mesh, tmp / "qa" / f"{stem}.png")
-            records.append(_record(structure, stem, stats, mesh))
+            files_sha256 = {kind: sha256_path(tmp / f"{stem}.{kind}") for kind in ("stl", "ply")}
+            records.append(_record(structure, stem, stats, mesh, files_sha256))
             stats_by_name[structure.name] = stats
             if stats["decimation"] is not None:
                 manifest.warnings.extend(f"{structure.name}: {w}" for w in stats["decimation"]["warnings"])
