@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from ctfix.atomic import staged_dir
+from ctfix.atomic import check_output_folder, staged_dir
 from ctfix.config import Config, option
 from ctfix.errors import InputError
 from ctfix.manifest import Manifest, jsonable, sha256_path
@@ -250,6 +250,7 @@ def run_structures(
         Any input or meshing problem; nothing is written into ``outdir`` then.
     """
     notify = progress or (lambda name: None)
+    check_output_folder(outdir, [seg_path, ct_path])
     parameters = {"select": None if select is None else list(select), "ct": None if ct_path is None else str(ct_path)}
     manifest = Manifest(stage="structures", parameters={**parameters, "meshing": asdict(params)})
     with manifest.timer("read"):
