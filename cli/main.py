@@ -311,13 +311,19 @@ def simulate(
             f"{m['penetration_mm']['max']:.4f} mm, {m['fail_safe_stops']} fail-safe stops, "
             f"{m['mode_switches']} mode switches"
         )
-        for f in m.get("fixtures", []):
+        from ctfix.sim.plots import PLOTTED_FIXTURES
+
+        fixtures = m.get("fixtures", [])
+        nearest = sorted(fixtures, key=lambda f: f["min_clearance_mm"])[:PLOTTED_FIXTURES]
+        for f in nearest:
             slow = f.get("slow_zone_max_speed_mm_s")
             out_console.print(
                 f"  {f['name']} ({f['role']}): min clearance {f['min_clearance_mm']:.3f} mm, "
                 f"{f['ticks_engaged']} ticks engaged, {f['ticks_near_margin']} within 1 mm of the margin"
                 + ("" if slow is None else f", fastest {slow:.1f} mm/s in its slow zone")
             )
+        if len(fixtures) > len(nearest):
+            out_console.print(f"  ... and {len(fixtures) - len(nearest)} farther fixtures (all in metrics.json)")
         out_console.print(
             f"outputs in {outdir}: trajectory.npz, metrics.json, distance.png, ticks.png, path.png, manifest.json"
         )

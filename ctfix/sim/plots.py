@@ -19,14 +19,35 @@ def _save(fig, path: Path) -> None:
     plt.close(fig)
 
 
+# A set's plots draw this many fixtures (those that came nearest) one by one, and the
+# rest as one aggregate: the cost and the legend stay the same for 5 fixtures or 500.
+PLOTTED_FIXTURES = 8
+
+
+def nearest_fixtures(clearance_mm: np.ndarray, k: int = PLOTTED_FIXTURES) -> np.ndarray:
+    """Indices of the ``k`` fixtures whose smallest clearance over the run is smallest,
+    nearest first (ties by index, so the choice is deterministic).
+
+    Parameters
+    ----------
+    clearance_mm : numpy.ndarray
+        (ticks, fixtures) clearance beyond each margin.
+    """
+    closest = clearance_mm.min(axis=0)
+    return np.lexsort((np.arange(len(closest)), closest))[:k]
+
+
 def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Path]:
     """Write ``distance.png``, ``ticks.png`` and ``path.png`` into ``folder``.
 
-    ``mesh`` is a Mesh or a sequence of them (a fixture set's, drawn in turn); a fixture
-    set's result (``result.clearance_mm`` set) gets one clearance line per fixture.
+    ``mesh`` is a Mesh or a sequence of them, one per fixture of a set. A fixture set's
+    result (``result.clearance_mm`` set) gets one clearance line per fixture for the
+    :data:`PLOTTED_FIXTURES` that came nearest (:func:`nearest_fixtures`) and one line for
+    the nearest of all the others; ``path.png`` draws those fixtures' meshes.
     """
     folder = Path(folder)
     r = result.metrics["tool_radius_mm"]
+    meshes = [mesh] if hasattr(mesh, "faces") else list(mesh)
     fig, ax = plt.subplots(figsize=(8, 3.2))
     if result.clearance_mm is None:
         ax.plot(result.t, result.signed_distance_mm - r, lw=1)
@@ -34,8 +55,19 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
         ax.set_ylabel("signed distance of tip (mm)")
         ax.set_title(f"{result.metrics['scenario']}: max penetration {result.metrics['penetration_mm']['max']:.4f} mm")
     else:
-        for k, name in enumerate(result.fixture_names):
-            ax.plot(result.t, result.clearance_mm[:, k], lw=1, label=name)
+        shown = nearest_fixtures(result.clearance_mm)
+        for k in shown:
+            ax.plot(result.t, result.clearance_mm[:, k], lw=1, label=result.fixture_names[k])
+        others = np.setdiff1d(np.arange(result.clearance_mm.shape[1]), shown)
+        if len(others):
+            ax.plot(
+                result.t,
+                result.clearance_mm[:, others].min(axis=1),
+                lw=1,
+                color="0.6",
+                label=f"nearest of the other {len(others)}",
+            )
+        meshes = [meshes[k] for k in shown]
         ax.axhline(0.0, color="crimson", lw=0.8, ls="--", label="margin (+ tool radius)")
         top = max(5.0, float(np.median(result.clearance_mm.min(axis=1))) * 3)  # far structures would flatten the rest
         ax.set_ylim(min(-0.1, float(result.clearance_mm.min()) * 1.2), top)
@@ -59,7 +91,6 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
     ax = fig.add_subplot(projection="3d")
     tip = result.tip_mm
     lo, hi = tip.min(axis=0) - 10, tip.max(axis=0) + 10
-    meshes = [mesh] if hasattr(mesh, "faces") else list(mesh)
     colors = ["wheat", "lightsteelblue", "palegreen", "lightpink", "khaki", "plum", "lightsalmon"]
     for k, m in enumerate(meshes):
         tri = m.vertices[m.faces]
@@ -87,9 +118,12 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
-    ax.set_title(
-        "tool-tip path over the mesh (mesh frame)" if len(meshes) == 1 else "tool-tip path (structures' frame)"
-    )
+    if result.clearance_mm is None:
+        ax.set_title("tool-tip path over the mesh (mesh frame)")
+    else:
+        n = result.clearance_mm.shape[1]
+        nearest = "" if n <= len(meshes) else f", the {len(meshes)} nearest of {n} structures"
+        ax.set_title(f"tool-tip path (structures' frame{nearest})")
     ax.legend(fontsize=8)
     _save(fig, folder / "path.png")
     return {"distance": folder / "distance.png", "ticks": folder / "ticks.png", "path": folder / "path.png"}
