@@ -34,6 +34,16 @@ from ctfix.volume import write_image
 KEEP_OUT, KEEP_IN = "keep_out", "keep_in"
 
 
+def tube_bounds_lps_mm(centerline_lps_mm: np.ndarray, radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box around a tube: its centerline samples grown by the radius and 0.01 mm.
+
+    Between 256 samples of an arc of angle theta < pi and length l the arc bulges by its
+    sagitta, about ``l theta / 520000`` mm: the 0.01 mm cover any arc shorter than 1.6 m.
+    """
+    pad = radius_mm + 0.01
+    return centerline_lps_mm.min(axis=0) - pad, centerline_lps_mm.max(axis=0) + pad
+
+
 @dataclass(frozen=True, eq=False)
 class Capsule:
     """Points within ``radius_mm`` of the segment ``p0_lps_mm``-``p1_lps_mm``."""
@@ -57,9 +67,21 @@ class Capsule:
         return self.p0_lps_mm + s * (self.p1_lps_mm - self.p0_lps_mm)
 
     @property
+    def length_mm(self) -> float:
+        return float(np.linalg.norm(self.p1_lps_mm - self.p0_lps_mm))
+
+    @property
     def volume_mm3(self) -> float:
         r = self.radius_mm
-        return float(np.pi * r * r * np.linalg.norm(self.p1_lps_mm - self.p0_lps_mm) + 4.0 / 3.0 * np.pi * r**3)
+        return float(np.pi * r * r * self.length_mm + 4.0 / 3.0 * np.pi * r**3)
+
+    def pieces(self) -> tuple:
+        """The parts :func:`rasterize` fills one bounding box at a time: the capsule itself."""
+        return (self,)
+
+    def bounds_lps_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned box around the capsule."""
+        return tube_bounds_lps_mm(self.centerline(2), self.radius_mm)
 
     def to_dict(self) -> dict:
         return {
@@ -125,11 +147,23 @@ class ArcTube:
         return self.center_lps_mm + self.arc_radius_mm * (np.cos(phi) * self.e1 + np.sin(phi) * self.e2)
 
     @property
+    def length_mm(self) -> float:
+        return float(self.arc_radius_mm * self.angle_rad)
+
+    @property
     def volume_mm3(self) -> float:
         # Pappus for the torus section (exact while radius < arc radius and angle <= pi:
         # the end balls' outer halves overlap nothing) plus the two half balls.
         r = self.radius_mm
         return float(np.pi * r * r * self.arc_radius_mm * self.angle_rad + 4.0 / 3.0 * np.pi * r**3)
+
+    def pieces(self) -> tuple:
+        """The parts :func:`rasterize` fills one bounding box at a time: the arc tube itself."""
+        return (self,)
+
+    def bounds_lps_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned box around the arc tube."""
+        return tube_bounds_lps_mm(self.centerline(256), self.radius_mm)
 
     def to_dict(self) -> dict:
         return {
@@ -154,7 +188,9 @@ class AnalyticStructure:
         Its value in the written label map.
     role : str
         Hint for a fixture set: ``"keep_out"`` or ``"keep_in"``.
-    shape : Capsule or ArcTube
+    shape : Capsule, ArcTube or another shape
+        With ``sdf``, ``pieces``, ``bounds_lps_mm``, ``volume_mm3`` and ``to_dict``, as those two
+        (:mod:`ctfix.structures.temporal_bone` adds a tube chain and a cap sheet).
     color : tuple of float
         RGB in 0..1 (3D Slicer display).
     """
@@ -174,11 +210,8 @@ class AnalyticStructure:
         return self.shape.volume_mm3
 
     def bounds_lps_mm(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned box around the structure (its centerline, grown by the radius)."""
-        line = self.shape.centerline(256)
-        # Between centerline samples an arc bulges by at most its sagitta: well under 0.01 mm.
-        pad = self.shape.radius_mm + 0.01
-        return line.min(axis=0) - pad, line.max(axis=0) + pad
+        """Axis-aligned box around the structure."""
+        return self.shape.bounds_lps_mm()
 
     def to_dict(self) -> dict:
         return {
@@ -304,8 +337,44 @@ def structures_grid(
     return affine, tuple(int(n) for n in n_ijk[::-1])
 
 
+def index_box(affine: np.ndarray, shape_zyx: tuple, lo_lps_mm, hi_lps_mm) -> tuple[slice, slice, slice] | None:
+    """The ``[z, y, x]`` slices of the voxels whose centres may lie in an LPS box.
+
+    Parameters
+    ----------
+    affine : numpy.ndarray
+        4x4 index-to-LPS affine of the grid.
+    shape_zyx : tuple of int
+    lo_lps_mm, hi_lps_mm : array_like
+        (3,) corners of the axis-aligned LPS box.
+
+    Returns
+    -------
+    tuple of slice or None
+        None when the box misses the grid.
+    """
+    lo, hi = np.asarray(lo_lps_mm, np.float64), np.asarray(hi_lps_mm, np.float64)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    inv = np.linalg.inv(affine)
+    ijk = corners @ inv[:3, :3].T + inv[:3, 3]
+    start = np.maximum(np.floor(ijk.min(axis=0)).astype(int), 0)
+    stop = np.minimum(np.ceil(ijk.max(axis=0)).astype(int) + 1, np.asarray(shape_zyx[::-1]))
+    if np.any(stop <= start):
+        return None
+    return tuple(slice(int(a), int(b)) for a, b in zip(start[::-1], stop[::-1]))
+
+
+def box_points_lps_mm(affine: np.ndarray, box: tuple[slice, slice, slice]) -> np.ndarray:
+    """Voxel centres of a ``[z, y, x]`` box of the grid, (nz, ny, nx, 3) LPS mm."""
+    kk, jj, ii = np.meshgrid(*(np.arange(b.start, b.stop) for b in box), indexing="ij")
+    ijk = np.stack([ii, jj, kk], axis=-1).astype(np.float64)
+    return ijk @ affine[:3, :3].T + affine[:3, 3]
+
+
 def rasterize(structures: list[AnalyticStructure], affine: np.ndarray, shape_zyx: tuple) -> np.ndarray:
     """uint8 label map ``[z, y, x]``: a voxel gets a structure's label when its centre is inside.
+
+    Each piece of a structure's shape is evaluated only in its bounding box.
 
     Raises
     ------
@@ -313,15 +382,16 @@ def rasterize(structures: list[AnalyticStructure], affine: np.ndarray, shape_zyx
         If two structures share a voxel (a layout error: labels may not overlap).
     """
     labels = np.zeros(shape_zyx, np.uint8)
-    jj, ii = np.meshgrid(np.arange(shape_zyx[1]), np.arange(shape_zyx[2]), indexing="ij")
-    for k in range(shape_zyx[0]):
-        ijk = np.stack([ii, jj, np.full_like(ii, k)], axis=-1).astype(np.float64)
-        p = ijk @ affine[:3, :3].T + affine[:3, 3]
-        for s in structures:
-            inside = s.sdf(p) < 0
-            if np.any(labels[k][inside]):
-                raise ValueError(f"{s.name} overlaps another structure at slice {k}")
-            labels[k][inside] = s.label
+    for s in structures:
+        for piece in s.shape.pieces():
+            box = index_box(affine, shape_zyx, *piece.bounds_lps_mm())
+            if box is None:
+                continue
+            inside = piece.sdf(box_points_lps_mm(affine, box)) < 0
+            region = labels[box]
+            if np.any((region[inside] != 0) & (region[inside] != s.label)):
+                raise ValueError(f"{s.name} overlaps another structure")
+            region[inside] = s.label
     return labels
 
 
@@ -358,13 +428,44 @@ def write_phantom_structures(
         (``<stem>.seg.nrrd``) and ``truth`` (``<stem>.truth.json``: each structure's
         analytic shape, role and exact volume).
     """
-    from ctfix.structures.slicer import write_seg_nrrd
-
     stem = _stem(outdir_or_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     structures = phantom_structures(params)
     affine, shape = structures_grid(structures, params, spacing_mm)
     labels = rasterize(structures, affine, shape)
+    truth = {
+        "generator": "ctfix.structures.phantom.phantom_structures",
+        "frame": {"coordinates": "LPS", "units": "mm"},
+        "spacing_mm": spacing_mm,
+        "structures": [s.to_dict() for s in structures],
+    }
+    return write_label_files(stem, labels, affine, structures, truth)
+
+
+def write_label_files(stem: Path, labels: np.ndarray, affine: np.ndarray, regions, truth: dict) -> dict[str, Path]:
+    """Write a label map with its tables, as a ``.seg.nrrd`` and with its truth, each atomically.
+
+    Parameters
+    ----------
+    stem : pathlib.Path
+        Path stem: ``<stem>.nii.gz``, ``.json``, ``.ctbl``, ``.seg.nrrd`` and ``.truth.json``
+        are written; its folder must exist.
+    labels : numpy.ndarray
+        uint8 ``[z, y, x]`` label map.
+    affine : numpy.ndarray
+        4x4 index-to-LPS affine of its grid.
+    regions : sequence
+        Objects with ``name``, ``label`` and ``color`` (RGB in 0..1), in label order.
+    truth : dict
+        Written as ``<stem>.truth.json``.
+
+    Returns
+    -------
+    dict
+        ``label_map``, ``json``, ``ctbl``, ``seg_nrrd`` and ``truth`` paths.
+    """
+    from ctfix.structures.slicer import write_seg_nrrd
+
     paths = {
         "label_map": stem.with_name(stem.name + ".nii.gz"),
         "json": stem.with_name(stem.name + ".json"),
@@ -373,15 +474,9 @@ def write_phantom_structures(
         "truth": stem.with_name(stem.name + ".truth.json"),
     }
     write_image(labels, affine, paths["label_map"])
-    table = {str(s.label): s.name for s in structures}
-    ctbl = ["# 3D Slicer colour table: value name r g b a", f"# {len(structures) + 1} values", "0 Background 0 0 0 0"]
-    ctbl += [f"{s.label} {s.name} " + " ".join(str(int(round(255 * c))) for c in s.color) + " 255" for s in structures]
-    truth = {
-        "generator": "ctfix.structures.phantom.phantom_structures",
-        "frame": {"coordinates": "LPS", "units": "mm"},
-        "spacing_mm": spacing_mm,
-        "structures": [s.to_dict() for s in structures],
-    }
+    table = {str(r.label): r.name for r in regions}
+    ctbl = ["# 3D Slicer colour table: value name r g b a", f"# {len(regions) + 1} values", "0 Background 0 0 0 0"]
+    ctbl += [f"{r.label} {r.name} " + " ".join(str(int(round(255 * c))) for c in r.color) + " 255" for r in regions]
     for key, text in (
         ("json", json.dumps(table, indent=2)),
         ("ctbl", "\n".join(ctbl)),
@@ -391,9 +486,9 @@ def write_phantom_structures(
             tmp.write_text(text + "\n")
     write_seg_nrrd(
         paths["seg_nrrd"],
-        [labels == s.label for s in structures],
-        [s.name for s in structures],
+        [labels == r.label for r in regions],
+        [r.name for r in regions],
         affine,
-        [s.color for s in structures],
+        [r.color for r in regions],
     )
     return paths
