@@ -40,19 +40,47 @@ def _setup() -> None:
 @app.command()
 def phantom(
     output: Path = typer.Option(..., "-o", "--output", help="Output image (.nii.gz, .nrrd, .mha)."),
-    truth: Optional[Path] = typer.Option(None, help="Also write the true outer bone surface mesh here."),
-    seed: int = typer.Option(7, help="Noise seed."),
+    kind: str = typer.Option("head", help="head (the bundled CT) or temporal-bone (the dense benchmark case)."),
+    truth: Optional[Path] = typer.Option(None, help="Also write the true outer bone surface mesh here (head)."),
+    seed: int = typer.Option(7, help="Seed: the noise (head); the anatomy, air cells and noise (temporal-bone)."),
+    spacing_mm: Optional[float] = typer.Option(None, help="Voxel size of the temporal bone, mm (default 0.2)."),
 ):
     """Generate the deterministic synthetic head CT (the bundled data/phantom_head.nii.gz) and, beside it,
-    its temporal-bone structures (<stem>_structures: label map with .json/.ctbl tables, .seg.nrrd, truth)."""
+    its temporal-bone structures (<stem>_structures: label map with .json/.ctbl tables, .seg.nrrd, truth).
+    With --kind temporal-bone: a temporal bone block with air cells, its five structures beside it in
+    the same forms, and <stem>_fixtures.toml guarding nerve, carotid and sinus from a burr on a shaft."""
     from dataclasses import replace
 
     from ctfix.ct.phantom import PhantomParams, synthesize, true_surface_mesh, write_params
     from ctfix.mesh import save_mesh
     from ctfix.structures.phantom import write_phantom_structures
+    from ctfix.structures.temporal_bone import TemporalBoneParams, write_temporal_bone
     from ctfix.volume import write_image
 
     with user_errors():
+        if kind not in ("head", "temporal-bone"):
+            raise InputError(None, f"--kind {kind!r}: expected head or temporal-bone")
+        if kind == "temporal-bone":
+            if truth is not None:
+                raise InputError(None, "--truth is the head's; the temporal bone writes <stem>_structures.truth.json")
+            params = TemporalBoneParams(seed=seed)
+            if spacing_mm is not None:
+                if not (math.isfinite(spacing_mm) and 0.05 <= spacing_mm <= 2.0):
+                    raise InputError(None, f"--spacing-mm {spacing_mm}: expected 0.05 to 2 mm")
+                params = replace(params, spacing_mm=spacing_mm)
+            try:
+                written = write_temporal_bone(output, params)
+            except ValueError as e:
+                raise InputError(None, f"--seed {seed}: {e}") from None
+            volume, meshes = written.pop("volume"), written.pop("meshes")
+            out_console.print(
+                f"wrote {output} ({'x'.join(map(str, volume.shape_ijk))} voxels) and "
+                + ", ".join(p.name for p in written.values() if p != output)
+                + f"; mesh it: ctfix structures {written['seg_nrrd']} -o {meshes} --ct {output}"
+            )
+            return
+        if spacing_mm is not None:
+            raise InputError(None, "--spacing-mm is the temporal bone's; the head's grid is fixed")
         params = replace(PhantomParams(), seed=seed)
         volume = synthesize(params)
         output.parent.mkdir(parents=True, exist_ok=True)
