@@ -18,6 +18,8 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
+from ctfix import qp
+
 INF = 1e30
 
 
@@ -57,14 +59,19 @@ def quadratic_cost(J: np.ndarray, dx: np.ndarray, W: np.ndarray, E: np.ndarray) 
 
 
 class ActiveSetSolver:
-    """Exact dense dual active-set QP (DAQP): the right tool for 5 variables."""
+    """Exact dense dual active-set QP (DAQP): the right tool for 5 variables.
+
+    DAQP accepts a row violated by up to ``primal_tol`` (its default 1e-6, in its own row
+    scaling); its ``dq`` is then not the exact optimum (5e-5 off, measured on a mesh tick).
+    """
 
     name = "daqp"
 
-    def __init__(self, n: int, max_rows: int = 64):
+    def __init__(self, n: int, max_rows: int = 64, primal_tol: float = 1e-6):
         import daqp  # noqa: F401  (fail at construction, not at the first tick)
 
         self.n = n
+        self.primal_tol = primal_tol
 
     def solve(self, H, f, A, lower, upper) -> SolveResult:
         import daqp
@@ -77,7 +84,13 @@ class ActiveSetSolver:
             m = 1
         sense = (lower == upper).astype(np.int32) * 5
         x, _, flag, info = daqp.solve(
-            H, f, np.ascontiguousarray(A), np.minimum(upper, INF), np.maximum(lower, -INF), sense
+            H,
+            f,
+            np.ascontiguousarray(A),
+            np.minimum(upper, INF),
+            np.maximum(lower, -INF),
+            sense,
+            primal_tol=self.primal_tol,
         )
         if flag != 1:
             reason = {
@@ -159,11 +172,49 @@ class OSQPSolver:
         return SolveResult(x, True, "optimal", int(res.info.iter))
 
 
-SOLVERS = {"daqp": ActiveSetSolver, "osqp": OSQPSolver}
+class NumbaSolver:
+    """:func:`ctfix.qp.solve_qp_kernel`: DAQP's dual active-set method compiled with numba.
+
+    The kernel the compiled tick can call directly. Its workspace is allocated once, and
+    grown if a tick brings more than ``max_rows`` rows.
+    """
+
+    name = "numba"
+
+    def __init__(self, n: int, max_rows: int = 64):
+        self.n, self.max_rows = n, max_rows
+        self.work = qp.make_workspace(n, max_rows)
+        self._open_lo, self._open_hi = np.full(n, -np.inf), np.full(n, np.inf)
+
+    def solve(self, H, f, A, lower, upper) -> SolveResult:
+        m = len(upper)
+        if m > self.max_rows:
+            self.max_rows = m
+            self.work = qp.make_workspace(self.n, m)
+        c = np.ascontiguousarray
+        status, iterations = qp.solve_qp_kernel(
+            self.work,
+            c(H),
+            c(f),
+            c(A).reshape(m, self.n),
+            c(lower),
+            c(upper),
+            self._open_lo,
+            self._open_hi,
+            qp.MAX_ITER,
+            False,
+        )
+        if status != qp.OPTIMAL:
+            text = qp.STATUS_TEXT[status]
+            return _fail(self.n, text if status == qp.NON_FINITE else f"numba qp: {text}")
+        return SolveResult(self.work.x.copy(), True, "optimal", int(iterations))
+
+
+SOLVERS = {"daqp": ActiveSetSolver, "osqp": OSQPSolver, "numba": NumbaSolver}
 
 
 def make_solver(name: str, n: int, max_rows: int = 64):
-    """A solver by name: ``"daqp"`` (default, exact active set) or ``"osqp"``."""
+    """A solver by name: ``"daqp"`` (default, exact active set), ``"osqp"`` or ``"numba"`` (:mod:`ctfix.qp`)."""
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r} (known: {', '.join(SOLVERS)})")
     return SOLVERS[name](n, max_rows)
