@@ -78,7 +78,9 @@ class ControlConfig:
     damping : tuple of float
         Per-joint regularisation ``E`` (mm^2 per mm^2, per rad^2).
     solver : str
-        ``"daqp"`` (exact active set) or ``"osqp"``.
+        ``"numba"`` (:mod:`ctfix.qp`, exact active set; with the Mark I and one mesh
+        fixture set :func:`~ctfix.compiled_tick.make_controller` runs the whole tick
+        compiled), ``"daqp"`` or ``"osqp"`` (this reference controller).
     max_rows : int
         Constraint rows the solver is padded to (OSQP) and the most a tick may use.
     max_recovery_mm : float
@@ -96,7 +98,7 @@ class ControlConfig:
     eta: float = 0.9
     rotation_weight_mm_per_rad: float = 100.0
     damping: tuple = (1e-6, 1e-6, 1e-6, 10.0, 10.0)
-    solver: str = "daqp"
+    solver: str = "numba"
     max_rows: int = 256
     max_recovery_mm: float = 2.0
 

@@ -29,6 +29,7 @@ import pytest
 import trimesh
 import zmq
 
+from ctfix.compiled_tick import make_controller
 from ctfix.control import FIXTURE, ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
 from ctfix.fixtures.mesh import MeshFixture
@@ -248,7 +249,7 @@ def context():
 
 def in_process_controller(sphere_path, T_mesh_from_robot) -> FixtureController:
     tree = CovarianceTree.build(load_mesh(sphere_path))
-    return FixtureController(
+    return make_controller(
         MarkI(),
         [MeshFixture(tree, T_mesh_from_robot)],
         ControlConfig(rate_hz=1.0 / DT_S, tool_radius_mm=TOOL_RADIUS_MM),
@@ -319,6 +320,9 @@ def test_bad_requests_get_status_4_and_the_next_good_one_is_served(server, conte
         "absurd wrench": (request(13, q, [1e7, 0, 0, 0, 0, 0]), 13),
     }
     with server.socket(context) as sock:
+        # The first request from home after the tests before it is a jump from where they
+        # left the tool (status 3 for that tick, the jump rule): answered, then followed.
+        assert exchange(sock, good)[3] == 77
         for name, (payload, seq) in cases.items():
             reply = exchange(sock, payload)
             assert reply[:4] == (b"CTFX", 1, 4, seq), name
@@ -453,7 +457,7 @@ def test_slicer_registration_is_refused_while_engaged_and_taken_while_free(regis
         srv.kill()
     assert unchanged == "registration unchanged", unchanged
     assert refused_engaged.startswith("registration refused: sphere engaged"), refused_engaged
-    assert refused_onto.startswith("registration refused: it would put the tool 1"), refused_onto
+    assert refused_onto.startswith("registration refused: at the tool's current pose: tool 1"), refused_onto
     assert "mm past the margin of sphere" in refused_onto
     assert taken == "registration taken", taken
     np.testing.assert_allclose(broadcast.matrix, np.linalg.inv(moved) @ RAS_FROM_LPS, atol=1e-3)
@@ -534,7 +538,7 @@ def test_the_service_follows_dt_and_resets_after_a_pause(sphere_path, registrati
     service = TickService(controller, registration, clock=lambda: now[0])
     q, push = ROBOT.home(), toward_sphere(registration, 5.0)
     for dt in (0.001, 0.002, 0.0005):  # each served as if the controller ran at 1/dt
-        reference = FixtureController(
+        reference = make_controller(
             MarkI(),
             [MeshFixture(trees["sphere"], registration)],
             ControlConfig(rate_hz=1.0 / dt, tool_radius_mm=TOOL_RADIUS_MM),
@@ -698,7 +702,7 @@ def test_a_fixture_set_is_served_with_its_margins_and_fixture_indices(tmp_path, 
     finally:
         srv.kill()
     loaded = load_fixture_set(fixture_set)
-    controller = FixtureController(MarkI(), [loaded.mesh_fixtures(np.eye(4))], loaded.control_config(ControlConfig()))
+    controller = make_controller(MarkI(), [loaded.mesh_fixtures(np.eye(4))], loaded.control_config(ControlConfig()))
     tips = np.array([ROBOT.tip(np.clip(q + dq_of(r), ROBOT.q_min, ROBOT.q_max)) for q, _, r in log])
     clearance = np.linalg.norm(tips - centre, axis=1) - SPHERE_RADIUS_MM - 0.5 - 1.5
     assert clearance.min() >= -TOLERANCE_MM and clearance.min() < 0.05, clearance.min()

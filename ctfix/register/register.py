@@ -150,9 +150,20 @@ def _distinct(T_a, T_b, points, params: VerdictParams) -> tuple[float, float] | 
 
 
 def _kiss_icp(tree: CovarianceTree, points: np.ndarray, T0: np.ndarray) -> np.ndarray:
-    """kiss-icp's ``align_points_to_map`` on a voxel map of dense mesh samples."""
-    from kiss_icp.mapping import VoxelHashMap
-    from kiss_icp.registration import Registration as KissRegistration
+    """kiss-icp's ``align_points_to_map`` on a voxel map of dense mesh samples.
+
+    Raises
+    ------
+    InputError
+        kiss-icp is not installed (it is a comparison method, in the ``bench`` extra).
+    """
+    try:
+        from kiss_icp.mapping import VoxelHashMap
+        from kiss_icp.registration import Registration as KissRegistration
+    except ImportError:
+        raise InputError(
+            None, "method kiss-icp needs the kiss-icp package: install the bench extra (pip install 'ctfix[bench]')"
+        ) from None
 
     from ctfix.mesh.sampling import surface_samples
 

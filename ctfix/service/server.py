@@ -31,6 +31,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import zmq
 
+from ctfix.compiled_tick import make_controller
 from ctfix.control import FIXTURE, FREE, FixtureController
 from ctfix.service.protocol import (
     DEFAULT_ROBOT_ADDRESS,
@@ -170,7 +171,7 @@ class TickService:
         """Run one throwaway tick at the robot's home pose, so the first real tick does not
         pay for loading the compiled kernels (tens of ms); returns its time in seconds."""
         t0 = time.perf_counter()
-        FixtureController(self.robot, self._fixtures, self.config).tick(self.robot.home(), np.zeros(6))
+        make_controller(self.robot, self._fixtures, self.config).tick(self.robot.home(), np.zeros(6))
         return time.perf_counter() - t0
 
     # -- requests --------------------------------------------------------------------------
@@ -276,7 +277,7 @@ class TickService:
         """A controller with no history, for the current fixtures and dt."""
         self._since_reset = 0
         config = self.config if self._dt_s == self.config.dt else replace(self.config, rate_hz=1.0 / self._dt_s)
-        return FixtureController(self.robot, self._fixtures, config)
+        return make_controller(self.robot, self._fixtures, config)
 
     # -- registration ----------------------------------------------------------------------
     def replace_registration(self, T_mesh_from_robot: np.ndarray) -> tuple[bool, str]:
@@ -327,7 +328,7 @@ class TickService:
     def _would_engage(self, fixtures: list, q: np.ndarray) -> str | None:
         """Why ``fixtures`` would hold the tool at ``q``, or None (called holding the lock:
         the trees' query buffers are shared with the fixtures in use)."""
-        probe = FixtureController(self.robot, fixtures, self.controller.config)
+        probe = make_controller(self.robot, fixtures, self.controller.config)
         res = probe.tick(q, np.zeros(6))
         if res.fail_safe:
             return f"at the tool's current pose: {res.status}"

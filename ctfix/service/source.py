@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ctfix.bounds import coordinate_refusal
+from ctfix.compiled_tick import make_controller
 from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
@@ -67,14 +69,14 @@ def controller_from_source(
     if path.suffix.lower() == ".toml":
         fixture_set = _fixture_set(str(path.resolve()), tool_radius_mm or None)
         fixtures = [fixture_set.mesh_fixtures(np.asarray(T_mesh_from_robot, float))]
-        controller = FixtureController(MarkI(), fixtures, fixture_set.control_config(ControlConfig(rate_hz=rate_hz)))
+        controller = make_controller(MarkI(), fixtures, fixture_set.control_config(ControlConfig(rate_hz=rate_hz)))
         return controller, list(controller.fixture_names), dict(zip(fixture_set.names, fixture_set.trees))
     name = path.name.split(".")[0]
     if trees is None or name not in trees:
         trees = {name: _load_tree(path)}
     fixtures = [MeshFixture(trees[name], np.asarray(T_mesh_from_robot, float), name=name)]
     config = ControlConfig(rate_hz=rate_hz, tool_radius_mm=tool_radius_mm)
-    controller = FixtureController(MarkI(), fixtures, config)
+    controller = make_controller(MarkI(), fixtures, config)
     return controller, list(controller.fixture_names), trees
 
 

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ctfix.compiled_tick import make_controller
 from ctfix.control import FIXTURE, ControlConfig, FixtureController, TickResult
 from ctfix.covtree import CovarianceTree
 from ctfix.fixtures import InsertionAxis, MeshFixture, Plane
@@ -316,7 +317,7 @@ def simulate(
                 engage_mm=config.travel_box_mm,
             )
         )
-    controller = FixtureController(model, fixtures, control)
+    controller = make_controller(model, fixtures, control)
     n = int(round(config.duration_s / control.dt))
     sd, sd_true = np.zeros(n), np.zeros(n)
     E = np.eye(4) if T_true_from_registered is None else np.asarray(T_true_from_registered, float)

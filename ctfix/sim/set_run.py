@@ -6,7 +6,8 @@ from dataclasses import asdict
 
 import numpy as np
 
-from ctfix.control import ControlConfig, FixtureController, TickResult
+from ctfix.compiled_tick import make_controller
+from ctfix.control import ControlConfig, TickResult
 from ctfix.robot.markI import MarkIGeometry
 from ctfix.sim.run import (
     Placement,
@@ -87,7 +88,7 @@ def simulate_set(
         )
     fixture_set.check_start(scenario.start)
     place = Placement.at_start(scenario, config, geometry)
-    controller = FixtureController(
+    controller = make_controller(
         place.model, [fixture_set.mesh_fixtures(place.T_mesh_from_robot, config.travel_box_mm)], control
     )
     n = int(round(config.duration_s / control.dt))

@@ -46,7 +46,11 @@ class EvaluateConfig(Config):
         aliases=("--shaft-length",),
     )
     shaft_radius_mm: float = option(0.0, "Shaft radius, mm.", ge=0.0, le=20.0, aliases=("--shaft-radius",))
-    solver: str = option("daqp", "QP solver: daqp (exact active set) or osqp.", choices=SOLVERS)
+    solver: str = option(
+        "numba",
+        "QP solver: numba (exact active set; the compiled tick), daqp or osqp (the Python reference tick).",
+        choices=SOLVERS,
+    )
     calibration_error_mm: float = option(
         0.0, "Length errors of the simulated robot against its model, mm.", ge=0.0, le=10.0
     )

@@ -1,0 +1,570 @@
+"""The compiled tick: one numba call per control tick for the Mark I and a mesh fixture set.
+
+:class:`~ctfix.control.FixtureController` is the readable reference: it asks each
+fixture for its rows in Python, stacks them and calls a QP back end. For the common case,
+one :class:`~ctfix.fixtures.mesh.MeshFixtures` (a single mesh or a whole fixture set) on
+the Mark I, :class:`CompiledController` runs the same tick in one compiled call
+(:func:`tick_kernel`): the tool points from the joints, every tree's query, the tip and
+shaft rows, the side, start and jump rules, the joint limits, the QP (:mod:`ctfix.qp`,
+exact dual active set), the lazy rows, the slow-zone cap and the recovery decisions.
+Only the switch logs (which change rarely) and the result record are Python. The
+controller gives the same ``dq`` as the reference to 1e-9 (tests/test_compiled_tick.py).
+
+The kernel takes its arrays in a few bundles (named tuples): the robot, the cost, the
+fixture set's packed trees and buffers, the side and jump memory, and the QP workspace.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from ctfix import qp
+from ctfix.control import (
+    FIXTURE,
+    FREE,
+    JUMP_FACTOR,
+    JUMP_SLACK_MM,
+    LAZY_REACH_FACTOR,
+    ControlConfig,
+    FixtureController,
+    Switch,
+    TickResult,
+)
+from ctfix.fixtures.base import N_JOINTS
+from ctfix.fixtures.limits import _limit_bounds
+from ctfix.fixtures.mesh import MeshFixtures, mesh_set_kernel
+from ctfix.robot.markI import MarkI, _jacobian_kernel, _orientation_kernel, _tip_kernel
+from ctfix.solver import quadratic_cost
+
+# What the kernel's first return value says.
+OK, STOPPED_DEEP, JUMPED, TOO_MANY_ROWS, QP_FAILED, KINEMATICS_FAILED = 0, 1, 2, 3, 4, 5
+
+
+class RobotArrays(NamedTuple):
+    """The Mark I's geometry and limits: ``lengths`` is (arm, wrist, tool) mm."""
+
+    rail_xy: np.ndarray
+    lengths: np.ndarray
+    q_min: np.ndarray
+    q_max: np.ndarray
+    qdot_max: np.ndarray
+
+
+class TickParams(NamedTuple):
+    """The controller's settings (:class:`~ctfix.control.ControlConfig`) as numbers."""
+
+    dt: float
+    v_max: float
+    tool_radius: float
+    eta: float
+    shaft_length: float
+    shaft_radius: float
+    max_recovery: float
+    travel_box: float
+    ball: bool
+    max_rows: int
+    W: np.ndarray
+    E: np.ndarray
+
+
+class MeshSet(NamedTuple):
+    """A :class:`~ctfix.fixtures.mesh.MeshFixtures`' transform, packed trees and buffers."""
+
+    T_mesh_from_robot: np.ndarray
+    R_robot_from_mesh: np.ndarray
+    params: np.ndarray
+    index: np.ndarray
+    feat_offsets: np.ndarray
+    aabb: np.ndarray
+    nodes_f: np.ndarray
+    nodes_i: np.ndarray
+    tri_flat: np.ndarray
+    tri_feat: np.ndarray
+    perm: np.ndarray
+    feat_normals: np.ndarray
+    seen: np.ndarray
+    stack: np.ndarray
+    scratch: np.ndarray
+    feat_f: np.ndarray
+    feat_i: np.ndarray
+    closest_out: np.ndarray
+    A_out: np.ndarray
+    upper_out: np.ndarray
+    seg_scratch: np.ndarray
+    seg_f: np.ndarray
+    seg_i: np.ndarray
+    Js: np.ndarray
+    side_p: np.ndarray
+    side_sd: np.ndarray
+    side_valid: np.ndarray
+    order: np.ndarray  # (len(A_out),) int64: the rows held back this tick
+
+
+class TickMemory(NamedTuple):
+    """What one tick leaves for the next: the tool points, their reach, the outputs."""
+
+    last_points: np.ndarray  # (2, 3) tip and shaft end, robot frame
+    last_reach: np.ndarray  # (2,)
+    last_valid: np.ndarray  # (1,) bool
+    dq: np.ndarray  # (5,)
+    clearances: np.ndarray  # (F,)
+    engaged: np.ndarray  # (F,) bool
+    shaft_clearances: np.ndarray  # (F,)
+    A_qp: np.ndarray  # (max_rows, 5)
+    lower_qp: np.ndarray
+    upper_qp: np.ndarray
+    info: np.ndarray  # (4,) float: moved, allowed reach, which point, qp iterations
+
+
+@njit(cache=True)
+def _reach(Jp, qdot_max, dt):
+    total = 0.0
+    for j in range(Jp.shape[1]):
+        total += dt * (abs(Jp[0, j]) + abs(Jp[1, j]) + abs(Jp[2, j])) * qdot_max[j]
+    return total
+
+
+@njit(cache=True)
+def _to_mesh(T, x):
+    out = np.empty(3)
+    for r in range(3):
+        out[r] = T[r, 0] * x[0] + T[r, 1] * x[1] + T[r, 2] * x[2] + T[r, 3]
+    return out
+
+
+@njit(cache=True)
+def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
+    """One control tick, as :meth:`~ctfix.control.FixtureController.tick` with one mesh fixture set.
+
+    Parameters
+    ----------
+    q : numpy.ndarray
+        (5,) joint positions.
+    dx : numpy.ndarray
+        (6,) desired tip displacement (mm) and rotation vector (rad).
+    tip_measured : numpy.ndarray
+        (3,) tracked tip, used when ``use_measured``.
+    robot : RobotArrays
+    p : TickParams
+    mesh : MeshSet
+    mem : TickMemory
+        Read and written: ``mem.dq`` receives the command.
+    ws : ctfix.qp.QPWorkspace
+        For ``p.max_rows`` rows.
+
+    Returns
+    -------
+    code : int
+        :data:`OK`, or why ``dq`` is zero (:data:`STOPPED_DEEP`: ``stop`` is the fixture;
+        :data:`JUMPED`: ``mem.info`` holds the move, its bound and the point;
+        :data:`TOO_MANY_ROWS`, :data:`QP_FAILED`, :data:`KINEMATICS_FAILED`); negative:
+        the fixture buffers need ``-code`` rows (grow them and tick again).
+    rows : int
+        Rows solved.
+    engaged, recovering : bool
+    clearance, cap : float
+        Smallest clearance; the slow zones' speed cap.
+    stop : int
+        The fixture too deep to recover from, or -1.
+    qp_status : int
+        The last QP's status (:data:`ctfix.qp.OPTIMAL` when solved).
+    """
+    for j in range(N_JOINTS):
+        mem.dq[j] = 0.0
+    arm, wrist, tool = robot.lengths[0], robot.lengths[1], robot.lengths[2]
+    tip, ok = _tip_kernel(q, robot.rail_xy, arm, wrist, tool)
+    J, ok_j = _jacobian_kernel(q, robot.rail_xy, arm, wrist, tool)
+    if not (ok and ok_j):
+        mem.last_valid[0] = False
+        return KINEMATICS_FAILED, 0, False, False, np.inf, np.inf, -1, 0
+    if use_measured:
+        tip = tip_measured.copy()
+    Jp = J[:3]
+    R = _orientation_kernel(q[3], q[4])
+    axis = np.empty(3)
+    for r in range(3):
+        axis[r] = -R[r, 2]
+    dt, eta = p.dt, p.eta
+    reach = _reach(Jp, robot.qdot_max, dt)
+    half = max(p.travel_box, 1.5 * reach)
+    near = LAZY_REACH_FACTOR * (math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2]) + p.v_max * dt) / eta
+    pm = _to_mesh(mesh.T_mesh_from_robot, tip)
+    has_shaft = p.shaft_length > 0.0
+    end = tip - p.shaft_length * axis
+    shaft_reach = 0.0
+    if has_shaft:
+        far = np.empty((3, J.shape[1]))
+        for j in range(J.shape[1]):
+            wx, wy, wz = J[3, j], J[4, j], J[5, j]
+            far[0, j] = Jp[0, j] + p.shaft_length * (axis[1] * wz - axis[2] * wy)
+            far[1, j] = Jp[1, j] + p.shaft_length * (axis[2] * wx - axis[0] * wz)
+            far[2, j] = Jp[2, j] + p.shaft_length * (axis[0] * wy - axis[1] * wx)
+        shaft_reach = max(reach, _reach(far, robot.qdot_max, dt))
+        shaft_b = _to_mesh(mesh.T_mesh_from_robot, end)
+        shaft_half, shaft_bound = max(p.travel_box, 1.5 * shaft_reach), shaft_reach / eta
+    else:
+        shaft_b, shaft_half, shaft_bound = pm, 0.0, 0.0
+    n, n_lazy, clearance, cap, recovering, stop = mesh_set_kernel(
+        pm,
+        half,
+        mesh.R_robot_from_mesh,
+        Jp,
+        p.tool_radius,
+        eta,
+        p.v_max * dt,
+        near,
+        reach / eta,
+        p.ball,
+        p.v_max,
+        shaft_b,
+        J,
+        axis,
+        p.shaft_length,
+        p.shaft_radius,
+        shaft_half,
+        shaft_bound,
+        p.max_recovery,
+        mesh.params,
+        mesh.index,
+        mesh.feat_offsets,
+        mesh.aabb,
+        mesh.nodes_f,
+        mesh.nodes_i,
+        mesh.tri_flat,
+        mesh.tri_feat,
+        mesh.perm,
+        mesh.feat_normals,
+        mesh.seen,
+        mesh.stack,
+        mesh.scratch,
+        mesh.feat_f,
+        mesh.feat_i,
+        mesh.closest_out,
+        mesh.A_out,
+        mesh.upper_out,
+        mesh.seg_scratch,
+        mesh.seg_f,
+        mesh.seg_i,
+        mesh.Js,
+        mem.clearances,
+        mem.engaged,
+        mem.shaft_clearances,
+        mesh.side_p,
+        mesh.side_sd,
+        mesh.side_valid,
+    )
+    if n < 0:
+        return n, 0, False, False, clearance, cap, -1, 0
+    engaged = n + n_lazy > 0 or stop >= 0
+    if not engaged:
+        for k in range(mem.engaged.shape[0]):
+            engaged |= mem.engaged[k]
+    # The jump rule (ctfix.control.FixtureController._jump), after the rows so that a
+    # buffer overflow's second call sees the same history.
+    jumped = False
+    if mem.last_valid[0]:
+        worst = -np.inf
+        for k in range(2 if has_shaft else 1):
+            x = tip if k == 0 else end
+            moved = math.sqrt(
+                (x[0] - mem.last_points[k, 0]) ** 2
+                + (x[1] - mem.last_points[k, 1]) ** 2
+                + (x[2] - mem.last_points[k, 2]) ** 2
+            )
+            excess = moved - (JUMP_FACTOR * mem.last_reach[k] + JUMP_SLACK_MM)
+            if excess > worst:  # the point that exceeded its bound the most
+                worst = excess
+                mem.info[0], mem.info[1], mem.info[2] = moved, mem.last_reach[k], k
+        jumped = worst > 0.0
+    for r in range(3):
+        mem.last_points[0, r] = tip[r]
+        mem.last_points[1, r] = end[r]
+    mem.last_reach[0], mem.last_reach[1] = reach, shaft_reach
+    # A shaft that appears or goes (another configuration) starts a new history.
+    mem.last_valid[0] = True
+    # Rows as the reference counts them (a fixture too deep to recover from gives none).
+    m = N_JOINTS + (0 if stop >= 0 else n)
+    if jumped:
+        return JUMPED, m, engaged, recovering, clearance, cap, -1, 0
+    if stop >= 0:
+        return STOPPED_DEEP, m, engaged, True, clearance, cap, stop, 0
+    # Rows: the joint limits (two-sided), then the fixture's. ``pending`` lists the rows of
+    # A_out held back: the fixture's deferred ones (at its end) and, past max_rows, the
+    # loosest one-sided rows (largest gap; recovery pushes are never held back), exact as
+    # ctfix.control._defer_loosest.
+    A_out, upper_out, pending = mesh.A_out, mesh.upper_out, mesh.order
+    lower_l, upper_l = _limit_bounds(q, robot.q_min, robot.q_max, robot.qdot_max * dt)
+    A, lower, upper = mem.A_qp, mem.lower_qp, mem.upper_qp
+    capacity = A.shape[0]
+    for j in range(N_JOINTS):
+        for c in range(N_JOINTS):
+            A[j, c] = 1.0 if j == c else 0.0
+        lower[j], upper[j] = lower_l[j], upper_l[j]
+    n_pending = 0
+    for i in range(A_out.shape[0] - n_lazy, A_out.shape[0]):
+        pending[n_pending] = i
+        n_pending += 1
+    held = np.zeros(n, np.bool_)
+    if N_JOINTS + n > p.max_rows:
+        count = 0
+        for i in range(n):
+            if upper_out[i] >= 0.0:
+                count += 1
+        budget = p.max_rows // 2
+        if count > budget:
+            idx = np.empty(count, np.int64)
+            vals = np.empty(count)
+            count = 0
+            for i in range(n):
+                if upper_out[i] >= 0.0:
+                    idx[count], vals[count] = i, upper_out[i]
+                    count += 1
+            ranked = idx[np.argsort(vals, kind="mergesort")]
+            for r in range(budget, count):
+                held[ranked[r]] = True
+                pending[n_pending] = ranked[r]
+                n_pending += 1
+    rows = N_JOINTS
+    for i in range(n):
+        if held[i]:
+            continue
+        if rows >= capacity:
+            return TOO_MANY_ROWS, rows + 1, engaged, recovering, clearance, cap, -1, 0
+        for c in range(N_JOINTS):
+            A[rows, c] = A_out[i, c]
+        lower[rows], upper[rows] = -qp.INF, upper_out[i]
+        rows += 1
+    H, f = quadratic_cost(J, dx, p.W, p.E)
+    lo = np.full(N_JOINTS, -qp.INF)
+    hi = np.full(N_JOINTS, qp.INF)
+    status, _ = qp.solve_qp_kernel(ws, H, f, A[:rows], lower[:rows], upper[:rows], lo, hi, qp.MAX_ITER, False)
+    # Each round adds the held-back rows the solution violates (at least one), until none is.
+    while status == qp.OPTIMAL and n_pending > 0:
+        added = 0
+        k = 0
+        while k < n_pending:
+            i = pending[k]
+            a = 0.0
+            for c in range(N_JOINTS):
+                a += A_out[i, c] * ws.x[c]
+            if a > upper_out[i]:
+                if rows >= p.max_rows or rows >= capacity:
+                    return TOO_MANY_ROWS, rows + 1, engaged, recovering, clearance, cap, -1, status
+                for c in range(N_JOINTS):
+                    A[rows, c] = A_out[i, c]
+                lower[rows], upper[rows] = -qp.INF, upper_out[i]
+                rows += 1
+                added += 1
+                n_pending -= 1
+                pending[k] = pending[n_pending]
+            else:
+                k += 1
+        if added == 0:
+            break
+        status, _ = qp.solve_qp_kernel(ws, H, f, A[:rows], lower[:rows], upper[:rows], lo, hi, qp.MAX_ITER, False)
+    if status != qp.OPTIMAL:
+        return QP_FAILED, rows, engaged, recovering, clearance, cap, -1, status
+    for j in range(N_JOINTS):
+        mem.dq[j] = ws.x[j]
+    if cap < np.inf:
+        dpx, dpy, dpz = 0.0, 0.0, 0.0
+        for j in range(N_JOINTS):
+            dpx += Jp[0, j] * mem.dq[j]
+            dpy += Jp[1, j] * mem.dq[j]
+            dpz += Jp[2, j] * mem.dq[j]
+        speed = math.sqrt(dpx * dpx + dpy * dpy + dpz * dpz) / dt
+        if speed > cap:
+            for j in range(N_JOINTS):
+                mem.dq[j] *= cap / speed  # exact for every row dq = 0 satisfies (ctfix.control)
+    return OK, rows, engaged, recovering, clearance, cap, -1, status
+
+
+def compilable(robot, fixtures: list, config: ControlConfig) -> bool:
+    """Whether :class:`CompiledController` can run this controller: the Mark I, one
+    :class:`~ctfix.fixtures.mesh.MeshFixtures` (any number of trees) and no other fixture,
+    and the ``numba`` solver (:mod:`ctfix.qp`; ``daqp`` and ``osqp`` run the reference)."""
+    return (
+        config.solver == "numba"
+        and type(robot) is MarkI
+        and len(fixtures) == 1
+        and isinstance(fixtures[0], MeshFixtures)
+    )
+
+
+class CompiledController(FixtureController):
+    """:class:`~ctfix.control.FixtureController` with its tick in one compiled call.
+
+    Same parameters, attributes, switch logs and results; the QP is :mod:`ctfix.qp`.
+
+    Raises
+    ------
+    ValueError
+        When :func:`compilable` is false.
+    """
+
+    def __init__(self, robot: MarkI, fixtures: list, config: ControlConfig = ControlConfig()):
+        if not compilable(robot, fixtures, config):
+            raise ValueError("the compiled tick runs the Mark I with one mesh fixture set")
+        super().__init__(robot, fixtures, config)
+        g = robot.geometry
+        self._robot = RobotArrays(
+            robot.rail_xy, np.array([g.arm_mm, g.wrist_mm, g.tool_mm]), robot.q_min, robot.q_max, robot.qdot_max
+        )
+        c = config
+        set_ = self.fixtures[0]
+        self._params = TickParams(
+            c.dt,
+            c.v_max_mm_s,
+            c.tool_radius_mm,
+            c.eta,
+            c.shaft_length_mm,
+            c.shaft_radius_mm,
+            c.max_recovery_mm,
+            set_.travel_box_mm,
+            set_.travel_ball,
+            c.max_rows,
+            self.W,
+            self.E,
+        )
+        F = len(self.fixture_names)
+        self._memory = TickMemory(
+            np.zeros((2, 3)),
+            np.zeros(2),
+            np.zeros(1, np.bool_),
+            np.zeros(N_JOINTS),
+            np.empty(F),
+            np.zeros(F, np.bool_),
+            np.empty(F),
+            np.zeros((c.max_rows, N_JOINTS)),
+            np.zeros(c.max_rows),
+            np.zeros(c.max_rows),
+            np.zeros(4),
+        )
+        self._qp = qp.make_workspace(N_JOINTS, c.max_rows)
+        self._no_tip = np.zeros(3)
+        self._entry = None
+        self._bind()
+
+    def _bind(self) -> None:
+        """The fixture set's arrays as the kernel's bundle (again after its buffers grew)."""
+        f = self.fixtures[0]
+        (params, index, feat_offsets, aabb, nodes_f, nodes_i, tri_flat, tri_feat, perm, feat_normals, seen, stack,
+         scratch, feat_f, feat_i, closest, A_out, upper_out, seg_scratch, seg_f, seg_i, Js) = f._static  # fmt: skip
+        self._mesh = MeshSet(
+            f.T_mesh_from_robot,
+            f.R_robot_from_mesh,
+            params,
+            index,
+            feat_offsets,
+            aabb,
+            nodes_f,
+            nodes_i,
+            tri_flat,
+            tri_feat,
+            perm,
+            feat_normals,
+            seen,
+            stack,
+            scratch,
+            feat_f,
+            feat_i,
+            closest,
+            A_out,
+            upper_out,
+            seg_scratch,
+            seg_f,
+            seg_i,
+            Js,
+            f._side_p,
+            f._side_sd,
+            f._side_valid,
+            np.zeros(len(A_out), np.int64),
+        )
+
+    def tick(self, q: np.ndarray, dx_desired: np.ndarray, tip_measured: np.ndarray | None = None) -> TickResult:
+        t0 = time.perf_counter()
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        dx = np.ascontiguousarray(dx_desired, dtype=np.float64)
+        if q.shape != (N_JOINTS,) or dx.shape != (6,):
+            raise ValueError(f"q must be ({N_JOINTS},) and dx_desired (6,), not {q.shape} and {dx.shape}")
+        measured = tip_measured is not None
+        tip = np.ascontiguousarray(tip_measured, dtype=np.float64) if measured else self._no_tip
+        mem = self._memory
+        while True:
+            args = (q, dx, tip, measured, self._robot, self._params, self._mesh, mem, self._qp)
+            code, rows, engaged, recovering, clearance, cap, stop, status = self._call(args)
+            if code >= 0:
+                break
+            self.fixtures[0]._grow(-2 * code)
+            self._bind()
+            self._entry = None
+        if code == KINEMATICS_FAILED:
+            return self._stop(t0, "kinematics failed: delta stage configuration outside the workspace", 0)
+        mode = FIXTURE if engaged else FREE
+        if mode != self.mode:
+            self.switches.append(Switch(self.ticks, self.ticks * self.config.dt, self.mode, mode))
+            self.mode = mode
+        clearances, engaged_each = mem.clearances.copy(), mem.engaged.copy()
+        self._log_fixture_switches(engaged_each)
+        self.ticks += 1
+        nearest = int(clearances.argmin()) if clearance < np.inf else -1
+        report = (clearance, nearest, clearances, engaged_each)
+        if code != OK:
+            return self._stop(t0, self._reason(code, stop, status, clearances, rows), rows, *report)
+        shaft = mem.shaft_clearances.copy() if self.config.shaft_length_mm > 0.0 else None
+        return TickResult(
+            mem.dq.copy(),
+            mode,
+            rows,
+            qp.STATUS_TEXT.get(status, str(status)),
+            False,
+            time.perf_counter() - t0,
+            recovering,
+            clearance,
+            nearest,
+            clearances,
+            engaged_each,
+            cap,
+            shaft,
+        )
+
+    def _call(self, args: tuple):
+        # Numba's dispatcher types every argument on every call, and for named tuples of
+        # arrays that costs tens of microseconds: the compiled entry point for the bundles'
+        # types (fixed: tick() makes q, dx and the tip C-contiguous float64) is looked up
+        # once and called directly; it still unboxes them.
+        if self._entry is not None:
+            return self._entry(*args)
+        result = tick_kernel(*args)
+        self._entry = tick_kernel.overloads[tuple(tick_kernel.typeof_pyval(a) for a in args)].entry_point
+        return result
+
+    def _reason(self, code: int, stop: int, status: int, clearances: np.ndarray, rows: int) -> str:
+        """The same one-line reasons as the reference controller's."""
+        if code == STOPPED_DEEP:
+            return (
+                f"tool {-clearances[stop]:.3f} mm past the margin of {self.fixture_names[stop]}, deeper than "
+                f"the {self.config.max_recovery_mm:g} mm a recovery push may cover"
+            )
+        if code == JUMPED:
+            moved, reach, which = self._memory.info[:3]
+            what = "tool tip" if which == 0 else "shaft end"
+            return (
+                f"{what} moved {moved:.3f} mm since the last tick, more than the {reach:.3f} mm "
+                "the joint speed limits allow: the reported pose jumped"
+            )
+        if code == TOO_MANY_ROWS:
+            return f"{rows} constraint rows bind at once, more than max_rows={self.config.max_rows}"
+        return f"numba qp: {qp.STATUS_TEXT.get(status, str(status))}"
+
+
+def make_controller(robot, fixtures: list, config: ControlConfig = ControlConfig()) -> FixtureController:
+    """The compiled controller where it applies (:func:`compilable`), else the reference."""
+    if compilable(robot, fixtures, config):
+        return CompiledController(robot, fixtures, config)
+    return FixtureController(robot, fixtures, config)
