@@ -246,10 +246,11 @@ def query(
     x: float = typer.Argument(...),
     y: float = typer.Argument(...),
     z: float = typer.Argument(...),
-    radius: float = typer.Option(5.0, min=0.0, help="Radius for the features listing, mm."),
+    radius: float = typer.Option(5.0, min=0.0, max=100.0, help="Radius for the features listing, mm."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ):
     """Closest point and the features within a radius of (X, Y, Z) mm, for debugging."""
+    from ctfix.bounds import coordinate_refusal
     from ctfix.covtree import CovarianceTree
     from ctfix.covtree.topology import FEATURE_NAMES
     from ctfix.mesh import load_mesh
@@ -257,6 +258,9 @@ def query(
     with user_errors():
         if not all(math.isfinite(v) for v in (x, y, z)):
             raise InputError(None, f"query point ({x}, {y}, {z}) is not finite")
+        refusal = coordinate_refusal([x, y, z], "the query point's coordinates")
+        if refusal:
+            raise InputError(None, refusal)
         tree = CovarianceTree.load(tree_path, load_mesh(mesh))
         p = (x, y, z)
         res = tree.closest_point(p)
@@ -387,7 +391,9 @@ def register(
     """Register a point cloud to a mesh: T_mesh_from_points.json/.tfm, registered_points.ply, residuals.png."""
     stage = stage_for_command("register")
     with user_errors():
-        m = stage.run(config, {"mesh": mesh, "points": points}, outdir, None).metrics
+        with step_progress(stage.steps, as_json) as on_step:
+            manifest = stage.run(config, {"mesh": mesh, "points": points}, outdir, on_step)
+    m = manifest.metrics
     if as_json:
         print_json(m)
     elif m["passed"]:
@@ -401,6 +407,8 @@ def register(
         err_console.print(
             f"ctfix: warning: registration failed: {'; '.join(m['reasons'])} (kept: --allow-poor)", markup=False
         )
+    failed = {f"registration failed: {r}" for r in m["reasons"]}
+    warn([w for w in manifest.warnings if w not in failed])
 
 
 @app.command()
@@ -463,7 +471,10 @@ def batch(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, e.g. tcp://host:8786."),
     set_: list[str] = typer.Option([], "--set", help="Override a parameter: stage.key=value (repeatable)."),
     scan_timeout: float = typer.Option(
-        3600.0, "--scan-timeout", help="Seconds a scan may run; then its worker is stopped and the scan failed."
+        3600.0,
+        "--scan-timeout",
+        max=1e6,
+        help="Seconds a scan may run; then its worker is stopped and the scan failed.",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
     as_json: bool = typer.Option(False, "--json", help="Print the summary records as JSON."),

@@ -29,10 +29,15 @@ def serve(
         0.0,
         "--tool-radius",
         min=0.0,
+        max=20.0,
         help="Burr radius, mm (for a fixture set: instead of its tool's).",
     ),
     rate: float = typer.Option(
-        1000.0, "--rate", min=10.0, help="Control rate, Hz (each request's dt is honoured; see docs/service.md)."
+        1000.0,
+        "--rate",
+        min=10.0,
+        max=100_000.0,
+        help="Control rate, Hz (each request's dt is honoured; see docs/service.md).",
     ),
     max_ticks: Optional[int] = typer.Option(None, "--max-ticks", min=1, help="Stop after answering N requests."),
     duration: Optional[float] = typer.Option(None, "--duration", min=0.0, help="Stop after S seconds."),

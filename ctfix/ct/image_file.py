@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
+from ctfix.bounds import grid_refusal
 from ctfix.ct.hu import check_memory, itk_reason, quiet_itk, to_int16_hu
 from ctfix.errors import InputError
 from ctfix.volume import Volume, affine_from_itk
@@ -37,7 +38,9 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
         with quiet_itk() as said:
             reader.ReadImageInformation()
     except RuntimeError as exc:
-        raise InputError(path, f"not a readable image ({itk_reason(exc)})") from None
+        # ITK fails on some absurd NIfTI geometries (origin 1e9 mm: "only supports
+        # orthonormal direction cosines"): say what is wrong with them instead.
+        raise InputError(path, nifti_grid_refusal(path) or f"not a readable image ({itk_reason(exc)})") from None
     warnings = [f"ITK: {line}" for line in dict.fromkeys(said)]
     size = reader.GetSize()
     if len(size) != 3 or min(size) < 2:
@@ -60,8 +63,13 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
     affine = affine_from_itk(spacing, origin, direction)
     if ".nii" in path.name.lower():
         affine = _nifti_geometry(path, affine, warnings)
-    if not np.isfinite(affine).all() or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
-        raise InputError(path, "the voxel-to-patient geometry is degenerate or not finite")
+    if not np.isfinite(affine).all():
+        raise InputError(path, "the voxel-to-patient geometry is not finite")
+    refusal = grid_refusal(affine, size)
+    if refusal:
+        raise InputError(path, refusal)
+    if abs(np.linalg.det(affine[:3, :3])) < 1e-9:
+        raise InputError(path, "the voxel-to-patient geometry is degenerate (its axes are coplanar)")
     meta = {
         "source": str(path),
         "format": path.name.split(".", 1)[-1].lower(),
@@ -71,6 +79,21 @@ def read_image_file(path: str | os.PathLike, max_bytes: int | None = None) -> Vo
         "warnings": warnings,
     }
     return Volume(hu=hu, affine=affine, meta=meta)
+
+
+def nifti_grid_refusal(path: Path) -> str | None:
+    """:func:`~ctfix.bounds.grid_refusal` of a NIfTI header's own transform, or None
+    (also when the file is no NIfTI or its header unreadable)."""
+    if ".nii" not in path.name.lower():
+        return None
+    import nibabel
+
+    try:
+        header = nibabel.load(str(path)).header
+        affine, shape = header.get_best_affine(), header.get_data_shape()[:3]
+    except Exception:  # nibabel raises many types for a bad header; ITK's reason stands
+        return None
+    return grid_refusal(affine, shape) if np.isfinite(affine).all() and len(shape) == 3 else None
 
 
 def _nifti_geometry(path: Path, itk_affine: np.ndarray, warnings: list[str]) -> np.ndarray:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ctfix.bounds import grid_refusal
 from ctfix.ct.dicom import has_dicm_magic, read_dicom_series, scan_dicom_folder
 from ctfix.ct.image_file import IMAGE_SUFFIXES, is_image_file, read_image_file
 from ctfix.errors import InputError
@@ -50,12 +51,20 @@ def read_volume(
     if path.is_dir():
         if not any(p.is_file() for p in path.rglob("*")):
             raise InputError(path, "folder is empty")
-        return read_dicom_series(path, series_uid, strict, max_bytes, skip_unreadable)
+        return _checked(read_dicom_series(path, series_uid, strict, max_bytes, skip_unreadable), path)
     if is_image_file(path):
         return read_image_file(path, max_bytes)
     if has_dicm_magic(path):
-        return read_dicom_series(path.parent, series_uid, strict, max_bytes, skip_unreadable)
+        return _checked(read_dicom_series(path.parent, series_uid, strict, max_bytes, skip_unreadable), path)
     raise InputError(path, f"not a CT image (expected a DICOM folder or one of {', '.join(IMAGE_SUFFIXES)})")
+
+
+def _checked(volume: Volume, path: Path) -> Volume:
+    """``volume``, unless its grid is absurd (:func:`ctfix.bounds.grid_refusal`)."""
+    refusal = grid_refusal(volume.affine, volume.shape_ijk)
+    if refusal:
+        raise InputError(path, refusal)
+    return volume
 
 
 def describe(volume: Volume) -> dict:

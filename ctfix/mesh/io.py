@@ -13,6 +13,7 @@ import numpy as np
 import trimesh
 
 from ctfix.atomic import atomic_file
+from ctfix.bounds import coordinate_refusal, extent_refusal
 from ctfix.errors import InputError
 from ctfix.mesh.core import Mesh
 
@@ -49,7 +50,8 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     ------
     InputError
         Missing file, unknown suffix, unreadable content, no triangles, faces indexing
-        past the vertices, non-finite coordinates.
+        past the vertices, non-finite coordinates, coordinates or a size no mesh in
+        millimetres has (:mod:`ctfix.bounds`).
     """
     path = Path(path)
     if not path.is_file():
@@ -71,6 +73,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         tm.process()  # merges the per-face vertex copies STL stores, which topology needs
     mesh = Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
     validate_mesh(mesh, path)
+    refusal = coordinate_refusal(mesh.vertices, "mesh coordinates") or extent_refusal(mesh.vertices)
+    if refusal:
+        raise InputError(path, refusal)
     return mesh
 
 

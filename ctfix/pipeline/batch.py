@@ -51,6 +51,7 @@ SUMMARY_FIELDS = (
 LOCK_NAME = ".ctfix-batch.lock"
 IMAGE_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
 TERMINATE_GRACE_S = 5.0  # after SIGTERM, before SIGKILL
+MAX_SCAN_TIMEOUT_S = 1e6  # 11.6 days: no scan takes that long
 
 
 class Job(NamedTuple):
@@ -390,14 +391,17 @@ def run_batch(
         A bad pipeline, no scans below ``scans_root``, an unreachable scheduler, or
         another batch writing to ``outdir``; nothing is written in the first three cases.
     ValueError
-        ``scan_timeout`` is not a finite number > 0.
+        ``scan_timeout`` is not a number in (0, :data:`MAX_SCAN_TIMEOUT_S`].
     """
     from ctfix.pipeline.report import write_index
     from ctfix.pipeline.run import remove_stale_staging
     from ctfix.pipeline.schema import load_pipeline
 
-    if not (math.isfinite(scan_timeout) and scan_timeout > 0):
-        raise ValueError(f"scan timeout must be a finite number of seconds > 0, not {scan_timeout}")
+    # Far beyond MAX_SCAN_TIMEOUT_S a deadline overflows the waits (1e300 s did, mid-batch).
+    if not (math.isfinite(scan_timeout) and 0 < scan_timeout <= MAX_SCAN_TIMEOUT_S):
+        raise ValueError(
+            f"scan timeout must be a finite number of seconds > 0, at most {MAX_SCAN_TIMEOUT_S:g}, not {scan_timeout}"
+        )
     load_pipeline(pipeline_path, list(overrides))  # a bad pipeline fails once, before any scan
     root, outdir = Path(scans_root), Path(outdir)
     scans = find_scans(root)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ctfix.atomic import atomic_file
+from ctfix.bounds import coordinate_refusal
 from ctfix.errors import InputError
 from ctfix.process import open3d
 
@@ -53,7 +54,8 @@ def read_points(path: str | os.PathLike) -> PointCloud:
     Raises
     ------
     InputError
-        Missing file, unknown suffix, unreadable content, no points, non-finite values.
+        Missing file, unknown suffix, unreadable content, no points, non-finite values or
+        ones beyond :data:`ctfix.bounds.MAX_COORDINATE_MM`.
     """
     path = Path(path)
     if not path.is_file():
@@ -80,6 +82,9 @@ def read_points(path: str | os.PathLike) -> PointCloud:
         raise InputError(
             path, f"{int((~np.isfinite(points).all(axis=1)).sum())} points have NaN or infinite coordinates"
         )
+    refusal = coordinate_refusal(points, "points")
+    if refusal:
+        raise InputError(path, refusal)
     return PointCloud(points, normals)
 
 
@@ -113,7 +118,8 @@ def read_fiducials(path: str | os.PathLike) -> dict[str, np.ndarray]:
     Raises
     ------
     InputError
-        Unreadable file, duplicate labels, non-finite coordinates, no fiducials.
+        Unreadable file, duplicate labels, non-finite coordinates or ones beyond
+        :data:`ctfix.bounds.MAX_COORDINATE_MM`, no fiducials.
     """
     path = Path(path)
     if not path.is_file():
@@ -166,6 +172,9 @@ def read_fiducials(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise InputError(path, f"cannot read fiducials ({type(exc).__name__}: {exc})") from None
     if not out:
         raise InputError(path, "no fiducials found")
+    refusal = coordinate_refusal(list(out.values()), "fiducials")
+    if refusal:
+        raise InputError(path, refusal)
     return out
 
 

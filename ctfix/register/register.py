@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
+from ctfix.bounds import coordinate_refusal
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.mesh import apply_transform
@@ -23,6 +25,8 @@ from ctfix.register.paired import check_fiducials, fle_from_fre, fre, paired_poi
 from ctfix.register.transform import from_rt, rotation_about, rotation_angle_deg
 
 METHODS = ("auto", "fiducials", "icp", "kiss-icp")
+# The steps :func:`register` reports to its ``progress`` callback.
+STEPS = ("icp", "global check")
 # Restarts of a failed local answer: turned by this much about six axes, in rounds.
 RESTART_DEG = 15.0
 RESTART_ROUNDS = 3
@@ -91,31 +95,61 @@ class Registration:
         }
 
 
-def check_points(points: np.ndarray, tree: CovarianceTree, source=None) -> None:
+# A real partial scan covers far more than 1 % of the mesh; a cloud this many times
+# larger than the mesh is not of it (or not in millimetres).
+MAX_CLOUD_TO_MESH = 250.0
+
+
+def check_points(points: np.ndarray, mesh_vertices_mm: np.ndarray, source=None) -> None:
     """Refuse clouds no registration can use, and clouds in the wrong unit.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        (N, 3) the cloud, in its own frame.
+    mesh_vertices_mm : numpy.ndarray
+        (V, 3) the mesh it is registered to, mm.
+    source : path, optional
+        The points file, named in the messages.
 
     Raises
     ------
     InputError
-        Fewer than 3 points, non-finite values, all points coincident, or a cloud a
-        hundred to a thousand times smaller than the mesh (metres against millimetres).
+        Fewer than 3 points, non-finite values, coordinates beyond
+        :data:`ctfix.bounds.MAX_COORDINATE_MM`, all points coincident, a cloud under 1 %
+        of the mesh's size (100 to 4000 times smaller: metres against millimetres) or
+        more than :data:`MAX_CLOUD_TO_MESH` times larger.
     """
     points = np.asarray(points, float)
     if len(points) < 3:
         raise InputError(source, f"{len(points)} point(s): at least 3 are needed")
     if not np.isfinite(points).all():
         raise InputError(source, "points contain NaN or infinite coordinates")
+    refusal = coordinate_refusal(points, "points")
+    if refusal:
+        raise InputError(source, refusal)
     extent = float(np.linalg.norm(np.ptp(points, axis=0)))
-    mesh_extent = float(np.linalg.norm(np.ptp(tree.mesh.vertices, axis=0)))
-    if extent < 1e-6:
-        raise InputError(source, "all points coincide")
-    # Metres against millimetres shrink a cloud a thousandfold; a real partial scan covers
-    # far more than 1 % of the mesh.
-    if extent * 100 < mesh_extent and extent * 2000 > mesh_extent * 0.5:
+    mesh_extent = float(np.linalg.norm(np.ptp(mesh_vertices_mm, axis=0)))
+    if extent == 0.0:
+        raise InputError(source, f"all {len(points)} points coincide")
+    ratio = mesh_extent / extent
+    if 100 < ratio < 4000:  # metres against millimetres shrink a cloud a thousandfold
         raise InputError(
             source,
             f"the cloud spans {extent:.3g} units, the mesh {mesh_extent:.3g} mm: the points "
             "look like metres; multiply them by 1000",
+        )
+    if ratio >= 4000:
+        raise InputError(
+            source,
+            f"the cloud spans {extent:.3g} units, {ratio:.3g} times less than the mesh's {mesh_extent:.3g} mm: "
+            "not points on it in millimetres (nor in metres)",
+        )
+    if ratio * MAX_CLOUD_TO_MESH < 1:
+        raise InputError(
+            source,
+            f"the cloud spans {extent:.3g} mm, {1 / ratio:.3g} times the mesh's {mesh_extent:.3g} mm: "
+            "not points on it in millimetres (micrometres?)",
         )
 
 
@@ -270,6 +304,7 @@ def register(
     n_rotations: int = 72,
     use_fpfh: bool = True,
     seed: int = 0,
+    progress: Callable[[str], None] | None = None,
 ) -> Registration:
     """Register ``points`` (their own frame, mm) to the mesh of ``tree``.
 
@@ -282,6 +317,9 @@ def register(
         Label -> (3,) in the mesh and the points frames; matched by label.
     targets_mesh : numpy.ndarray, optional
         (K, 3) targets for the predicted TRE (fiducial registrations).
+    progress : callable, optional
+        Called with ``"icp"`` and, for ``auto`` without fiducials, ``"global check"``
+        as each begins (:data:`STEPS`).
 
     Raises
     ------
@@ -291,7 +329,7 @@ def register(
     if method not in METHODS:
         raise InputError(None, f"unknown method {method!r} (known: {', '.join(METHODS)})")
     points = np.asarray(points, float)
-    check_points(points, tree)
+    check_points(points, tree.mesh.vertices)
     timings: dict = {}
     T0 = np.eye(4) if T_init is None else np.asarray(T_init, float)
     fre_mm = tre_pred = None
@@ -317,6 +355,8 @@ def register(
     timings["initial_s"] = time.perf_counter() - t0
 
     ambiguous_with = None
+    notify = progress or (lambda step: None)
+    notify("icp")
     t0 = time.perf_counter()
     if method == "kiss-icp":
         # kiss-icp reports no convergence; the verdict's residual checks judge it.
@@ -330,6 +370,7 @@ def register(
         # little), a minimum that looks fine, or one of two poses that a symmetric
         # phantom allows: compare it with a global search, a quick one when it passes,
         # the full one (FPFH too) when it does not.
+        notify("global check")
         t0 = time.perf_counter()
         restarted = bool(reasons)
         if restarted:

@@ -8,6 +8,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -20,10 +21,35 @@ from ctfix.mesh import apply_transform, load_mesh
 from ctfix.mesh.topology import half_edges_paired, signed_volume
 from ctfix.register.io import read_fiducials, read_points, write_ply
 from ctfix.register.markups import write_markups
-from ctfix.register.register import METHODS, Registration, register
+from ctfix.register.paired import check_fiducials
+from ctfix.register.register import METHODS, Registration, check_points, register
+from ctfix.register.register import STEPS as REGISTER_STEPS
 from ctfix.register.scan import ScanConfig, outer_surface, scan_from_config, write_scan
 from ctfix.register.transform import save_itk_tfm, save_json
 from ctfix.stage import Stage
+
+# Registration time grows with the points while 200 already meet the TRE target. On the
+# phantom's bone 20,000 took 7.7 s to register (and a minute more to plot), 5,000 took
+# 1.3 s, or 10 s when the local answer failed and the full global search ran.
+MAX_POINTS = 5_000
+# Named steps reported to the ``progress`` callback, for a progress display.
+STEPS = ("read", "outer surface", "tree", *REGISTER_STEPS, "write")
+
+
+def subsample(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray:
+    """Indices (sorted) of at most ``max_points`` of ``points``: all of them, or a seeded
+    random subsample, so that a run repeats exactly.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        (N, 3).
+    max_points : int
+    seed : int
+    """
+    if len(points) <= max_points:
+        return np.arange(len(points))
+    return np.sort(np.random.default_rng(seed).choice(len(points), max_points, replace=False))
 
 
 class RegistrationFailed(ProcessingError):
@@ -46,6 +72,12 @@ class RegisterConfig(Config):
     targets: str | None = option(None, "Targets in the mesh frame, for the predicted TRE.", path=True)
     whole_mesh: bool = option(False, "Also match cavity surfaces (default: the outer surface a probe reaches).")
     allow_poor: bool = option(False, "Write the transform even if the verdict fails.")
+    max_points: int = option(
+        MAX_POINTS,
+        "Most points registered: a larger cloud is cut to a seeded random subsample of this many (a warning).",
+        ge=3,
+        le=1_000_000,
+    )
     scan_points: int = option(200, "Simulated scan: points.", ge=3, le=1_000_000, cli=False)
     scan_noise_mm: float = option(0.25, "Simulated scan: 3D RMS noise, mm.", ge=0.0, le=10.0, cli=False)
     scan_outliers: float = option(0.05, "Simulated scan: fraction of outliers.", ge=0.0, le=0.9, cli=False)
@@ -74,7 +106,8 @@ def write_residual_plot(reg: Registration, path: Path) -> None:
 
     r = reg.residuals_mm
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.2))
-    a.bar(np.arange(len(r)), r, color=np.where(reg.inlier, "steelblue", "crimson"), width=1.0)
+    # One line collection, not a patch per point (a bar chart of 20,000 points took a minute).
+    a.vlines(np.arange(len(r)), 0.0, r, colors=np.where(reg.inlier, "steelblue", "crimson"), lw=1.0)
     a.set_xlabel("point")
     a.set_ylabel("signed residual (mm)")
     a.set_title(f"{reg.method}: RMS {reg.rms_mm:.3f} mm, {100 * reg.inlier_fraction:.0f}% inliers")
@@ -97,6 +130,8 @@ def run_register(
     whole_mesh: bool = False,
     allow_poor: bool = False,
     scan_dir: str | os.PathLike | None = None,
+    max_points: int = MAX_POINTS,
+    progress: Callable[[str], None] | None = None,
 ) -> tuple[Registration, Manifest]:
     """Register a point file to a mesh file and write every output into ``outdir``.
 
@@ -115,6 +150,12 @@ def run_register(
     scan_dir : path, optional
         A folder (a simulated scan and its truth) copied into ``outdir/scan`` with the
         rest, so the whole output folder is swapped in at once.
+    max_points : int
+        A cloud with more points is registered on a seeded random subsample of this many
+        (:func:`subsample`), said in a warning; the residuals, markups and registered
+        points are those of the subsample.
+    progress : callable, optional
+        Called with each of :data:`STEPS` as it begins.
 
     Returns
     -------
@@ -127,8 +168,10 @@ def run_register(
     RegistrationFailed
         The verdict failed and ``allow_poor`` is off; nothing is written.
     InputError
-        Unreadable or unusable mesh, points or fiducials.
+        Unreadable or unusable mesh, points or fiducials; points not in the mesh's units.
     """
+    notify = progress or (lambda step: None)
+    notify("read")
     check_output_folder(outdir, [mesh_path, points_path, fiducials_mesh, fiducials_points, targets])
     manifest = Manifest(stage="register")
     manifest.add_input("mesh", mesh_path)
@@ -138,11 +181,21 @@ def run_register(
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path)
     cloud = read_points(points_path)
+    check_points(cloud.points, mesh.vertices, points_path)
+    used = subsample(cloud.points, max_points)
+    if len(used) < len(cloud.points):
+        manifest.warnings.append(
+            f"{len(cloud.points):,} points: registered on a seeded random subsample of {max_points:,} "
+            "(--max-points); the residuals and outputs are theirs"
+        )
+    points = cloud.points[used]
     fm = fp = tg = None
     if (fiducials_mesh is None) != (fiducials_points is None):
         raise InputError(fiducials_mesh or fiducials_points, "fiducials are needed in both frames (mesh and points)")
     if fiducials_mesh is not None:
         fm, fp = read_fiducials(fiducials_mesh), read_fiducials(fiducials_points)
+        check_fiducials(np.array(list(fm.values())), fiducials_mesh)
+        check_fiducials(np.array(list(fp.values())), fiducials_points)
         manifest.add_input("fiducials_mesh", fiducials_mesh)
         manifest.add_input("fiducials_points", fiducials_points)
     if targets is not None:
@@ -157,23 +210,38 @@ def run_register(
             f"mesh is inside out (faces wind inward, enclosed volume {volume_mm3:.4g} mm^3); "
             "reverse each face's vertex order",
         )
+    notify("outer surface")
     surface = mesh if whole_mesh else outer_surface(mesh)
+    notify("tree")
     tree = CovarianceTree.build(surface, source=mesh_path)
     manifest.timings_s["load_and_build"] = time.perf_counter() - t0
-    reg = register(tree, cloud.points, method=method, fiducials_mesh=fm, fiducials_points=fp, targets_mesh=tg)
+    reg = register(
+        tree, points, method=method, fiducials_mesh=fm, fiducials_points=fp, targets_mesh=tg, progress=notify
+    )
     manifest.timings_s.update(reg.timings_s)
-    manifest.parameters = {"method": method, "whole_mesh": whole_mesh, "allow_poor": allow_poor}
-    manifest.metrics = {**reg.summary(), "n_points": int(len(cloud.points)), "registered_faces": surface.n_faces}
+    manifest.parameters = {
+        "method": method,
+        "whole_mesh": whole_mesh,
+        "allow_poor": allow_poor,
+        "max_points": max_points,
+    }
+    manifest.metrics = {
+        **reg.summary(),
+        "n_points": int(len(cloud.points)),
+        "n_points_registered": int(len(points)),
+        "registered_faces": surface.n_faces,
+    }
     manifest.warnings.extend([] if reg.passed else [f"registration failed: {r}" for r in reg.reasons])
     if not reg.passed and not allow_poor:
         raise RegistrationFailed(manifest.inputs["points"]["path"], f"registration failed: {'; '.join(reg.reasons)}")
+    notify("write")
     with staged_dir(outdir) as tmp:
         if scan_dir is not None:
             shutil.copytree(scan_dir, tmp / "scan")
         write_residual_plot(reg, tmp / "residuals.png")
         # The same points and fiducials as 3D Slicer markups (LPS), to drag into Slicer.
         markups = {"digitizer_points": "digitizer_points.mrk.json"}
-        write_markups(cloud.points, tmp / markups["digitizer_points"], name="digitizer")
+        write_markups(points, tmp / markups["digitizer_points"], name="digitizer")
         if fm is not None:
             markups["fiducials_mesh"] = "fiducials_mesh.mrk.json"
             markups["fiducials_points"] = "fiducials_points.mrk.json"
@@ -183,7 +251,7 @@ def run_register(
             extra = {"passed": reg.passed, "method": reg.method, "residual_rms_mm": reg.rms_mm}
             save_json(reg.T_mesh_from_points, tmp / "T_mesh_from_points.json", extra=extra)
             save_itk_tfm(reg.T_mesh_from_points, tmp / "T_mesh_from_points.tfm")
-            registered = apply_transform(reg.T_mesh_from_points, cloud.points)
+            registered = apply_transform(reg.T_mesh_from_points, points)
             write_ply(registered, tmp / "registered_points.ply")
             markups["registered_points"] = "registered_points.mrk.json"
             # The signed residual per point, shown in Slicer's point table (and the report's 3D view).
@@ -228,6 +296,8 @@ def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Ma
             config.whole_mesh,
             config.allow_poor,
             scan_dir,
+            config.max_points,
+            progress,
         )
     return manifest
 
@@ -244,4 +314,5 @@ STAGE = Stage(
     extras={"scan_truth": "scan/points.truth.json"},
     figures=("residuals.png",),
     summary={"registration_rms_mm": "residual_rms_mm"},
+    steps=STEPS,
 )

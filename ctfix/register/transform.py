@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ctfix.atomic import atomic_file
+from ctfix.bounds import coordinate_refusal
 from ctfix.errors import InputError
 
 
@@ -44,13 +45,23 @@ def save_json(T: np.ndarray, path: str | os.PathLike, name: str = "T_mesh_from_p
 
 
 def load_json(path: str | os.PathLike) -> np.ndarray:
-    """Read a transform written by :func:`save_json` (or any JSON with a 4x4 ``matrix``)."""
+    """Read a transform written by :func:`save_json` (or any JSON with a 4x4 ``matrix``).
+
+    Raises
+    ------
+    InputError
+        Unreadable, not a finite 4x4 matrix, or a translation beyond
+        :data:`ctfix.bounds.MAX_COORDINATE_MM` (not millimetres).
+    """
     try:
         T = np.asarray(json.loads(Path(path).read_text())["matrix"], float)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(path, f"not a transform JSON ({exc})") from None
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise InputError(path, "transform must be a finite 4x4 matrix")
+    refusal = coordinate_refusal(T[:3, 3], "its translation's components")
+    if refusal:
+        raise InputError(path, refusal)
     return T
 
 

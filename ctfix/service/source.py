@@ -96,7 +96,8 @@ def _load_tree(path: Path) -> CovarianceTree:
 
 def registration_problem(T_mesh_from_robot: np.ndarray, tolerance: float = 1e-4) -> str | None:
     """Why ``T_mesh_from_robot`` cannot be a registration, or None: it must be a finite
-    rigid transform (orthonormal rotation, determinant +1, last row 0 0 0 1); the
+    rigid transform (orthonormal rotation, determinant +1, last row 0 0 0 1, a translation
+    within :data:`ctfix.bounds.MAX_COORDINATE_MM`); the
     tolerance admits float32 round-off, as OpenIGTLink carries transforms in float32."""
     T = np.asarray(T_mesh_from_robot, float)
     if T.shape != (4, 4) or not np.isfinite(T).all():
@@ -110,7 +111,7 @@ def registration_problem(T_mesh_from_robot: np.ndarray, tolerance: float = 1e-4)
             f"rotation is not a proper rotation (|R'R - I| = {error:.2g}, det {np.linalg.det(R):.4g}); "
             "scaling, shear and reflection are refused"
         )
-    return None
+    return coordinate_refusal(T[:3, 3], "its translation's components")
 
 
 def rigid(T_mesh_from_robot: np.ndarray) -> np.ndarray:

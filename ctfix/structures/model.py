@@ -15,13 +15,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from ctfix.bounds import coordinate_refusal, spacing_refusal
 from ctfix.errors import InputError
 from ctfix.text import name_refusal, quoted
 from ctfix.volume import Mask
 
-# Relative tolerance on the affine: columns at least this long (mm), and their
-# parallelepiped at least this fraction of the box of their lengths.
-MIN_SPACING_MM = 1e-6
+# The affine's columns span a parallelepiped at least this fraction of the box of their
+# lengths (their lengths are bounded by ctfix.bounds).
 MIN_ORTHOGONALITY = 1e-3
 MAX_FIND_OBJECTS_LABEL = 1 << 16
 
@@ -146,15 +146,17 @@ def check_affine(affine: np.ndarray, path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     InputError
-        Non-finite entries, a zero-length axis or (nearly) coplanar axes.
+        Non-finite entries, voxel edges or an origin out of bounds
+        (:mod:`ctfix.bounds`), or (nearly) coplanar axes.
     """
     affine = np.asarray(affine, np.float64)
     if affine.shape != (4, 4) or not np.all(np.isfinite(affine)):
         raise InputError(path, "the voxel-to-patient geometry has non-finite entries (NaN or infinity)")
     m = affine[:3, :3]
     spacing = np.linalg.norm(m, axis=0)
-    if spacing.min() < MIN_SPACING_MM:
-        raise InputError(path, f"the voxel-to-patient geometry is degenerate (spacing {spacing.tolist()} mm)")
+    refusal = spacing_refusal(spacing) or coordinate_refusal(affine[:3, 3], "the grid's origin")
+    if refusal:
+        raise InputError(path, refusal)
     if abs(np.linalg.det(m)) < MIN_ORTHOGONALITY * float(np.prod(spacing)):
         raise InputError(path, "the voxel-to-patient geometry is degenerate (its axes are coplanar)")
     return affine

@@ -104,8 +104,11 @@ def read_label_image(path: str | os.PathLike, fractions: bool = False) -> tuple[
     try:
         image = sitk.ReadImage(str(path))
     except RuntimeError as exc:
+        from ctfix.ct.image_file import nifti_grid_refusal
+
         lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
-        raise InputError(path, f"not a readable image ({(lines[-1] if lines else 'unknown error')[:200]})") from None
+        reason = f"not a readable image ({(lines[-1] if lines else 'unknown error')[:200]})"
+        raise InputError(path, nifti_grid_refusal(Path(path)) or reason) from None
     if image.GetNumberOfComponentsPerPixel() != 1:
         raise InputError(path, f"a label map must be scalar, not {image.GetNumberOfComponentsPerPixel()} components")
     if image.GetDimension() != 3:
