@@ -7,7 +7,7 @@ from conftest import ROOT
 
 # Wings in pipeline order; a module may import its own wing and the ones before it.
 WINGS = [
-    {"errors", "atomic", "config", "manifest", "stage", "union_find", "volume", "mesh", "process"},
+    {"errors", "atomic", "bounds", "config", "manifest", "stage", "union_find", "volume", "mesh", "process"},
     {"ct"},
     {"structures"},
     {"covtree"},
