@@ -4,24 +4,26 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 from rich.table import Table
 
-from ctfix.covtree.stage import BuildConfig
-from ctfix.ct.chain import SegmentConfig
 from ctfix.errors import InputError
-from ctfix.pipeline.stages import stage_for_command
-from ctfix.register.scan import ScanConfig
-from ctfix.register.stage import RegisterConfig
-from ctfix.sim.stage import EvaluateConfig
-from ctfix.structures.stage import StructuresConfig
-from ctfix_cli.options import with_config
+from ctfix_cli.options import DeferredCommands, deferred_command
 from ctfix_cli.report import err_console, out_console, print_json, quiet_libraries, step_progress, user_errors, warn
 from ctfix_cli.serve import serve
 
+if TYPE_CHECKING:  # imported when the command runs: each stage module costs seconds of imports
+    from ctfix.covtree.stage import BuildConfig
+    from ctfix.ct.chain import SegmentConfig
+    from ctfix.register.scan import ScanConfig
+    from ctfix.register.stage import RegisterConfig
+    from ctfix.sim.stage import EvaluateConfig
+    from ctfix.structures.stage import StructuresConfig
+
 app = typer.Typer(
+    cls=DeferredCommands,
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
@@ -131,8 +133,7 @@ def info(
     warn(summary["warnings"])
 
 
-@app.command()
-@with_config(config=SegmentConfig)
+@deferred_command(app, config="ctfix.ct.chain:SegmentConfig")
 def segment(
     input_path: Path = typer.Argument(..., metavar="INPUT", help="DICOM folder or NIfTI/NRRD/MHA file."),
     outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder."),
@@ -141,6 +142,8 @@ def segment(
     config: SegmentConfig = None,
 ):
     """CT to a watertight bone mesh: bone.stl, bone.ply, mask.nii.gz, qa/*.png, manifest.json."""
+    from ctfix.pipeline.stages import stage_for_command
+
     stage = stage_for_command("segment")
     with user_errors():
         with step_progress(stage.steps, quiet or as_json) as on_step:
@@ -163,8 +166,7 @@ def segment(
     out_console.print(f"outputs in {outdir} (LPS mm; see manifest.json)")
 
 
-@app.command()
-@with_config(config=StructuresConfig)
+@deferred_command(app, config="ctfix.structures.stage:StructuresConfig")
 def structures(
     segmentation: Path = typer.Argument(
         ...,
@@ -177,6 +179,8 @@ def structures(
     config: StructuresConfig = None,
 ):
     """Critical structures to one closed mesh each: <name>.stl/.ply, qa/<name>.png, structures.json, manifest.json."""
+    from ctfix.pipeline.stages import stage_for_command
+
     stage = stage_for_command("structures")
     with user_errors():
         manifest = stage.run(config, {"segmentation": segmentation, "ct": ct}, outdir, None)
@@ -194,8 +198,7 @@ def structures(
     out_console.print(f"outputs in {outdir} (LPS mm; see structures.json)")
 
 
-@app.command()
-@with_config(config=BuildConfig)
+@deferred_command(app, config="ctfix.covtree.stage:BuildConfig")
 def build(
     mesh: Path = typer.Argument(..., help="Mesh file (.stl, .ply, .obj, .off)."),
     output: Path = typer.Option(..., "-o", "--output", help="Tree file (.npz); its manifest goes beside it."),
@@ -313,8 +316,7 @@ def query(
     out_console.print(table)
 
 
-@app.command()
-@with_config(config=EvaluateConfig)
+@deferred_command(app, config="ctfix.sim.stage:EvaluateConfig")
 def simulate(
     mesh_or_tree: Optional[Path] = typer.Argument(
         None,
@@ -327,6 +329,8 @@ def simulate(
     config: EvaluateConfig = None,
 ):
     """Drive the simulated Mark I against a mesh fixture; write trajectory, metrics, plots, manifest."""
+    from ctfix.pipeline.stages import stage_for_command
+
     stage = stage_for_command("simulate")
     with user_errors():
         if (mesh_or_tree is None) == (config.fixtures is None):
@@ -361,8 +365,7 @@ def simulate(
         )
 
 
-@app.command("phantom-scan")
-@with_config(config=ScanConfig)
+@deferred_command(app, "phantom-scan", config="ctfix.register.scan:ScanConfig")
 def phantom_scan(
     mesh: Path = typer.Argument(..., help="Mesh to scan (.stl, .ply, .obj, .off)."),
     output: Path = typer.Option(..., "-o", "--output", help="Point cloud to write (.ply, .xyz, .csv)."),
@@ -379,8 +382,7 @@ def phantom_scan(
     out_console.print(f"wrote {output} ({config.points} points) with {', '.join(p.name for p in written[1:])}")
 
 
-@app.command()
-@with_config(config=RegisterConfig)
+@deferred_command(app, config="ctfix.register.stage:RegisterConfig")
 def register(
     mesh: Path = typer.Argument(..., help="Mesh (.stl, .ply, .obj, .off), e.g. bone.ply from ctfix segment."),
     points: Path = typer.Argument(..., help="Points (.ply, .pcd, .xyz, .csv), mm."),
@@ -389,6 +391,8 @@ def register(
     config: RegisterConfig = None,
 ):
     """Register a point cloud to a mesh: T_mesh_from_points.json/.tfm, registered_points.ply, residuals.png."""
+    from ctfix.pipeline.stages import stage_for_command
+
     stage = stage_for_command("register")
     with user_errors():
         with step_progress(stage.steps, as_json) as on_step:

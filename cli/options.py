@@ -4,17 +4,26 @@ Every field of a :class:`ctfix.config.Config` becomes a ``--kebab-case`` option 
 field's default and help, so a command's options, a pipeline file's keys and ``--set``
 share one definition. Values are checked by the config, not by the option parser, so a
 bad value is one ``ctfix: error:`` line naming the option.
+
+A config lives in its stage's module, which imports that stage's libraries (numba,
+trimesh, Open3D: seconds). :func:`deferred_command` registers a command by the config's
+dotted name; :class:`DeferredCommands` builds it, importing the stage, only when that
+command runs or shows its ``--help``, so ``ctfix --help`` and the other commands start
+without them.
 """
 
 from __future__ import annotations
 
 import functools
+import importlib
 import inspect
 import typing
 from dataclasses import fields
-from typing import Optional
+from typing import Callable, Optional
 
+import click
 import typer
+from typer.core import TyperCommand, TyperGroup
 
 from ctfix.config import check_value, field_type, spec_of
 from ctfix_cli.report import fail
@@ -60,7 +69,8 @@ def with_config(**configs: type):
 
     def decorate(func):
         signature = inspect.signature(func)
-        hints = typing.get_type_hints(func)
+        # The command may name its config classes only for type checkers (not imported).
+        hints = typing.get_type_hints(func, localns={cls.__name__: cls for cls in configs.values()})
         own = [
             p.replace(annotation=hints.get(p.name, p.annotation))
             for p in signature.parameters.values()
@@ -92,5 +102,68 @@ def with_config(**configs: type):
         wrapper.__signature__ = signature.replace(parameters=params)
         wrapper.__annotations__ = {p.name: p.annotation for p in params}
         return wrapper
+
+    return decorate
+
+
+def _config_class(dotted: str) -> type:
+    """``"ctfix.ct.chain:SegmentConfig"`` -> the class (its module imported now)."""
+    module, _, name = dotted.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+class DeferredCommands(TyperGroup):
+    """The ``ctfix`` command group: commands registered with :func:`deferred_command`
+    are listed from their docstrings and built when they are invoked.
+
+    Attributes
+    ----------
+    deferred : dict
+        Command name to ``(function, {argument: "module:ConfigClass"}, position among
+        the app's other commands)``.
+    """
+
+    deferred: dict[str, tuple[Callable, dict[str, str], int]] = {}
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        eager = list(self.commands.items())
+        ordered: list[tuple[str, click.Command]] = []
+        for position in range(len(eager) + len(self.deferred) + 1):
+            ordered += [
+                (name, TyperCommand(name, help=inspect.getdoc(func)))
+                for name, (func, _, at) in self.deferred.items()
+                if at == position
+            ]
+            if position < len(eager):
+                ordered.append(eager[position])
+        self.commands = dict(ordered)
+        self._built: set[str] = set()
+
+    def load(self, name: str) -> click.Command | None:
+        """Command ``name`` with its options (a deferred one is built now, its stage imported)."""
+        if name in self.deferred and name not in self._built:
+            func, configs, _ = self.deferred[name]
+            one = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+            one.command(name)(with_config(**{arg: _config_class(dotted) for arg, dotted in configs.items()})(func))
+            self.commands[name] = typer.main.get_command(one)
+            self._built.add(name)
+        return self.commands.get(name)
+
+    def resolve_command(self, ctx: click.Context, args: list[str]):
+        if args:
+            self.load(args[0])
+        return super().resolve_command(ctx, args)
+
+
+def deferred_command(app: typer.Typer, name: str | None = None, **configs: str):
+    """Register a command of ``app`` (a typer app with ``cls=DeferredCommands``) whose
+    options come from configs named ``"module:Class"``, as :func:`with_config` takes the
+    classes; it keeps its place among the app's commands in ``--help``."""
+
+    def decorate(func):
+        command = name or func.__name__.replace("_", "-")
+        DeferredCommands.deferred[command] = (func, dict(configs), len(app.registered_commands))
+        return func
 
     return decorate

@@ -18,7 +18,7 @@ NOT_KNOBS = {"outdir", "output", "quiet", "as_json", "help", "ct"}
 
 
 def _options(command: str) -> dict:
-    click_command = typer.main.get_command(app).commands[command]
+    click_command = typer.main.get_command(app).load(command)
     return {p.name: p for p in click_command.params if p.param_type_name == "option" and p.name not in NOT_KNOBS}
 
 

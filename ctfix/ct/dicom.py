@@ -15,9 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pydicom
 import SimpleITK as sitk
-from scipy import ndimage
 
 from ctfix.ct.hu import check_memory, quiet_itk, to_int16_hu
 from ctfix.errors import InputError
@@ -92,6 +90,8 @@ def scan_dicom_folder(folder: str | os.PathLike, skip_unreadable: bool = False) 
     InputError
         A corrupt DICOM file (named in the error).
     """
+    import pydicom  # here, not at the top: reading a NIfTI (ctfix info) need not pay its second of imports
+
     folder = Path(folder)
     by_uid: dict[str, DicomSeries] = {}
     skipped: list[str] = []
@@ -222,6 +222,8 @@ class SliceGeometry:
 
 
 def _read_slice_geometry(files: list[Path]) -> tuple[list[Path], SliceGeometry, dict]:
+    import pydicom
+
     headers = []
     for f in files:
         try:
@@ -348,6 +350,8 @@ def _resample_to_uniform(
     in-plane axes of the series; each is linearly interpolated along the normal from
     its two neighbouring source slices after shifting them by their in-plane drift.
     """
+    from scipy import ndimage
+
     s = geometry.along_normal_mm - geometry.along_normal_mm[0]
     n_out = int(round(s[-1] / target_step_mm)) + 1
     step = s[-1] / (n_out - 1)
