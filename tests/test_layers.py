@@ -7,17 +7,17 @@ from conftest import ROOT
 
 # Wings in pipeline order; a module may import its own wing and the ones before it.
 WINGS = [
-    {"errors", "atomic", "bounds", "config", "manifest", "stage", "union_find", "volume", "mesh", "process"},
+    {"errors", "atomic", "bounds", "config", "manifest", "stage", "union_find", "volume", "mesh", "process", "text"},
     {"ct"},
     {"structures"},
     {"covtree"},
     {"register"},
-    {"robot", "solver", "fixtures", "control"},
+    {"robot", "qp", "solver", "fixtures", "control", "compiled_tick"},
     {"sim"},
     {"service"},
     {"pipeline"},
 ]
-RUNTIME = {"robot", "solver", "fixtures", "control", "sim", "service"}
+RUNTIME = {"robot", "qp", "solver", "fixtures", "control", "compiled_tick", "sim", "service"}
 # The CT chain's own steps, in the order they run.
 CT_STEPS = [
     "hu",
