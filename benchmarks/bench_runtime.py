@@ -11,7 +11,15 @@ within the travel box and all in the QP, timed per tick. Targets (DESIGN.md): p9
 250 us at 1M triangles (Li et al. IROS 2020: 180 Hz, 5.6 ms, at 989,376 triangles, a
 published figure, not rerun here); max penetration <= 0.05 mm.
 
+The compiled tick is timed beside an older commit's tick on the same mesh, side by side
+in one run (``--against COMMIT``, default 66c77e2: a temporary git worktree of it runs
+the same driver, alternating with this tree, best median of each kept), and the
+temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``) with a
+1 mm burr on a 60 mm shaft beside the same set without the shaft (``--temporal-bone``).
+
     .venv/bin/python benchmarks/bench_runtime.py [--quick] [--shaft-only]
+    .venv/bin/python benchmarks/bench_runtime.py --against 66c77e2 [--mesh BONE.ply]
+    .venv/bin/python benchmarks/bench_runtime.py --temporal-bone [--duration 10]
 """
 
 from __future__ import annotations
@@ -102,11 +110,129 @@ def plane_sweep(counts, ticks):
     return out
 
 
+# The driver both trees run: the random scenario on one mesh, tip only, default settings;
+# it prints the tick median and p99 (us). Only APIs both trees have.
+DRIVER = """
+import json, sys
+from ctfix.control import ControlConfig
+from ctfix.covtree import CovarianceTree
+from ctfix.mesh import load_mesh
+from ctfix.sim.run import SimConfig, simulate
+tree = CovarianceTree.build(load_mesh(sys.argv[1]))
+simulate(tree, SimConfig(scenario="random", duration_s=0.2, seed=1), ControlConfig())
+out = []
+for _ in range(int(sys.argv[3])):
+    m = simulate(tree, SimConfig(scenario="random", duration_s=float(sys.argv[2]), seed=1), ControlConfig()).metrics
+    out.append((m["tick_us"]["median"], m["tick_us"]["p99"], m["penetration_mm"]["max"]))
+print(json.dumps(out))
+"""
+
+
+def against_commit(commit: str, mesh: Path, duration: float, rounds: int = 3) -> dict:
+    """This tree's and ``commit``'s tick on ``mesh``, in alternating subprocesses; best medians."""
+    import json
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    results: dict = {"this tree": [], commit: []}
+    with tempfile.TemporaryDirectory() as tmp:
+        old = Path(tmp) / "old"
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(old), commit], check=True,
+                       capture_output=True)  # fmt: skip
+        try:
+            for _ in range(rounds):
+                for label, tree_root in (("this tree", root), (commit, old)):
+                    proc = subprocess.run(
+                        [sys.executable, "-c", DRIVER, str(mesh), str(duration), "1"],
+                        cwd=tree_root,
+                        env={**__import__("os").environ, "PYTHONPATH": str(tree_root)},
+                        capture_output=True,
+                        text=True,
+                        check=True,
+                    )
+                    results[label].extend(json.loads(proc.stdout.strip().splitlines()[-1]))
+        finally:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(old)], capture_output=True)
+    return results
+
+
+def temporal_bone(duration: float) -> dict:
+    """The temporal-bone phantom's set: burr + 60 mm shaft against the same set tip-only, random pushes."""
+    import subprocess
+    import tempfile
+    from dataclasses import replace
+
+    from ctfix.fixtures.set import load_fixture_set
+    from ctfix.sim.set_run import simulate_set
+
+    exe = Path(sys.executable).with_name("ctfix")
+    with tempfile.TemporaryDirectory() as tmp:
+        ct = Path(tmp) / "tb.nii.gz"
+        subprocess.run([str(exe), "phantom", "--kind", "temporal-bone", "-o", str(ct)], check=True, capture_output=True)
+        seg = Path(tmp) / "tb_structures.seg.nrrd"
+        meshes = Path(tmp) / "tb_meshes"
+        subprocess.run([str(exe), "structures", str(seg), "-o", str(meshes), "--ct", str(ct)], check=True,
+                       capture_output=True)  # fmt: skip
+        fs = load_fixture_set(Path(tmp) / "tb_fixtures.toml")
+        faces = {f.name: t.topology.n_faces for f, t in zip(fs.fixtures, fs.trees)}
+        out = {"faces": faces}
+        for label, shaft in (("burr + shaft", True), ("burr only", False)):
+            control = fs.control_config(ControlConfig())
+            if not shaft:
+                control = replace(control, shaft_length_mm=0.0, shaft_radius_mm=0.0)
+            m = simulate_set(fs, SimConfig(scenario="random", duration_s=duration, seed=1), control).metrics
+            out[label] = m
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--shaft-only", action="store_true", help="Only the whole-tool comparison.")
+    parser.add_argument("--against", metavar="COMMIT", help="Only: this tree's tick beside COMMIT's, same mesh.")
+    parser.add_argument("--mesh", type=Path, help="Mesh for --against (default: the phantom's segmented bone).")
+    parser.add_argument("--temporal-bone", action="store_true", help="Only: the temporal-bone fixture set.")
+    parser.add_argument("--duration", type=float, default=5.0, help="Simulated seconds per run (--against, set).")
     args = parser.parse_args()
+    if args.against:
+        mesh = args.mesh
+        if mesh is None:
+            import subprocess
+            import tempfile
+
+            mesh = Path(tempfile.mkdtemp()) / "segment"
+            exe = Path(sys.executable).with_name("ctfix")
+            phantom = Path(__file__).resolve().parents[1] / "data" / "phantom_head.nii.gz"
+            subprocess.run([str(exe), "segment", str(phantom), "-o", str(mesh)], check=True, capture_output=True)
+            mesh = mesh / "bone.ply"
+        from ctfix.mesh import load_mesh
+
+        res = against_commit(args.against, mesh, args.duration)
+        print(f"tip-only tick, random scenario at 1 kHz, {len(load_mesh(mesh).faces)} faces ({mesh.name})")
+        print(f"{'tree':>12s} {'best median us':>15s} {'medians us':>28s} {'p99 us':>22s} {'max pen mm':>11s}")
+        for label, runs in res.items():
+            meds = ", ".join(f"{r[0]:.1f}" for r in runs)
+            p99s = ", ".join(f"{r[1]:.0f}" for r in runs)
+            print(
+                f"{label:>12s} {min(r[0] for r in runs):15.1f} {meds:>28s} {p99s:>22s} {max(r[2] for r in runs):11.5f}"
+            )
+        new, old = (min(r[0] for r in res[k]) for k in ("this tree", args.against))
+        print(f"  median ratio this tree / {args.against}: {new / old:.2f} (target <= 0.5)")
+        return
+    if args.temporal_bone:
+        tb = temporal_bone(args.duration)
+        print(f"temporal-bone set, random pushes, {args.duration:g} s at 1 kHz; faces {tb['faces']}")
+        print(f"{'tool':>13s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s} {'min clearance mm':>17s}")
+        for label in ("burr + shaft", "burr only"):
+            m = tb[label]
+            print(
+                f"{label:>13s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
+                f"{m['fail_safe_stops']:6d} {m['min_clearance_mm']:17.4f}"
+            )
+        ratio = tb["burr + shaft"]["tick_us"]["p99"] / tb["burr only"]["tick_us"]["p99"]
+        print(f"  shaft / no-shaft p99 ratio {ratio:.2f} (target <= 1.3)")
+        return
     subs = (5, 6) if args.quick else (5, 6, 7, 8)
     CovarianceTree.build(bumpy_sphere(2))
     simulate(CovarianceTree.build(bumpy_sphere(3)), SimConfig(duration_s=0.1))  # compile
