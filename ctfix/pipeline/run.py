@@ -21,6 +21,7 @@ from ctfix.atomic import atomic_file
 from ctfix.config import spec_of
 from ctfix.errors import InputError
 from ctfix.manifest import read_manifest, sha256_path
+from ctfix.pipeline.hold import hold_hook
 from ctfix.pipeline.schema import Pipeline
 from ctfix.pipeline.stages import EXTERNAL, STAGES
 from ctfix.stage import Stage
@@ -138,7 +139,7 @@ def run_pipeline(
             report[name] = {"status": "skipped", "seconds": 0.0, "folder": str(folder), "warnings": []}
         else:
             notify(name, "run")
-            manifest = stage.run(pipeline.configs[name], inputs, folder, None)
+            manifest = stage.run(pipeline.configs[name], inputs, folder, hold_hook(name, outdir))
             _record_key(folder, key)
             report[name] = {
                 "status": "ran",
