@@ -1,6 +1,10 @@
 """ctfix batch: a local process per scan and a real Dask scheduler with workers on
 127.0.0.1; faults (a worker killed, a scan past its deadline, the batch itself killed, a
-second batch on one folder, no scans, no scheduler) end as records or one-line errors."""
+second batch on one folder, no scans, no scheduler) end as records or one-line errors.
+
+A test that must act while a scan runs holds that scan at a named step with the hook of
+:mod:`ctfix.pipeline.hold` (``CTFIX_HOLD``, a ``<folder name>.hold`` file per scan), so it
+neither races a fast machine nor waits on a loaded one."""
 
 import json
 import math
@@ -16,7 +20,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import ROOT, run_cli
+from conftest import ROOT, built_once, run_cli
 
 from ctfix.ct.phantom import PhantomParams, synthesize
 from ctfix.errors import InputError
@@ -30,13 +34,17 @@ TINY_PIPELINE = 'name = "tiny"\nstages = ["segment"]\n\n[segment]\ntarget_faces 
 
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory, phantom_path):
-    root = tmp_path_factory.mktemp("phantoms") / "scans"
-    (root / "site2").mkdir(parents=True)
-    (root / "empty_dicom").mkdir()
-    shutil.copy(phantom_path, root / "good1.nii.gz")
-    shutil.copy(phantom_path, root / "site2" / "good2.nii.gz")
-    (root / "corrupt.nii.gz").write_bytes(phantom_path.read_bytes()[:5000])
-    return root
+    """Good, corrupt and empty scans, one folder for the session (the local and Dask
+    summaries name the same files)."""
+
+    def build(root):
+        (root / "site2").mkdir(parents=True)
+        (root / "empty_dicom").mkdir()
+        shutil.copy(phantom_path, root / "good1.nii.gz")
+        shutil.copy(phantom_path, root / "site2" / "good2.nii.gz")
+        (root / "corrupt.nii.gz").write_bytes(phantom_path.read_bytes()[:5000])
+
+    return built_once(tmp_path_factory, "batch_scans", build)
 
 
 def _statuses(summary_path: Path) -> dict:
@@ -48,15 +56,21 @@ ARGS = ["--set", "evaluate.duration_s=0.2", "--json"]
 
 @pytest.fixture(scope="module")
 def local_batch(tmp_path_factory, scans):
-    """The default pipeline over ``scans`` on the local pool, once: the Dask test compares
-    its summary with this one."""
-    out = tmp_path_factory.mktemp("local") / "batch"
-    return out, run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", out, "--workers", "2", *ARGS)
+    """The default pipeline over ``scans`` on the local pool, once per session: the Dask
+    test compares its summary with this one. ``(output folder, exit code)``."""
+
+    def build(folder):
+        args = ["batch", ROOT / "pipelines" / "default.toml", scans, "-o", folder / "batch", "--workers", "2", *ARGS]
+        proc = run_cli(*args)
+        (folder / "returncode").write_text(str(proc.returncode))
+
+    folder = built_once(tmp_path_factory, "local_batch", build)
+    return folder / "batch", int((folder / "returncode").read_text())
 
 
-def test_local_pool_reports_failures_and_reruns_skip(scans, local_batch):
-    out, proc = local_batch
-    assert proc.returncode == 1  # some scans failed; the summary still lists all of them
+def test_local_pool_reports_failures_and_reruns_skip(scans, local_batch, tmp_path):
+    out, returncode = local_batch
+    assert returncode == 1  # some scans failed; the summary still lists all of them
     status = _statuses(out / "summary.json")
     assert {k: v[0] for k, v in status.items()} == {
         "good1.nii.gz": "ok",
@@ -71,7 +85,9 @@ def test_local_pool_reports_failures_and_reruns_skip(scans, local_batch):
     index = (out / "index.html").read_text()
     assert "good1/report.html" in index and "failed" in index
     assert (out / "site2__good2" / "segment" / "bone.stl").is_file()
-    again = json.loads(run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", out, *ARGS).stdout)
+    rerun = tmp_path / "batch"  # a copy: the session's batch is shared
+    shutil.copytree(out, rerun)
+    again = json.loads(run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", rerun, *ARGS).stdout)
     assert {Path(r["scan"]).name: r.get("stages_run") for r in again if r["status"] == "ok"} == {
         "good1.nii.gz": 0,
         "good2.nii.gz": 0,
@@ -98,12 +114,14 @@ def tiny(tmp_path_factory):
 
 @pytest.fixture()
 def background():
-    """Start ``ctfix batch`` in the background; whatever is still running at the end is killed."""
+    """Start ``ctfix batch`` in the background (``hold``: a ``CTFIX_HOLD`` value); whatever
+    is still running at the end is killed."""
     started = []
 
-    def start(*args) -> subprocess.Popen:
+    def start(*args, hold: str | None = None) -> subprocess.Popen:
         cmd = [str(CTFIX), "batch", *map(str, args)]
-        started.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+        env = {**os.environ, "CTFIX_HOLD": hold} if hold else None
+        started.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env))
         return started[-1]
 
     yield start
@@ -124,16 +142,11 @@ def _wait_for(what, timeout=120.0, every=0.05):
     raise AssertionError(f"gave up after {timeout} s waiting for {what}")
 
 
-def _scan_processes(batch: subprocess.Popen) -> list:
-    """The batch's scan processes (its spawned children, not multiprocessing's resource tracker)."""
-    found = []
-    for child in psutil.Process(batch.pid).children():
-        try:
-            if "spawn_main" in " ".join(child.cmdline()):
-                found.append(child)
-        except psutil.NoSuchProcess:
-            pass
-    return found
+def _held(gates: Path, name: str) -> psutil.Process:
+    """The process of the scan whose folder is ``name``, once it is held (see the module notes)."""
+    held = gates / f"{name}.held"
+    _wait_for(held.exists)
+    return psutil.Process(int(held.read_text()))
 
 
 def _records(out: Path) -> list:
@@ -145,12 +158,11 @@ def _records(out: Path) -> list:
 
 def test_a_worker_killed_mid_scan_fails_that_scan_alone(tmp_path, tiny, background):
     pipeline, make = tiny
-    scans, out = make(tmp_path / "scans", "a_victim.nii.gz", "b.nii.gz"), tmp_path / "out"
-    # One worker: the scans run in order, so the only scan process is the victim's until it ends.
-    batch = background(pipeline, scans, "-o", out, "--workers", "1", "--json")
-    victim = _wait_for(lambda: _scan_processes(batch))[0]
-    _wait_for(lambda: (out / "a_victim").is_dir())  # its pipeline has begun
-    victim.send_signal(signal.SIGKILL)  # as the kernel's OOM killer does
+    scans, out, gates = make(tmp_path / "scans", "a_victim.nii.gz", "b.nii.gz"), tmp_path / "out", tmp_path / "gates"
+    gates.mkdir()
+    (gates / "a_victim.hold").touch()  # held while it writes its segment stage
+    batch = background(pipeline, scans, "-o", out, "--workers", "1", "--json", hold=f"segment.qa:{gates}")
+    _held(gates, "a_victim").send_signal(signal.SIGKILL)  # as the kernel's OOM killer does
     stdout, stderr = batch.communicate(timeout=300)
     assert batch.returncode == 1, stderr.decode()
     assert _statuses(out / "summary.json") == {
@@ -162,9 +174,12 @@ def test_a_worker_killed_mid_scan_fails_that_scan_alone(tmp_path, tiny, backgrou
     assert "a_victim.nii.gz" in (out / "index.html").read_text()
 
 
-def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny):
+def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny, monkeypatch):
     pipeline, make = tiny
-    scans, out = make(tmp_path / "scans", "slow.nii.gz"), tmp_path / "out"
+    scans, out, gates = make(tmp_path / "scans", "slow.nii.gz"), tmp_path / "out", tmp_path / "gates"
+    gates.mkdir()
+    (gates / "slow.hold").touch()  # never released: the scan outlasts any deadline
+    monkeypatch.setenv("CTFIX_HOLD", f"segment.ingest:{gates}")
     t0 = time.monotonic()
     proc = run_cli("batch", pipeline, scans, "-o", out, "--scan-timeout", "0.5", "--json")
     assert proc.returncode == 1, proc.stderr
@@ -181,10 +196,12 @@ def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny):
 def test_a_killed_batch_keeps_what_finished_and_a_rerun_completes_it(tmp_path, tiny, background):
     pipeline, make = tiny
     # Two scans whose plain folder names clash: each must keep its own folder.
-    scans, out = make(tmp_path / "scans", "scan.nii", "scan.nii.gz"), tmp_path / "out"
-    batch = background(pipeline, scans, "-o", out, "--workers", "1", "-q")
+    scans, out, gates = make(tmp_path / "scans", "scan.nii", "scan.nii.gz"), tmp_path / "out", tmp_path / "gates"
+    gates.mkdir()
+    (gates / "scan-df4a4214.hold").touch()  # scan.nii.gz, second of the one worker's two
+    batch = background(pipeline, scans, "-o", out, "--workers", "1", "-q", hold=f"segment.qa:{gates}")
+    orphan = _held(gates, "scan-df4a4214")  # scan.nii.gz is writing its segment stage
     _wait_for(lambda: _records(out))  # scan.nii is done
-    orphan = _wait_for(lambda: _scan_processes(batch))[0]  # scan.nii.gz has started
     batch.send_signal(signal.SIGKILL)
     batch.wait(timeout=30)
     orphan.wait(timeout=30)  # its process ends with the batch, rather than write on unsupervised
@@ -243,15 +260,17 @@ def test_a_folder_with_no_scans_is_an_error_and_writes_nothing(tmp_path, tiny):
     assert sorted(p.name for p in (tmp_path / "scans" / "out").iterdir()) == ["a"]
 
 
-def test_an_unreachable_scheduler_is_one_line_and_no_folder(tmp_path, tiny, monkeypatch):
+def test_an_unreachable_scheduler_is_one_line_and_no_folder(tmp_path, tiny):
     pytest.importorskip("distributed")
     pipeline, make = tiny
     scans = make(tmp_path / "scans", "a.nii.gz")
     with socket.socket() as sock:  # a free loopback port; nothing listens once it is closed
         sock.bind(("127.0.0.1", 0))
         address = f"tcp://127.0.0.1:{sock.getsockname()[1]}"
-    monkeypatch.setenv("DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT", "1s")
-    proc = run_cli("batch", pipeline, scans, "-o", tmp_path / "out", "--scheduler", address)
+    import dask
+
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        proc = run_cli("batch", pipeline, scans, "-o", tmp_path / "out", "--scheduler", address)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
     assert "cannot reach the Dask scheduler" in proc.stderr and address in proc.stderr
     assert not (tmp_path / "out").exists()
@@ -260,11 +279,14 @@ def test_an_unreachable_scheduler_is_one_line_and_no_folder(tmp_path, tiny, monk
 @pytest.fixture(scope="module")
 def dask_cluster(tmp_path_factory):
     """A Dask scheduler on 127.0.0.1 and two one-thread workers under nannies; a task
-    whose worker dies twice is a KilledWorker (allowed-failures 1, to keep it short)."""
+    whose worker dies twice is a KilledWorker (allowed-failures 1, to keep it short).
+    ``(address, client, gates)``: a scan whose folder name has a ``.hold`` file in
+    ``gates`` is held at the start of its segment stage."""
     pytest.importorskip("distributed")
     from distributed import Client
 
     sched_file = tmp_path_factory.mktemp("dask") / "scheduler.json"
+    gates = tmp_path_factory.mktemp("dask_gates")
     dask = Path(sys.executable).with_name("dask")
     scheduler = subprocess.Popen(
         [
@@ -290,9 +312,10 @@ def dask_cluster(tmp_path_factory):
             [str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            env={**os.environ, "CTFIX_HOLD": f"segment.ingest:{gates}"},
         )
         with Client(address, timeout="30s") as client:
-            yield address, client
+            yield address, client, gates
     finally:
         for proc in (worker, scheduler):
             if proc is not None:
@@ -304,7 +327,7 @@ def dask_cluster(tmp_path_factory):
 
 
 def test_dask_cluster_gives_the_same_summary(tmp_path, scans, local_batch, dask_cluster):
-    address, client = dask_cluster
+    address, client, _ = dask_cluster
     client.wait_for_workers(2, timeout=60)
     local, remote = local_batch[0], tmp_path / "dask"
     proc = run_cli("batch", ROOT / "pipelines" / "default.toml", scans, "-o", remote, "--scheduler", address, *ARGS)
@@ -317,26 +340,30 @@ def test_dask_cluster_gives_the_same_summary(tmp_path, scans, local_batch, dask_
 
 
 def test_dask_a_scan_that_kills_every_worker_fails_alone(tmp_path, tiny, dask_cluster, background):
-    address, client = dask_cluster
+    address, client, gates = dask_cluster
     client.wait_for_workers(2, timeout=60)
     pipeline, make = tiny
     scans, out = make(tmp_path / "scans", "good.nii.gz", "victim.nii.gz"), tmp_path / "out"
-    batch = background(pipeline, scans, "-o", out, "--scheduler", address, "--json")
 
     def victims_worker():
         for worker, keys in client.processing().items():
             if any("victim" in str(key) for key in keys):
                 return worker
 
-    killed = []
-    while batch.poll() is None:  # kill whichever worker runs the victim, every time
-        worker = victims_worker()
-        if worker is None:
-            time.sleep(0.05)
-            continue
-        os.kill(client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
-        killed.append(worker)
-        _wait_for(lambda gone=worker: gone not in client.scheduler_info()["workers"], timeout=60)
+    (gates / "victim.hold").touch()  # the victim never finishes: only its workers' deaths end it
+    batch = background(pipeline, scans, "-o", out, "--scheduler", address, "--json")
+    try:
+        killed = []
+        while batch.poll() is None:  # kill whichever worker runs the victim, every time
+            worker = victims_worker()
+            if worker is None:
+                time.sleep(0.05)
+                continue
+            os.kill(client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
+            killed.append(worker)
+            _wait_for(lambda gone=worker: gone not in client.scheduler_info()["workers"], timeout=60)
+    finally:
+        (gates / "victim.hold").unlink()
     stdout, stderr = batch.communicate()
     assert batch.returncode == 1, stderr.decode()
     assert len(killed) == 2  # allowed-failures 1: a second death ends the task
@@ -347,11 +374,15 @@ def test_dask_a_scan_that_kills_every_worker_fails_alone(tmp_path, tiny, dask_cl
 
 
 def test_dask_a_scan_past_its_deadline_is_failed(tmp_path, tiny, dask_cluster):
-    address, client = dask_cluster
+    address, client, gates = dask_cluster
     client.wait_for_workers(2, timeout=60)
     pipeline, make = tiny
     scans, out = make(tmp_path / "scans", "slow.nii.gz"), tmp_path / "out"
-    proc = run_cli("batch", pipeline, scans, "-o", out, "--scheduler", address, "--scan-timeout", "0.5", "--json")
+    (gates / "slow.hold").touch()
+    try:
+        proc = run_cli("batch", pipeline, scans, "-o", out, "--scheduler", address, "--scan-timeout", "0.5", "--json")
+    finally:
+        (gates / "slow.hold").unlink()  # a cancelled task's thread runs on: let it end
     assert proc.returncode == 1, proc.stderr
     assert _statuses(out / "summary.json") == {"slow.nii.gz": ("failed", "timed out after 0.5 s")}
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import trimesh
+from conftest import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from oracle import closest_per_triangle, edge_index_of, feature_key, winding_number
@@ -98,21 +99,21 @@ def soups(draw):
     return Mesh(verts, faces)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(mesh=soups(), p=point3, leaf=st.integers(1, 6))
 def test_closest_point_matches_brute_force_on_soups(mesh, p, leaf):
     tree = CovarianceTree.build(mesh, leaf_size=leaf)
     check_closest(tree, mesh, p)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(mesh=soups(), p=point3, radius=st.floats(0.0, 15.0))
 def test_features_within_match_brute_force_on_soups(mesh, p, radius):
     tree = CovarianceTree.build(mesh, leaf_size=2)
     check_features(tree, mesh, p, radius)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=examples(80), deadline=None)
 @given(mesh=soups(), p=point3, start=st.integers(0, 7))
 def test_simd_triangle_test_matches_oracle(mesh, p, start):
     # The branch-free run test against the oracle, triangle by triangle, from an
@@ -174,7 +175,7 @@ def test_a_result_is_not_overwritten_by_later_queries():
 
 
 @pytest.mark.parametrize("make", [cube_mesh, notch_mesh])
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     p=st.tuples(st.floats(-25, 40), st.floats(-25, 40), st.floats(-25, 30)).map(np.array), radius=st.floats(0.5, 12.0)
 )

@@ -18,7 +18,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 import trimesh
-from conftest import ROOT, run_cli
+from conftest import ROOT, examples, run_cli
 from dicom_series import write_series
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -182,7 +182,7 @@ def test_bad_points_file_is_refused_before_the_ct_chain(tmp_path):
 
 # -- fuzz: mutated files through the command line --------------------------------------
 
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 def _mutate(data: bytes, flips: list[tuple[int, int]], cut: int | None) -> bytes:

@@ -6,15 +6,16 @@ from fractions import Fraction
 import numpy as np
 import pytest
 import trimesh
+from conftest import examples
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from oracle import box_overlapping_pairs, crossing_pairs
 from scipy.spatial.transform import Rotation
 
-from ctfix.mesh.intersect import _WORK, _orient, self_intersecting_pairs
+from ctfix.mesh.intersect import self_intersecting_pairs
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(30), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31),
     n_faces=st.integers(2, 40),
@@ -182,7 +183,7 @@ def _octahedron(center, radius, subdivisions):
     return m.vertices * radius + center, m.faces
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(
     c1=st.tuples(*[st.integers(-3, 3)] * 3),
     c2=st.tuples(*[st.integers(-3, 3)] * 3),
@@ -210,7 +211,7 @@ def test_grid_octahedra_cross_exactly_when_they_interpenetrate(c1, c2, r1, r2, s
         assert len(self_intersecting_pairs(vertices @ ROTATION.T, faces)) > 0
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150), deadline=None)
 @given(
     seed=st.integers(0, 2**31),
     n_faces=st.integers(2, 24),
@@ -229,28 +230,44 @@ def test_grid_soups_match_exact_oracle(seed, n_faces, n_vertices, size, scale, s
     np.testing.assert_array_equal(self_intersecting_pairs(vertices, faces), crossing_pairs(vertices, faces))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(
     seed=st.integers(0, 2**31),
     magnitude=st.integers(-3, 5),
     shift=st.sampled_from([0.0, 1.0, -7.3, 1e4]),
     kind=st.sampled_from(["in plane", "grid", "rotated grid"]),
 )
-def test_orientation_signs_are_exact(seed, magnitude, shift, kind):
+def test_a_vertex_on_the_plane_of_a_face_crosses_it_by_the_exact_orientation_sign(seed, magnitude, shift, kind):
+    # Face A, and face B whose vertex d lies on A's plane up to rounding (or exactly, or a
+    # grid step off it) inside A, its other two vertices well to one side. B crosses A
+    # exactly when d is strictly on the other side; touching A at d alone is no crossing.
+    # So the two answers (B's far side below, then above) are the exact sign of the
+    # orientation of (a0, a1, a2, d), computed here in rational arithmetic.
     rng = np.random.default_rng(seed)
-    if kind == "in plane":  # a fourth point rounded onto the plane of three
-        p = rng.uniform(-1, 1, (3, 3)) * 10.0**magnitude + shift
-        s, t = rng.uniform(-2, 2, 2)
-        points = np.vstack([p, p[0] + s * (p[1] - p[0]) + t * (p[2] - p[0])])
-    else:  # grid points, often coplanar; rotated, coplanar up to (or exactly after) rounding
-        points = rng.integers(-2, 3, (4, 3)) * 10.0**magnitude + shift
-        if kind == "rotated grid":
-            points = points @ ROTATION.T
-    exact = [[Fraction(float(x)) for x in p] for p in points]
+    scale = 10.0**magnitude
+    if kind == "in plane":  # d rounded onto the plane of a random triangle
+        a = rng.uniform(-1, 1, (3, 3)) * scale + shift
+        s, t = rng.uniform(0.2, 0.35, 2)
+        d = a[0] + s * (a[1] - a[0]) + t * (a[2] - a[0])
+    else:  # a tilted grid triangle and a grid point at, or a step from, its plane at (1, 1)
+        h = rng.integers(-2, 3, 3)
+        corner = rng.integers(-2, 3, 3)
+        a = (corner + np.array([[0, 0, h[0]], [4, 0, h[1]], [0, 4, h[2]]])) * scale + shift
+        k = round((2 * h[0] + h[1] + h[2]) / 4) + rng.integers(-1, 2)
+        d = (corner + np.array([1, 1, k])) * scale + shift
+        if kind == "rotated grid":  # coplanar up to (or exactly after) rounding
+            a, d = a @ ROTATION.T, ROTATION @ d
+    exact = [[Fraction(float(x)) for x in p] for p in (*a, d)]
     u, w, t = ([y - x for x, y in zip(exact[0], q)] for q in exact[1:])
     det = u[0] * (w[1] * t[2] - w[2] * t[1]) + u[1] * (w[2] * t[0] - w[0] * t[2]) + u[2] * (w[0] * t[1] - w[1] * t[0])
-    work = np.zeros(_WORK)
-    assert _orient(np.ascontiguousarray(points), 0, 1, 2, 3, work, True) == (det > 0) - (det < 0)
+    normal = np.cross(a[1] - a[0], a[2] - a[0])  # det > 0: d on this side of A
+    normal /= np.linalg.norm(normal)
+    along = (a[1] - a[0]) / np.linalg.norm(a[1] - a[0])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    for far_side, crosses in ((-1.0, det > 0), (1.0, det < 0)):
+        q, r = (d + scale * (3.0 * far_side * normal + side * 0.5 * along) for side in (1.0, -1.0))
+        found = self_intersecting_pairs(np.vstack([a, d, q, r]), faces).tolist()
+        assert found == ([[0, 1]] if crosses else []), (kind, float(det), far_side)
 
 
 def test_small_faces_far_apart_keep_their_cells():

@@ -18,10 +18,8 @@ TOLERANCE_MM = 0.05
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory, phantom_path):
-    out = tmp_path_factory.mktemp("mastoidectomy") / "run"
-    proc = run_cli("run", PIPELINE, phantom_path, "--segmentation", SEGMENTATION, "-o", out, "--json", check=True)
-    return out, json.loads(proc.stdout)
+def run(mastoid_run):
+    return mastoid_run
 
 
 def _signed_distance(mesh_path, points):

@@ -8,6 +8,7 @@ trimesh's filter, slab-wise decimation against the bound it must keep.
 import numpy as np
 import pytest
 import trimesh
+from conftest import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -35,7 +36,7 @@ grids = st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)).flatm
 )
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(grid=grids, value=st.booleans(), step=st.integers(1, 2))
 def test_run_components_equal_scipy_labels(grid, value, step):
     view = grid[:, ::step]  # strided views are labelled as they are
@@ -65,7 +66,7 @@ def _box_mesh(n=1):
     return Mesh(tm.vertices, tm.faces)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_drop=st.integers(0, 3), n_flip=st.integers(0, 2))
 def test_half_edge_test_matches_trimesh(seed, n_drop, n_flip):
     rng = np.random.default_rng(seed)
@@ -78,7 +79,7 @@ def test_half_edge_test_matches_trimesh(seed, n_drop, n_flip):
     assert half_edges_paired(faces, len(tm.vertices)) == (ref.is_watertight and ref.is_winding_consistent)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_faces=st.integers(1, 60), n_vertices=st.integers(3, 40))
 def test_face_components_match_scipy(seed, n_faces, n_vertices):
     faces = np.random.default_rng(seed).integers(0, n_vertices, size=(n_faces, 3))
@@ -181,7 +182,7 @@ def test_voxels_exactly_at_the_iso_level_give_no_zero_area_faces():
     assert is_closed_manifold(mesh) and report["repair"]["degenerate_faces_removed"] == 0
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(grid=grids, data=st.data())
 def test_packed_mask_planes_round_trip(grid, data):
     from ctfix.volume import Mask, PackedMask

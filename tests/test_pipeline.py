@@ -1,10 +1,12 @@
 """Pipeline files and ctfix run: validation, end to end on the phantom, resume."""
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, run_cli
+from conftest import DEFAULT_RUN_ARGS, ROOT, run_cli
 
 from ctfix.errors import InputError
 from ctfix.pipeline.schema import load_pipeline
@@ -40,20 +42,14 @@ def test_bundled_pipelines_are_valid():
         load_pipeline(ROOT / "pipelines" / "default.toml", ["segment.preset=marrow"])
 
 
-def test_run_end_to_end_and_resume(tmp_path, phantom_path):
+def _copy_run(default_run: Path, tmp_path: Path) -> Path:
+    """The session's default run, copied: a test that reruns it changes it."""
     out = tmp_path / "run"
-    base = [
-        "run",
-        ROOT / "pipelines" / "default.toml",
-        phantom_path,
-        "-o",
-        out,
-        "--json",
-        "--set",
-        "evaluate.duration_s=0.3",
-    ]
-    first = json.loads(run_cli(*base, check=True).stdout)
-    assert [v["status"] for v in first.values()] == ["ran"] * 4
+    shutil.copytree(default_run, out, symlinks=True)
+    return out
+
+
+def test_run_end_to_end_and_resume(tmp_path, default_run):
     for rel in (
         "segment/bone.stl",
         "segment/qa/axial.png",
@@ -66,33 +62,39 @@ def test_run_end_to_end_and_resume(tmp_path, phantom_path):
         "evaluate/trajectory.npz",
         "evaluate/distance.png",
     ):
-        assert (out / rel).is_file(), rel
+        assert (default_run / rel).is_file(), rel
     for stage in ("segment", "build", "register", "evaluate"):
-        assert len(json.loads((out / stage / "manifest.json").read_text())["stage_key"]) == 64
-    metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
+        assert len(json.loads((default_run / stage / "manifest.json").read_text())["stage_key"]) == 64
+    metrics = json.loads((default_run / "evaluate" / "metrics.json").read_text())
     assert metrics["penetration_mm"]["max"] <= 0.05
     # The fixture guards the registered mesh; the truth of the simulated scan measures what it protects.
     assert "max" in metrics["penetration_true_mm"] and metrics["registration_error_mm_at_tip"] < 0.5
-    second = json.loads(run_cli(*base, check=True).stdout)
+    # Resumed in a copy: stage keys hash contents, not paths, so a moved run is up to date.
+    out = _copy_run(default_run, tmp_path)
+    base = ["run", ROOT / "pipelines" / "default.toml", ROOT / "data" / "phantom_head.nii.gz", "-o", out, "--json"]
+    second = json.loads(run_cli(*base, *DEFAULT_RUN_ARGS, check=True).stdout)
     assert [v["status"] for v in second.values()] == ["skipped"] * 4
-    changed = json.loads(run_cli(*base[:-1], "evaluate.duration_s=0.4", check=True).stdout)
+    changed = json.loads(run_cli(*base, "--set", "evaluate.duration_s=0.4", check=True).stdout)
     assert [changed[s]["status"] for s in ("segment", "build", "register", "evaluate")] == [
         "skipped",
         "skipped",
         "skipped",
         "ran",
     ]
-    forced = json.loads(run_cli(*base, "--force", check=True).stdout)
+    forced = json.loads(run_cli(*base, *DEFAULT_RUN_ARGS, "--force", check=True).stdout)
     assert [v["status"] for v in forced.values()] == ["ran"] * 4
 
 
-def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path):
+def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path, monkeypatch):
     import signal
     import subprocess
     import sys
-    import time
 
-    out = tmp_path / "run"
+    out, gates = tmp_path / "run", tmp_path / "gates"
+    gates.mkdir()
+    # Held (ctfix.pipeline.hold) in the middle of the segment stage, its staging folder
+    # written: the kill lands there however fast or loaded the machine is.
+    (gates / "run.hold").touch()
     exe = Path(sys.executable).with_name("ctfix")
     proc = subprocess.Popen(
         [
@@ -105,13 +107,21 @@ def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path):
             "--set",
             "evaluate.duration_s=0.2",
             "-q",
-        ]
+        ],
+        env={**os.environ, "CTFIX_HOLD": f"segment.qa:{gates}"},
     )
-    time.sleep(2.0)  # somewhere in the first stages
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    try:
+        _wait_for(lambda: (gates / "run.held").exists() or proc.poll() is not None)
+        assert proc.poll() is None, "the run ended before it reached the hold"
+        assert [p for p in out.glob(".segment.*.tmp")], "the segment stage is not writing its staging folder"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     from ctfix.pipeline.stages import STAGES
 
+    assert not (out / "segment").exists()
     for name, stage in STAGES.items():  # whatever is visible is complete
         if (out / name / "manifest.json").exists():
             assert all((out / name / n).exists() for n in stage.outputs.values()), name
@@ -128,23 +138,33 @@ def test_a_killed_run_leaves_no_output_and_resumes(tmp_path, phantom_path):
             check=True,
         ).stdout
     )
-    assert all(v["status"] in ("ran", "skipped") for v in done.values())
+    assert [v["status"] for v in done.values()] == ["ran"] * 4
     assert (out / "evaluate" / "metrics.json").is_file() and (out / "report.html").is_file()
     assert not [p for p in out.rglob(".*.tmp*")]  # the killed run's staging is gone
 
 
-def test_a_failing_stage_keeps_the_finished_ones_and_resumes(tmp_path, phantom_path):
-    out = tmp_path / "run"
+def _wait_for(what, timeout_s=300.0):
+    import time
+
+    end = time.monotonic() + timeout_s
+    while not what():
+        assert time.monotonic() < end, f"gave up after {timeout_s} s"
+        time.sleep(0.02)
+
+
+def test_a_failing_stage_keeps_the_finished_ones_and_resumes(tmp_path, default_run):
+    out = _copy_run(default_run, tmp_path)
+    shutil.rmtree(out / "register")
+    shutil.rmtree(out / "evaluate")
     far = tmp_path / "far.csv"
     far.write_text("x,y,z\n" + "\n".join(f"{500 + i},{i % 7},{i % 5}" for i in range(50)) + "\n")
     base = [
         "run",
         ROOT / "pipelines" / "default.toml",
-        phantom_path,
+        ROOT / "data" / "phantom_head.nii.gz",
         "-o",
         out,
-        "--set",
-        "evaluate.duration_s=0.3",
+        *DEFAULT_RUN_ARGS,
         "--set",
         'register.method="icp"',
     ]
@@ -169,23 +189,11 @@ def _chromium():
     return shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-def test_report_loads_in_headless_chromium_with_its_images(tmp_path, phantom_path):
+def test_report_loads_in_headless_chromium_with_its_images(tmp_path, default_run):
     import re
     import subprocess
 
-    out = tmp_path / "run"
-    run_cli(
-        "run",
-        ROOT / "pipelines" / "default.toml",
-        phantom_path,
-        "-o",
-        out,
-        "--set",
-        "evaluate.duration_s=0.2",
-        "-q",
-        check=True,
-    )
-    page = (out / "report.html").read_text()
+    page = (default_run / "report.html").read_text()
     assert page.count("data:image/png;base64,") >= 8 and "http://" not in page and "https://" not in page
     exe = _chromium()
     if exe is None:
@@ -206,7 +214,7 @@ def test_report_loads_in_headless_chromium_with_its_images(tmp_path, phantom_pat
             "--v=0",
             "--virtual-time-budget=5000",
             "--dump-dom",
-            (out / "report.html").as_uri(),
+            (default_run / "report.html").as_uri(),
         ],
         capture_output=True,
         text=True,

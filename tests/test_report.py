@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, run_cli
+from conftest import ROOT
 
 MAX_PAGE_BYTES = 15_000_000
 
@@ -206,28 +206,8 @@ def open_in_chromium(page: Path, profile: Path, screenshot: Path, timeout_s: flo
     return out
 
 
-@pytest.fixture(scope="module")
-def mastoid_run(tmp_path_factory):
-    """A short mastoidectomy run on the phantom: every layer of the 3D view is there."""
-    out = tmp_path_factory.mktemp("report") / "run"
-    run_cli(
-        "run",
-        ROOT / "pipelines" / "mastoidectomy.toml",
-        ROOT / "data" / "phantom_head.nii.gz",
-        "--segmentation",
-        ROOT / "data" / "phantom_head_structures.seg.nrrd",
-        "-o",
-        out,
-        "--set",
-        "evaluate.duration_s=0.5",
-        "-q",
-        check=True,
-    )
-    return out
-
-
 def test_report_3d_view_renders_offline_in_headless_chromium(mastoid_run, tmp_path, record_property):
-    page = mastoid_run / "report.html"
+    page = mastoid_run[0] / "report.html"
     text = page.read_text()
     size = page.stat().st_size
     assert size < MAX_PAGE_BYTES, size
@@ -418,7 +398,7 @@ def _check_markups(path: Path) -> dict:
 def test_register_writes_slicer_markups_that_round_trip(mastoid_run):
     from ctfix.register.io import read_fiducials, read_points
 
-    reg = mastoid_run / "register"
+    reg = mastoid_run[0] / "register"
     doc = _check_markups(reg / "registered_points.mrk.json")
     back = read_fiducials(reg / "registered_points.mrk.json")  # labels -> LPS points, as Slicer wrote them
     ply = read_points(reg / "registered_points.ply").points
@@ -462,10 +442,10 @@ def test_register_with_fiducials_writes_them_as_markups(mastoid_run, tmp_path):
     from ctfix.register.io import read_fiducials, write_fiducials_csv
     from ctfix.register.stage import run_register
 
-    reg = mastoid_run / "register"
+    reg = mastoid_run[0] / "register"
     truth = json.loads((reg / "scan" / "points.truth.json").read_text())
     T = np.array(truth["T_points_from_mesh"])
-    mesh = load_mesh(mastoid_run / "segment" / "bone.ply")
+    mesh = load_mesh(mastoid_run[0] / "segment" / "bone.ply")
     picks = mesh.vertices[np.linspace(0, len(mesh.vertices) - 1, 5).astype(int)]
     fm = {f"F-{i + 1}": p for i, p in enumerate(picks)}
     fp = {k: T[:3, :3] @ p + T[:3, 3] for k, p in fm.items()}
@@ -473,7 +453,7 @@ def test_register_with_fiducials_writes_them_as_markups(mastoid_run, tmp_path):
     write_fiducials_csv(fp, tmp_path / "fp.csv")
     out = tmp_path / "reg"
     run_register(
-        mastoid_run / "segment" / "bone.ply",
+        mastoid_run[0] / "segment" / "bone.ply",
         reg / "scan" / "points.ply",
         out,
         fiducials_mesh=tmp_path / "fm.csv",

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import trimesh
+from conftest import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -42,7 +43,8 @@ def bore():
     import manifold3d as m3
 
     block = m3.Manifold.cube([60.0, 60.0, 40.0], center=True)
-    hole = m3.Manifold.cylinder(50.0, 12.0, 12.0, circular_segments=48, center=True).translate([0.0, 0.0, 15.0])
+    # 48 segments around, passed by position: manifold3d 4 renamed the keyword (circular_segments -> quality).
+    hole = m3.Manifold.cylinder(50.0, 12.0, 12.0, 48, center=True).translate([0.0, 0.0, 15.0])
     return _manifold_mesh(block - hole)
 
 
@@ -59,7 +61,7 @@ def tree_of(name):
 joint_offsets = st.tuples(*[st.floats(-30, 30)] * 3, st.floats(-2.5, 2.5), st.floats(-0.9, 0.9)).map(np.array)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(offset=joint_offsets)
 def test_jacobian_matches_finite_differences(offset):
     robot = MarkI()
@@ -77,7 +79,7 @@ def test_jacobian_matches_finite_differences(offset):
         np.testing.assert_allclose(J[3:, k], ang, atol=1e-6)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(offset=joint_offsets)
 def test_delta_forward_inverse_round_trip(offset):
     robot = MarkI()
@@ -107,7 +109,7 @@ surface_targets = st.tuples(
 
 
 @pytest.mark.parametrize("name", ["cube", "notch"])
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(target=surface_targets)
 def test_random_pushes_never_penetrate_convex_and_concave(name, target):
     tree = tree_of(name)
@@ -120,7 +122,7 @@ def test_random_pushes_never_penetrate_convex_and_concave(name, target):
     assert res.metrics["fail_safe_stops"] == 0
 
 
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(20), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(angle=st.floats(0, 2 * np.pi), depth=st.floats(-10.0, 8.0), speed=st.floats(5.0, 50.0))
 def test_pushes_inside_a_cylinder_never_penetrate(angle, depth, speed):
     tree = tree_of("bore")

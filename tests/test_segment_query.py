@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import trimesh
+from conftest import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from numba import njit
@@ -183,7 +184,7 @@ def segments(draw, mesh):
 radii = st.floats(0.0, 8.0)
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(120), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), leaf=st.integers(1, 6))
 def test_closed_meshes_against_brute_force(data, leaf):
     mesh = data.draw(closed_meshes())
@@ -192,7 +193,7 @@ def test_closed_meshes_against_brute_force(data, leaf):
     check_segment_features(tree, mesh, a, b, data.draw(radii))
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(120), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), leaf=st.integers(1, 6))
 def test_soups_against_brute_force(data, leaf):
     mesh = data.draw(soups())
@@ -201,7 +202,7 @@ def test_soups_against_brute_force(data, leaf):
     check_segment_features(tree, mesh, a, b, data.draw(radii))
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_degenerate_segment_is_the_point_query(data):
     # Not on slivers: there the point query's face interiors are off by up to 9e-7 mm

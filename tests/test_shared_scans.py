@@ -4,23 +4,13 @@ default pipeline end to end."""
 import json
 
 import pytest
-from conftest import ROOT, run_cli
+from conftest import ROOT, built_once, run_cli
 
 from ctfix.mesh import load_mesh
 from ctfix.mesh.topology import is_closed_manifold
 
 
-@pytest.mark.parametrize(
-    "name, min_cm3, max_cm3",
-    [
-        ("head_ct.nii.gz", 150, 1500),  # adult skull and facial bones
-        ("pelvis_ct.nii.gz", 250, 4000),  # lumbar spine, pelvis, femoral heads (3 mm voxels)
-        ("phantom_head_dicom", 50, 2000),  # skull-like shell of the head phantom
-    ],
-)
-def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3):
-    out = tmp_path / "out"
-    run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", check=True)
+def _assert_watertight_mesh(out, min_cm3, max_cm3):
     mesh = load_mesh(out / "bone.stl")
     assert is_closed_manifold(mesh)
     m = json.loads((out / "manifest.json").read_text())["metrics"]["mesh"]
@@ -32,24 +22,41 @@ def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, m
     assert m["self_intersecting_pairs"] == 0
 
 
-def test_default_pipeline_runs_to_the_end_on_the_real_head_ct(shared_data, tmp_path):
+@pytest.mark.parametrize(
+    "name, min_cm3, max_cm3",
+    [
+        ("pelvis_ct.nii.gz", 250, 4000),  # lumbar spine, pelvis, femoral heads (3 mm voxels)
+        ("phantom_head_dicom", 50, 2000),  # skull-like shell of the head phantom
+    ],
+)
+def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3):
+    out = tmp_path / "out"
+    run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", check=True)
+    _assert_watertight_mesh(out, min_cm3, max_cm3)
+
+
+@pytest.fixture(scope="module")
+def head_ct_run(shared_data, tmp_path_factory):
+    """The default pipeline on head_ct, once per session (its segment stage is ``ctfix
+    segment`` with the default options)."""
+
+    def build(folder):
+        args = ["run", ROOT / "pipelines" / "default.toml", shared_data / "ct" / "head_ct.nii.gz", "-o", folder]
+        run_cli(*args, "--set", "evaluate.duration_s=0.5", "-q", check=True)
+
+    return built_once(tmp_path_factory, "head_ct_run", build)
+
+
+def test_head_ct_gives_watertight_mesh(head_ct_run):
+    _assert_watertight_mesh(head_ct_run / "segment", 150, 1500)  # adult skull and facial bones
+
+
+def test_default_pipeline_runs_to_the_end_on_the_real_head_ct(head_ct_run):
     # Its simulated scan (seed 0, 30 degrees) left plain ICP 13 degrees off; the
     # restarts of a failed local answer register it.
-    out = tmp_path / "run"
-    run_cli(
-        "run",
-        ROOT / "pipelines" / "default.toml",
-        shared_data / "ct" / "head_ct.nii.gz",
-        "-o",
-        out,
-        "--set",
-        "evaluate.duration_s=0.5",
-        "-q",
-        check=True,
-    )
-    reg = json.loads((out / "register" / "manifest.json").read_text())["metrics"]
+    reg = json.loads((head_ct_run / "register" / "manifest.json").read_text())["metrics"]
     assert reg["passed"], reg["reasons"]
-    metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
+    metrics = json.loads((head_ct_run / "evaluate" / "metrics.json").read_text())
     assert metrics["registration_error_mm_at_tip"] < 0.5
     assert metrics["penetration_true_mm"]["max"] < 0.5
 

@@ -14,7 +14,7 @@ import nrrd
 import numpy as np
 import pytest
 import slicerio
-from conftest import ROOT
+from conftest import ROOT, examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -489,7 +489,7 @@ def test_a_thin_branch_on_a_large_body_is_not_thinned():
     assert np.abs(d_vox).mean() < 0.25
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(mask=st.tuples(st.integers(1, 7), st.integers(1, 7), st.integers(1, 7)).flatmap(lambda s: arrays(np.bool_, s)))
 def test_any_mask_gives_a_closed_mesh_separating_its_voxels(mask):
     if not mask.any():

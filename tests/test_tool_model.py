@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -58,7 +59,7 @@ def test_a_shaft_wider_than_the_burr_is_allowed_unless_refused():
         ToolModel(allow_wide_shaft="no")
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(
     tip=st.tuples(*[st.floats(-500, 500)] * 3).map(np.array),
     axis=st.tuples(*[st.floats(-1, 1)] * 3).map(np.array).filter(lambda v: np.linalg.norm(v) > 1e-6),
@@ -94,7 +95,7 @@ def tool_point(robot, q, offset_mm):
     return robot.tip(q) - offset_mm * robot.tool_axis(q)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(joints=workspace, offset=st.floats(-20.0, 300.0), perturbed=st.booleans())
 def test_point_jacobian_matches_finite_differences(joints, offset, perturbed):
     robot = MarkI(MarkIGeometry().perturbed(2.0, seed=3) if perturbed else MarkIGeometry())
