@@ -6,8 +6,9 @@ viewer connected unless ``--no-viewer``; a paced 1 kHz client pushes the tool on
 sphere and times each 108-byte request to its 76-byte reply. Anchors: the same ticks
 replayed in-process at the same pace (``FixtureController.tick``, no transport), and a
 Python REP socket that echoes a 76-byte reply (the transport alone). The server's own
-compute time per tick (the reply's ``solve_us``) is printed beside them. Target (DESIGN.md): round trip
-p99 <= 1 ms.
+compute time per tick (the reply's ``solve_us``) is printed beside them, and the rate at
+which the viewer received the tool (ToolTipToMesh) while the robot ticked. Target
+(DESIGN.md): round trip p99 <= 1 ms.
 
     .venv/bin/python benchmarks/bench_serve.py [--seconds 5] [--subdivisions 5] [--no-viewer]
 """
@@ -100,11 +101,13 @@ def serve_run(sphere: Path, reg: Path, T_mesh_from_robot, n: int, viewer: bool, 
     text = "".join(lines)
     address = re.search(r"^robot: (\S+)", text, re.M).group(1)
     igtl_port = int(re.search(r"OpenIGTLink [\d.]+:(\d+)", text).group(1))
-    client = None
+    client, frames = None, Frames()
     if viewer:
         import pyigtl
 
-        client = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_port)
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_port, start_now=False)
+        client.incoming_messages = frames
+        client.start()
     ctx, sock = connected(address)
     centre = np.linalg.inv(T_mesh_from_robot)[:3, 3]
     log, solve_us = [], []
@@ -124,7 +127,9 @@ def serve_run(sphere: Path, reg: Path, T_mesh_from_robot, n: int, viewer: bool, 
         return encode_request(i + 1, DT_S, q, wrench)
 
     try:
+        t0 = time.monotonic()
         rtt = paced(sock, n, tick)
+        stream_hz = frames.tool_frames_between(t0, time.monotonic())
     finally:
         sock.close()
         ctx.term()
@@ -132,7 +137,24 @@ def serve_run(sphere: Path, reg: Path, T_mesh_from_robot, n: int, viewer: bool, 
             client.stop()
         proc.terminate()
         proc.wait(timeout=10)
-    return rtt, log, np.array(solve_us)
+    return rtt, log, np.array(solve_us), stream_hz
+
+
+class Frames(dict):
+    """pyigtl's per-device inbox that also keeps the arrival time of every ToolTipToMesh."""
+
+    def __init__(self):
+        super().__init__()
+        self.tool_times: list[float] = []
+
+    def __setitem__(self, name, message):
+        if name == "ToolTipToMesh":
+            self.tool_times.append(time.monotonic())
+        super().__setitem__(name, message)
+
+    def tool_frames_between(self, t0: float, t1: float) -> float:
+        """ToolTipToMesh frames per second received in [t0, t1]."""
+        return sum(t0 <= t <= t1 for t in self.tool_times) / (t1 - t0)
 
 
 def echo_run(payloads: list[bytes]):
@@ -168,7 +190,9 @@ def main() -> None:
         T_mesh_from_robot = np.linalg.inv(T_robot_from_mesh)
         reg = Path(tmp) / "T_mesh_from_robot.json"
         reg.write_text(json.dumps({"name": "T_mesh_from_robot", "matrix": T_mesh_from_robot.tolist()}))
-        serve_us, log, served_tick_us = serve_run(sphere, reg, T_mesh_from_robot, n, not args.no_viewer, robot)
+        serve_us, log, served_tick_us, stream_hz = serve_run(
+            sphere, reg, T_mesh_from_robot, n, not args.no_viewer, robot
+        )
         echo_us = echo_run([encode_request(i + 1, DT_S, q, w) for i, (q, w) in enumerate(log)])
         tree = CovarianceTree.build(load_mesh(sphere))
     controller = FixtureController(
@@ -203,6 +227,8 @@ def main() -> None:
     print(f"serve / bare echo:       median {sm / em:.2f}x, p99 {sp / ep:.2f}x")
     over = int((serve_us > 1000).sum())
     print(f"target p99 <= 1000 us: {'met' if sp <= 1000 else 'NOT met'} ({over} of {n} round trips over 1 ms)")
+    if not args.no_viewer:
+        print(f"Slicer stream during the ticks: {stream_hz:.1f} ToolTipToMesh per second (the link sends 30)")
 
 
 if __name__ == "__main__":
