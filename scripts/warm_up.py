@@ -1,0 +1,51 @@
+"""Fill numba's cache: run both bundled pipelines once on a tiny phantom CT.
+
+numba compiles a kernel the first time it is called with given argument types and keeps
+the machine code in ``__pycache__`` (``cache=True``); a first ``make demo`` spent over a
+minute compiling. The bootstrap runs this instead, on a coarse phantom (36 x 42 x 21
+voxels of 4 x 4 x 6 mm) and a short simulation, so every kernel the demo calls is compiled
+once, with the argument types the demo uses. It writes only to a temporary folder.
+
+    .venv/bin/python scripts/warm_up.py
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# Short runs: the kernels are what matters, not the figures. A registration of a tiny
+# phantom may fail its verdict; the evaluate stage after it must still run.
+OVERRIDES = ["evaluate.duration_s=0.05", "register.allow_poor=true"]
+
+
+def main() -> int:
+    from ctfix.ct.phantom import PhantomParams, synthesize
+    from ctfix.pipeline.run import run_pipeline
+    from ctfix.pipeline.schema import load_pipeline
+    from ctfix.structures.phantom import write_phantom_structures
+    from ctfix.volume import write_image
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="ctfix-warm-up-") as tmp:
+        folder = Path(tmp)
+        # Air around the head, as in the bundled CT: the bone's box is then a strided view
+        # of the mask, the array layout numba compiles the run-length kernels for.
+        params = replace(PhantomParams(), shape_ijk=(36, 42, 21), spacing_mm=(4.0, 4.0, 6.0))
+        volume = synthesize(params)
+        ct = folder / "tiny.nii.gz"
+        write_image(volume.hu, volume.affine, ct)
+        segmentation = write_phantom_structures(folder / "tiny_structures", params, spacing_mm=1.0)["seg_nrrd"]
+        for name, extra in (("default", {}), ("mastoidectomy", {"segmentation": segmentation})):
+            pipeline = load_pipeline(ROOT / "pipelines" / f"{name}.toml", OVERRIDES)
+            run_pipeline(pipeline, ct, folder / name, **extra)
+    print(f"warm-up: numba kernels compiled and cached in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
