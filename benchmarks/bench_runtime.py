@@ -5,14 +5,15 @@ The whole tool (burr + 60 mm shaft) is timed beside the tip alone on the 1.3M-fa
 mesh, the same pushes for both (target: p99 <= 1.5x tip-only).
 
 Each mesh runs the ``random`` scenario (pushes toward random faces, edges and vertices
-at up to 50 mm/s) at 1 kHz with the exact active-set back end (DAQP) and with OSQP in
-the same run. The plane sweep repeats the original report's experiment: K planes, all
-within the travel box and all in the QP, timed per tick. Targets (DESIGN.md): p99 <=
-250 us at 1M triangles (Li et al. IROS 2020: 180 Hz, 5.6 ms, at 989,376 triangles, a
-published figure, not rerun here); max penetration <= 0.05 mm.
+at up to 50 mm/s) at 1 kHz with the compiled tick (``numba``, the default) and with the
+Python reference tick on DAQP and on OSQP in the same run. The plane sweep repeats the
+original report's experiment: K planes, all within the travel box and all in the QP,
+timed per tick. Targets (DESIGN.md): p99 <= 250 us at 1M triangles (Li et al. IROS 2020:
+180 Hz, 5.6 ms, at 989,376 triangles, a published figure, not rerun here); max
+penetration <= 0.05 mm.
 
 The compiled tick is timed beside an older commit's tick on the same mesh, side by side
-in one run (``--against COMMIT``, default 66c77e2: a temporary git worktree of it runs
+in one run (``--against COMMIT``, a temporary git worktree of it runs
 the same driver, alternating with this tree, best median of each kept), and the
 temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``) with a
 1 mm burr on a 60 mm shaft beside the same set without the shaft (``--temporal-bone``).
@@ -46,7 +47,7 @@ def mesh_rows(subdivisions, duration):
     rows = []
     for sub in subdivisions:
         tree = CovarianceTree.build(bumpy_sphere(sub))
-        for solver in ("daqp", "osqp"):
+        for solver in ("numba", "daqp", "osqp"):
             res = simulate(
                 tree, SimConfig(scenario="random", duration_s=duration, seed=1), ControlConfig(solver=solver)
             )
@@ -246,9 +247,10 @@ def main() -> None:
         print(f"{faces:9d} {solver:>6s} {med:10.1f} {p99:8.1f} {mx:8.0f} {miss:7d} {pen:11.5f} {nrows:8d}")
     by = {(f, s): p for f, s, _, p, *_ in rows}
     for faces in sorted({r[0] for r in rows}):
-        print(f"  {faces:9d} faces: OSQP/DAQP p99 ratio {by[(faces, 'osqp')] / by[(faces, 'daqp')]:.2f}")
+        numba, daqp, osqp = (by[(faces, k)] for k in ("numba", "daqp", "osqp"))
+        print(f"  {faces:9d} faces: p99 ratio compiled tick / DAQP {numba / daqp:.2f}, OSQP / DAQP {osqp / daqp:.2f}")
     faces, shaft = shaft_rows(8, 2.0 if args.quick else 5.0)
-    print(f"\nwhole tool: {faces} faces, random scenario with sideways pushes, 1 kHz, DAQP")
+    print(f"\nwhole tool: {faces} faces, random scenario with sideways pushes, 1 kHz, {ControlConfig().solver}")
     print(f"{'tool':>13s} {'median us':>10s} {'p99 us':>8s} {'max rows':>8s} {'min shaft clearance mm':>23s}")
     for label, (med, p99, nrows, sm) in shaft.items():
         clear = "" if sm is None else f"{sm['min_clearance_mm']:23.4f}"
