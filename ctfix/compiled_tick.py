@@ -118,7 +118,7 @@ class TickMemory(NamedTuple):
     A_qp: np.ndarray  # (max_rows, 5)
     lower_qp: np.ndarray
     upper_qp: np.ndarray
-    info: np.ndarray  # (4,) float: moved, allowed reach, which point, qp iterations
+    info: np.ndarray  # (4,) float: a jump's distance, the reach it exceeded and which point
 
 
 @njit(cache=True)
@@ -180,7 +180,6 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     tip, ok = _tip_kernel(q, robot.rail_xy, arm, wrist, tool)
     J, ok_j = _jacobian_kernel(q, robot.rail_xy, arm, wrist, tool)
     if not (ok and ok_j):
-        mem.last_valid[0] = False
         return KINEMATICS_FAILED, 0, False, False, np.inf, np.inf, -1, 0
     if use_measured:
         tip = tip_measured.copy()
@@ -285,7 +284,6 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         mem.last_points[0, r] = tip[r]
         mem.last_points[1, r] = end[r]
     mem.last_reach[0], mem.last_reach[1] = reach, shaft_reach
-    # A shaft that appears or goes (another configuration) starts a new history.
     mem.last_valid[0] = True
     # Rows as the reference counts them (a fixture too deep to recover from gives none).
     m = N_JOINTS + (0 if stop >= 0 else n)
