@@ -17,6 +17,10 @@ PYTHON=${PYTHON:-python3}
 UV_REQUIREMENT="uv>=0.13"
 # uv would otherwise fetch a Python build from GitHub when it finds none it likes.
 export UV_PYTHON_DOWNLOADS=never
+# Bytecode compiled once at install: where PYTHONDONTWRITEBYTECODE is set (it is on the
+# machine this was measured on) every ctfix process would otherwise recompile every module
+# it imports, about 4 s of CPU before a command starts.
+export UV_COMPILE_BYTECODE=1
 
 command -v "$PYTHON" >/dev/null || die "python3 not found; install Python >= 3.11"
 "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
@@ -87,6 +91,7 @@ if [ "${1:-}" = "--latest" ]; then
     "$UV" pip install -q --python .venv-latest/bin/python --upgrade -e ".[dev,bench]" \
         || die "uv pip install of the newest releases failed (see the output above)"
     .venv-latest/bin/python -c "import open3d" 2>/dev/null || die "open3d does not import in .venv-latest"
+    .venv-latest/bin/python -m compileall -q ctfix cli >/dev/null || die "compileall ctfix cli failed"
     .venv-latest/bin/python scripts/warm_up.py || die "the warm-up pipeline failed in .venv-latest"
     exit 0
 fi
@@ -95,6 +100,7 @@ fi
 UV_PROJECT_ENVIRONMENT=.venv "$UV" sync -q --locked --python "$PYTHON" --extra dev --extra bench \
     || die "uv sync --locked failed (uv.lock out of date with pyproject.toml? run 'make lock')"
 .venv/bin/python -c "import open3d" 2>/dev/null || die "open3d does not import in .venv; check libusb-1.0-0"
+.venv/bin/python -m compileall -q ctfix cli >/dev/null || die "compileall ctfix cli failed"
 # numba compiles each kernel on first use (over a minute for the demo); a tiny run of both
 # bundled pipelines compiles them once here and leaves them in numba's cache.
 echo "bootstrap: compiling the numba kernels (a tiny run of the bundled pipelines)"

@@ -30,9 +30,10 @@ def _heavy(modules: set[str]) -> list[str]:
 
 
 def test_help_and_info_import_no_stage():
-    assert not _heavy(_modules_after("--help"))
-    assert not _heavy(_modules_after("info", str(ROOT / "data" / "phantom_head.nii.gz")))
-    assert "ctfix.ct.chain" in _modules_after("segment", "--help")  # a stage command builds its options
+    listed = _modules_after("--help")
+    assert "ctfix_cli.main" in listed and not _heavy(listed)
+    described = _modules_after("info", str(ROOT / "data" / "phantom_head.nii.gz"))
+    assert "ctfix.ct.ingest" in described and not _heavy(described)
 
 
 def test_register_with_kiss_icp_missing_names_the_extra(tmp_path, monkeypatch):

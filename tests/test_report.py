@@ -169,7 +169,11 @@ def open_in_chromium(page: Path, profile: Path, screenshot: Path, timeout_s: flo
             "(typeof WebGL2RenderingContext!=='undefined'&&gl instanceof WebGL2RenderingContext))"
             "&&document.querySelectorAll('#view3d canvas').length>0;})()"
         )
-        out["images_ok"] = cdp.evaluate("document.body.getAttribute('data-images-ok')")
+        # Set on the load event, which may come after the first render on a loaded machine.
+        while (images_ok := cdp.evaluate("document.body.getAttribute('data-images-ok')")) is None:
+            assert time.monotonic() - t0 < timeout_s, "the page's load event never came"
+            time.sleep(0.05)
+        out["images_ok"] = images_ok
         # Where the time goes: HTML parsed (plotly.js and the figure evaluated in it), page loaded.
         out["start_ms"] = float(cdp.evaluate("document.body.getAttribute('data-view3d-start-ms')"))
         out["dom_ms"], out["load_ms"] = cdp.evaluate(
