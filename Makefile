@@ -24,7 +24,7 @@ demo: $(STAMP)
 # Lint and format check first, then the suite on every core (pytest-xdist; expensive runs
 # are built once per session and shared, see tests/conftest.py), with the 15 slowest tests
 # listed. pytest exits 5 when it collected no test: that is a failure here, not a pass.
-PYTEST_ARGS := -n auto --durations=15
+PYTEST_ARGS := -n auto --dist worksteal --durations=15
 define run_suite
 	$(1)/bin/ruff check .
 	$(1)/bin/ruff format --check .

@@ -16,7 +16,7 @@ from hypothesis import settings
 # new examples each time. HYPOTHESIS_PROFILE picks one by name.
 PROFILE_EXAMPLES = {"ci": 100, "dev": 100}
 settings.register_profile("ci", max_examples=PROFILE_EXAMPLES["ci"], deadline=None, derandomize=True, print_blob=True)
-settings.register_profile("dev", max_examples=PROFILE_EXAMPLES["dev"], deadline=None)
+settings.register_profile("dev", max_examples=PROFILE_EXAMPLES["dev"], deadline=None, print_blob=True)
 PROFILE = os.environ.get("HYPOTHESIS_PROFILE") or (
     "ci" if os.environ.get("CI", "").lower() in ("1", "true", "yes") else "dev"
 )
