@@ -90,7 +90,7 @@ def scan_dicom_folder(folder: str | os.PathLike, skip_unreadable: bool = False) 
     InputError
         A corrupt DICOM file (named in the error).
     """
-    import pydicom  # here, not at the top: reading a NIfTI (ctfix info) need not pay its second of imports
+    import pydicom  # here, not at the top: a command that reads no DICOM need not import it
 
     folder = Path(folder)
     by_uid: dict[str, DicomSeries] = {}
