@@ -16,13 +16,12 @@ import pytest
 import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_fixture_set import SCENE_TOML, scene_meshes, write_set
+from test_fixture_set import build_scene
 
 from ctfix.compiled_tick import CompiledController, make_controller
 from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
 from ctfix.fixtures.mesh import MeshFixture, MeshFixtures
-from ctfix.fixtures.set import load_fixture_set
 from ctfix.mesh import Mesh
 from ctfix.robot import MarkI
 from ctfix.robot.markI import MarkIGeometry
@@ -34,12 +33,7 @@ AGREE = 1e-9
 
 @pytest.fixture(scope="module")
 def scene_set(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("compiled_scene")
-    meshes = scene_meshes()
-    tube = meshes.pop("tube")
-    (folder / "extra").mkdir()
-    tube.export(folder / "extra" / "tube.stl")
-    return load_fixture_set(write_set(folder, SCENE_TOML, meshes))
+    return build_scene(tmp_path_factory.mktemp("compiled_scene"))[0]
 
 
 @pytest.fixture(scope="module")

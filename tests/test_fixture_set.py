@@ -100,15 +100,19 @@ def write_set(folder: Path, text: str, meshes: dict | None = None) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("scene")
+def build_scene(folder: Path) -> tuple:
+    """The scene's set written into ``folder`` and loaded, and its meshes by name."""
     meshes = scene_meshes()
     tube = meshes.pop("tube")
     (folder / "extra").mkdir()
     tube.export(folder / "extra" / "tube.stl")
     path = write_set(folder, SCENE_TOML, meshes)
     return load_fixture_set(path), {**meshes, "tube": tube}
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return build_scene(tmp_path_factory.mktemp("scene"))
 
 
 def segment_distance(p, a, b):

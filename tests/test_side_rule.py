@@ -16,13 +16,12 @@ import pytest
 import trimesh
 import zmq
 from conftest import run_cli
-from test_fixture_set import SCENE_TOML, open3d_clearance, scene_meshes, write_set
+from test_fixture_set import build_scene, open3d_clearance
 from test_service import Server, exchange, request, save_registration
 
 from ctfix.control import FIXTURE, ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
 from ctfix.fixtures.mesh import MeshFixtures
-from ctfix.fixtures.set import load_fixture_set
 from ctfix.mesh import Mesh
 from ctfix.robot import MarkI
 from ctfix.service.protocol import Status, decode_reply, encode_request
@@ -175,12 +174,7 @@ def test_a_long_tick_keeps_its_binding_rows(ball):
 # -- simulate: the forbidden scenario on a fixture set ----------------------------------------
 @pytest.fixture(scope="module")
 def scene_set(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("side_scene")
-    meshes = scene_meshes()
-    tube = meshes.pop("tube")
-    (folder / "extra").mkdir()
-    tube.export(folder / "extra" / "tube.stl")
-    return load_fixture_set(write_set(folder, SCENE_TOML, meshes)), {**meshes, "tube": tube}
+    return build_scene(tmp_path_factory.mktemp("side_scene"))
 
 
 @pytest.mark.parametrize("fixture, depth_mm", [("nerve", 0.3), ("nerve", 3.0), ("cavity", 0.3), ("cavity", 20.0)])
