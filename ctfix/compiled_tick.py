@@ -34,8 +34,9 @@ from ctfix.control import (
     FixtureController,
     Switch,
     TickResult,
+    jump_reason,
 )
-from ctfix.fixtures.base import N_JOINTS
+from ctfix.fixtures.base import N_JOINTS, too_deep_reason
 from ctfix.fixtures.limits import _limit_bounds
 from ctfix.fixtures.mesh import MeshFixtures, mesh_set_kernel
 from ctfix.robot.markI import MarkI, _jacobian_kernel, _orientation_kernel, _tip_kernel
@@ -545,17 +546,10 @@ class CompiledController(FixtureController):
     def _reason(self, code: int, stop: int, status: int, clearances: np.ndarray, rows: int) -> str:
         """The same one-line reasons as the reference controller's."""
         if code == STOPPED_DEEP:
-            return (
-                f"tool {-clearances[stop]:.3f} mm past the margin of {self.fixture_names[stop]}, deeper than "
-                f"the {self.config.max_recovery_mm:g} mm a recovery push may cover"
-            )
+            return too_deep_reason(-clearances[stop], self.fixture_names[stop], self.config.max_recovery_mm)
         if code == JUMPED:
             moved, reach, which = self._memory.info[:3]
-            what = "tool tip" if which == 0 else "shaft end"
-            return (
-                f"{what} moved {moved:.3f} mm since the last tick, more than the {reach:.3f} mm "
-                "the joint speed limits allow: the reported pose jumped"
-            )
+            return jump_reason(int(which), moved, reach)
         if code == TOO_MANY_ROWS:
             return f"{rows} constraint rows bind at once, more than max_rows={self.config.max_rows}"
         return f"numba qp: {qp.STATUS_TEXT.get(status, str(status))}"

@@ -141,6 +141,16 @@ def _defer_loosest(A, lower, upper, lazy: Rows | None, keep: int) -> tuple:
     return A[~deferred], lower[~deferred], upper[~deferred], lazy
 
 
+def jump_reason(point: int, moved_mm: float, reach_mm: float) -> str:
+    """Why a tick stops: tool point ``point`` (0 the tip, 1 the shaft end) moved
+    ``moved_mm`` since the last tick, beyond the ``reach_mm`` the joint speed limits allow."""
+    what = "tool tip" if point == 0 else "shaft end"
+    return (
+        f"{what} moved {moved_mm:.3f} mm since the last tick, more than the {reach_mm:.3f} mm "
+        "the joint speed limits allow: the reported pose jumped"
+    )
+
+
 @dataclass
 class TickResult:
     """One tick's command and what the fixtures saw.
@@ -410,11 +420,7 @@ class FixtureController:
         k = int(np.argmax(moved - allowed))
         if moved[k] <= allowed[k]:
             return None
-        what = "tool tip" if k == 0 else "shaft end"
-        return (
-            f"{what} moved {moved[k]:.3f} mm since the last tick, more than the {last_reach[k]:.3f} mm "
-            "the joint speed limits allow: the reported pose jumped"
-        )
+        return jump_reason(k, moved[k], last_reach[k])
 
     def _shaft_clearances(self, parts: list[Rows]) -> np.ndarray:
         # A fixture without shaft rows (a plane, an axis) holds only the tip: inf for each of its regions.
