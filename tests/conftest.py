@@ -11,15 +11,14 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-# Example counts per profile; a test asks for its share with :func:`examples`. CI replays a
-# fixed set (derandomized), so a landing never hinges on a lucky draw; local runs explore
-# new examples each time. HYPOTHESIS_PROFILE picks one by name.
+# Example counts per profile; a test asks for its share with :func:`examples`. `make test`
+# and CI replay a fixed set ("ci", derandomized), so the README's test command gives the same
+# answer on every machine and no run hinges on a lucky draw; HYPOTHESIS_PROFILE=dev explores
+# new examples each time (a developer's search for edge cases).
 PROFILE_EXAMPLES = {"ci": 100, "dev": 100}
 settings.register_profile("ci", max_examples=PROFILE_EXAMPLES["ci"], deadline=None, derandomize=True, print_blob=True)
 settings.register_profile("dev", max_examples=PROFILE_EXAMPLES["dev"], deadline=None, print_blob=True)
-PROFILE = os.environ.get("HYPOTHESIS_PROFILE") or (
-    "ci" if os.environ.get("CI", "").lower() in ("1", "true", "yes") else "dev"
-)
+PROFILE = os.environ.get("HYPOTHESIS_PROFILE") or "ci"
 settings.load_profile(PROFILE)
 
 ROOT = Path(__file__).resolve().parents[1]
