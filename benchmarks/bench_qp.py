@@ -1,4 +1,4 @@
-"""The compiled QP (ctfix.qp) beside DAQP on the control tick's problems, in one run.
+"""The compiled QP (ctfix.runtime.qp) beside DAQP on the control tick's problems, in one run.
 
 Problems are built as the controller builds them: ``H, f = quadratic_cost(J, dx, W, E)``
 with the controller's W and E, from the Mark I's Jacobian at random joint states (5
@@ -33,10 +33,10 @@ import daqp
 import numpy as np
 from numba import njit
 
-from ctfix import qp
-from ctfix.control import ControlConfig
-from ctfix.robot import MarkI
-from ctfix.solver import ActiveSetSolver, NumbaSolver, quadratic_cost
+from ctfix.runtime import qp
+from ctfix.runtime.control import ControlConfig
+from ctfix.runtime.robot import MarkI
+from ctfix.runtime.solver import ActiveSetSolver, NumbaSolver, quadratic_cost
 
 _libc = ctypes.CDLL(None)
 _clock_gettime = _libc.clock_gettime

@@ -35,10 +35,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_covtree import bumpy_sphere  # noqa: E402
 
-from ctfix.control import ControlConfig, FixtureController  # noqa: E402
 from ctfix.covtree import CovarianceTree  # noqa: E402
-from ctfix.fixtures import MultiPlane  # noqa: E402
-from ctfix.robot import MarkI  # noqa: E402
+from ctfix.runtime.control import ControlConfig, FixtureController  # noqa: E402
+from ctfix.runtime.robot import MarkI  # noqa: E402
+from ctfix.runtime.virtual_fixtures import MultiPlane  # noqa: E402
 from ctfix.sim.run import SimConfig, simulate  # noqa: E402
 from ctfix.sim.scenarios import make_scenario  # noqa: E402
 
@@ -115,7 +115,7 @@ def plane_sweep(counts, ticks):
 # it prints the tick median and p99 (us). Only APIs both trees have.
 DRIVER = """
 import json, sys
-from ctfix.control import ControlConfig
+from ctfix.runtime.control import ControlConfig
 from ctfix.covtree import CovarianceTree
 from ctfix.mesh import load_mesh
 from ctfix.sim.run import SimConfig, simulate
@@ -164,7 +164,7 @@ def temporal_bone(duration: float) -> dict:
     import tempfile
     from dataclasses import replace
 
-    from ctfix.fixtures.set import load_fixture_set
+    from ctfix.runtime.virtual_fixtures.set import load_fixture_set
     from ctfix.sim.set_run import simulate_set
 
     exe = Path(sys.executable).with_name("ctfix")

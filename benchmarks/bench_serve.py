@@ -29,11 +29,11 @@ import numpy as np
 import trimesh
 import zmq
 
-from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
-from ctfix.fixtures.mesh import MeshFixture
 from ctfix.mesh import load_mesh
-from ctfix.robot.markI import MarkI
+from ctfix.runtime.control import ControlConfig, FixtureController
+from ctfix.runtime.robot.markI import MarkI
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixture
 from ctfix.service.protocol import REPLY_SIZE, decode_reply, encode_request
 
 DT_S = 0.001

@@ -31,9 +31,9 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_covtree import bumpy_sphere  # noqa: E402
 
-from ctfix.control import ControlConfig  # noqa: E402
-from ctfix.fixtures.set import load_fixture_set  # noqa: E402
 from ctfix.mesh import save_mesh  # noqa: E402
+from ctfix.runtime.control import ControlConfig  # noqa: E402
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set  # noqa: E402
 from ctfix.sim.run import SimConfig  # noqa: E402
 from ctfix.sim.set_run import simulate_set  # noqa: E402
 

@@ -1,6 +1,6 @@
 """The compiled tick against the Python reference controller: the same dq to 1e-9.
 
-Both controllers solve with :mod:`ctfix.qp` (the reference through ``solver="numba"``),
+Both controllers solve with :mod:`ctfix.runtime.qp` (the reference through ``solver="numba"``),
 each over its own fixture objects, in lockstep along the same trajectory: every
 scenario, fixture kind (keep-out, keep-in, slow zones, margins), tool (tip, burr, shaft),
 rate and the side, start and jump rules the suite covers. The QP itself is checked
@@ -18,13 +18,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_fixture_set import build_scene
 
-from ctfix.compiled_tick import CompiledController, make_controller
-from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
-from ctfix.fixtures.mesh import MeshFixture, MeshFixtures
 from ctfix.mesh import Mesh
-from ctfix.robot import MarkI
-from ctfix.robot.markI import MarkIGeometry
+from ctfix.runtime.control import ControlConfig, FixtureController
+from ctfix.runtime.robot import MarkI
+from ctfix.runtime.robot.markI import MarkIGeometry
+from ctfix.runtime.tick import CompiledController, make_controller
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixture, MeshFixtures
 from ctfix.sim.run import Placement, SimConfig
 from ctfix.sim.scenarios import make_scenario, make_set_scenario
 
@@ -155,7 +155,7 @@ def test_random_states_tick_the_same(ball_tree, offset, q_off, wrench, roles, ma
 
 
 def test_other_fixture_kinds_use_the_reference(ball_tree):
-    from ctfix.fixtures.plane import Plane
+    from ctfix.runtime.virtual_fixtures.plane import Plane
 
     robot = MarkI()
     plane = Plane(robot.tip(robot.home()) - [0.0, 0.0, 5.0], [0.0, 0.0, 1.0])

@@ -348,7 +348,7 @@ def test_open_mesh_flags_sign_but_stays_exact():
 
 
 def test_enclosed_volume_and_inside_out():
-    from ctfix.fixtures.mesh import MeshFixture
+    from ctfix.runtime.virtual_fixtures.mesh import MeshFixture
 
     s = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
     far = s.vertices + [4e4, -3e4, 2e4]  # far from the origin: digits must not cancel

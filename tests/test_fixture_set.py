@@ -12,13 +12,13 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
-from ctfix.fixtures.mesh import MeshFixtures
-from ctfix.fixtures.set import deepest_point, load_fixture_set
 from ctfix.mesh import Mesh
-from ctfix.robot import MarkI
+from ctfix.runtime.control import ControlConfig, FixtureController
+from ctfix.runtime.robot import MarkI
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures
+from ctfix.runtime.virtual_fixtures.set import deepest_point, load_fixture_set
 from ctfix.sim.run import SimConfig, write_outputs
 from ctfix.sim.scenarios import Scenario, Segment
 from ctfix.sim.set_run import simulate_set

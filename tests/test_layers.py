@@ -12,12 +12,12 @@ WINGS = [
     {"structures"},
     {"covtree"},
     {"register"},
-    {"robot", "qp", "solver", "fixtures", "control", "compiled_tick"},
+    {"runtime"},
     {"sim"},
     {"service"},
     {"pipeline"},
 ]
-RUNTIME = {"robot", "qp", "solver", "fixtures", "control", "compiled_tick", "sim", "service"}
+RUNTIME = {"runtime", "sim", "service"}
 # The CT chain's own steps, in the order they run.
 CT_STEPS = [
     "hu",

@@ -8,8 +8,8 @@ import open3d as o3d
 import pytest
 from conftest import ROOT, run_cli
 
-from ctfix.fixtures.set import load_fixture_set
 from ctfix.mesh import load_mesh
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.structures.phantom import phantom_structures
 
 PIPELINE = ROOT / "pipelines" / "mastoidectomy.toml"

@@ -1,4 +1,4 @@
-"""The compiled dual active-set QP (ctfix.qp) against DAQP, an independent KKT check and the controller."""
+"""The compiled dual active-set QP (ctfix.runtime.qp) against DAQP, an independent KKT check and the controller."""
 
 import re
 
@@ -12,16 +12,16 @@ from numba import njit
 from scipy.optimize import nnls
 from test_runtime import tree_of
 
-from ctfix import qp
-from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
-from ctfix.fixtures import MeshFixture, Plane
 from ctfix.mesh import Mesh
-from ctfix.robot import MarkI
-from ctfix.robot.markI import MarkIGeometry
+from ctfix.runtime import qp
+from ctfix.runtime.control import ControlConfig, FixtureController
+from ctfix.runtime.robot import MarkI
+from ctfix.runtime.robot.markI import MarkIGeometry
+from ctfix.runtime.solver import ActiveSetSolver, make_solver
+from ctfix.runtime.virtual_fixtures import MeshFixture, Plane
 from ctfix.sim.run import Placement, SimConfig, drive
 from ctfix.sim.scenarios import make_scenario
-from ctfix.solver import ActiveSetSolver, make_solver
 
 TOL = 1e-9
 KINDS = ("plain", "equalities", "duplicates", "near_parallel", "infinite", "controller_hessian")
@@ -397,7 +397,7 @@ def test_the_kernel_allocates_nothing():
     H, f, A, lower, upper = random_problem(np.random.default_rng(1), 3, 5)
     fresh(qp.make_workspace(3, 5), H, f, A, lower, upper, np.full(3, -np.inf), np.full(3, np.inf), 100, False)
     ir = next(iter(fresh.inspect_llvm().values()))
-    body = re.search(r"define [^\n]*@_ZN5ctfix2qp15solve_qp_kernel.*?\n}\n", ir, re.S).group(0)
+    body = re.search(r"define [^\n]*@_ZN5ctfix7runtime2qp15solve_qp_kernel.*?\n}\n", ir, re.S).group(0)
     called = set(re.findall(r"call [^@]*@([\w.$]+)\(", body))
     intrinsics = {c for c in called if c.startswith("llvm.")}
     assert called and called <= {"NRT_incref", "NRT_decref", "hypot", "sqrt"} | intrinsics, called

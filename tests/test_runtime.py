@@ -7,14 +7,14 @@ from conftest import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ctfix.control import FREE, ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
-from ctfix.fixtures import InsertionAxis, MeshFixture, MultiPlane, Plane
 from ctfix.mesh import Mesh
-from ctfix.robot import MarkI
+from ctfix.runtime.control import FREE, ControlConfig, FixtureController
+from ctfix.runtime.robot import MarkI
+from ctfix.runtime.solver import quadratic_cost
+from ctfix.runtime.virtual_fixtures import InsertionAxis, MeshFixture, MultiPlane, Plane
 from ctfix.sim.run import SimConfig, simulate
 from ctfix.sim.scenarios import Scenario, Segment
-from ctfix.solver import quadratic_cost
 
 MAX_PENETRATION_MM = 0.05
 

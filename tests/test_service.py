@@ -30,13 +30,13 @@ import trimesh
 import zmq
 from conftest import run_cli
 
-from ctfix.compiled_tick import make_controller
-from ctfix.control import FIXTURE, ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
-from ctfix.fixtures.mesh import MeshFixture
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import rotation_about
-from ctfix.robot.markI import MarkI
+from ctfix.runtime.control import FIXTURE, ControlConfig, FixtureController
+from ctfix.runtime.robot.markI import MarkI
+from ctfix.runtime.tick import make_controller
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixture
 
 # The documented layout (docs/service.md), written out again rather than imported.
 REQUEST = struct.Struct("<4sHHId5d6d")
@@ -681,7 +681,7 @@ def parse_polydata(body: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_a_fixture_set_is_served_with_its_margins_and_fixture_indices(tmp_path, context):
-    from ctfix.fixtures.set import load_fixture_set
+    from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 
     folder = tmp_path / "structures"
     folder.mkdir()

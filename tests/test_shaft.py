@@ -8,11 +8,11 @@ from conftest import run_cli
 from test_fixture_set import capsule, write_set
 from test_runtime import tree_of
 
-from ctfix.control import ControlConfig
-from ctfix.fixtures.base import TickState, lock_rotation_rows
-from ctfix.fixtures.mesh import MeshFixtures
-from ctfix.fixtures.set import load_fixture_set
-from ctfix.robot import MarkI
+from ctfix.runtime.control import ControlConfig
+from ctfix.runtime.robot import MarkI
+from ctfix.runtime.virtual_fixtures.base import TickState, lock_rotation_rows
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.run import SimConfig, simulate
 from ctfix.sim.scenarios import Scenario, Segment
 from ctfix.sim.set_run import simulate_set
@@ -108,8 +108,8 @@ class LockedOrientation:
 
 
 def test_with_the_orientation_locked_translation_keeps_the_shaft_clear():
-    from ctfix.control import FixtureController
-    from ctfix.fixtures import MeshFixture
+    from ctfix.runtime.control import FixtureController
+    from ctfix.runtime.virtual_fixtures import MeshFixture
     from ctfix.sim.run import Placement, drive
     from ctfix.sim.scenarios import make_scenario
 

@@ -19,11 +19,11 @@ from conftest import run_cli
 from test_fixture_set import build_scene, open3d_clearance
 from test_service import Server, exchange, request, save_registration
 
-from ctfix.control import FIXTURE, ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
-from ctfix.fixtures.mesh import MeshFixtures
 from ctfix.mesh import Mesh
-from ctfix.robot import MarkI
+from ctfix.runtime.control import FIXTURE, ControlConfig, FixtureController
+from ctfix.runtime.robot import MarkI
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures
 from ctfix.service.protocol import Status, decode_reply, encode_request
 from ctfix.service.server import TickService
 from ctfix.sim.run import SimConfig

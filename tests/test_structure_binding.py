@@ -21,7 +21,7 @@ from conftest import ROOT
 from test_hostile import assert_one_line_refusal, cli
 
 from ctfix.errors import InputError
-from ctfix.fixtures.set import load_fixture_set
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.structures import MeshParams, read_segmentation, run_structures
 from ctfix.structures.slicer import write_seg_nrrd
 from ctfix.volume import write_image

@@ -16,7 +16,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ctfix.ct.ingest import read_volume
-from ctfix.fixtures.set import load_fixture_set
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.scenarios import set_start
 from ctfix.structures import read_segmentation, run_structures
 from ctfix.structures.temporal_bone import (

@@ -8,8 +8,8 @@ from conftest import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ctfix.fixtures.tool import MAX_RADIUS_MM, MAX_SHAFT_LENGTH_MM, ToolModel
-from ctfix.robot import MarkI, MarkIGeometry
+from ctfix.runtime.robot import MarkI, MarkIGeometry
+from ctfix.runtime.tool import MAX_RADIUS_MM, MAX_SHAFT_LENGTH_MM, ToolModel
 
 
 # -- ToolModel --------------------------------------------------------------------------

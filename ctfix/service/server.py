@@ -31,8 +31,8 @@ from urllib.parse import urlsplit
 import numpy as np
 import zmq
 
-from ctfix.compiled_tick import make_controller
-from ctfix.control import FIXTURE, FREE, FixtureController
+from ctfix.runtime.control import FIXTURE, FREE, FixtureController
+from ctfix.runtime.tick import make_controller
 from ctfix.service.protocol import (
     DEFAULT_ROBOT_ADDRESS,
     BadRequest,

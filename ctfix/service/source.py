@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 
 from ctfix.bounds import coordinate_refusal
-from ctfix.compiled_tick import make_controller
-from ctfix.control import ControlConfig, FixtureController
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
-from ctfix.fixtures.mesh import MeshFixture, fixture_refusal
-from ctfix.fixtures.set import FixtureSet, load_fixture_set
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
-from ctfix.robot.markI import MarkI
+from ctfix.runtime.control import ControlConfig, FixtureController
+from ctfix.runtime.robot.markI import MarkI
+from ctfix.runtime.tick import make_controller
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixture, fixture_refusal
+from ctfix.runtime.virtual_fixtures.set import FixtureSet, load_fixture_set
 
 
 def controller_from_source(
@@ -32,7 +32,7 @@ def controller_from_source(
 
     A mesh file (.stl, .ply, .obj, .off) or a tree ``.npz`` from ``ctfix build`` is one
     keep-out fixture at margin 0, named after the file's stem, as ``ctfix simulate``
-    uses it. A fixture set (``.toml``, :func:`ctfix.fixtures.set.load_fixture_set`) is
+    uses it. A fixture set (``.toml``, :func:`ctfix.runtime.virtual_fixtures.set.load_fixture_set`) is
     every fixture of it, with its margins, roles, slow zones and tool; it is loaded once
     per process, so a new registration does not rebuild its trees.
 

@@ -7,13 +7,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ctfix.compiled_tick import make_controller
-from ctfix.control import FIXTURE, ControlConfig, FixtureController, TickResult
 from ctfix.covtree import CovarianceTree
-from ctfix.fixtures import InsertionAxis, MeshFixture, Plane
-from ctfix.fixtures.mesh import segment_clearance_mm
 from ctfix.mesh import apply_transform
-from ctfix.robot.markI import MarkI, MarkIGeometry
+from ctfix.runtime.control import FIXTURE, ControlConfig, FixtureController, TickResult
+from ctfix.runtime.robot.markI import MarkI, MarkIGeometry
+from ctfix.runtime.tick import make_controller
+from ctfix.runtime.virtual_fixtures import InsertionAxis, MeshFixture, Plane
+from ctfix.runtime.virtual_fixtures.mesh import segment_clearance_mm
 from ctfix.sim.scenarios import Scenario, make_scenario
 
 
@@ -62,7 +62,7 @@ class SimResult:
     With a guarded shaft (``ControlConfig.shaft_length_mm > 0``) ``shaft_end_mm`` (ticks
     x 3, mesh frame) is the far end of the shaft's axis (the near end is ``tip_mm``) and
     ``shaft_clearance_mm`` its clearance beyond shaft radius and margin
-    (:func:`~ctfix.fixtures.mesh.segment_clearance_mm`): (ticks,) for one mesh, (ticks,
+    (:func:`~ctfix.runtime.virtual_fixtures.mesh.segment_clearance_mm`): (ticks,) for one mesh, (ticks,
     fixtures) for a set, ``inf`` for keep-in fixtures, which do not hold the shaft.
 
     A fixture set's simulation (:func:`ctfix.sim.set_run.simulate_set`) also fills
@@ -392,7 +392,7 @@ def write_outputs(result: SimResult, mesh, outdir, manifest=None) -> None:
     result : SimResult
     mesh : Mesh or sequence of Mesh
         Drawn under the tip's path: the mesh, or a fixture set's meshes
-        (:attr:`ctfix.fixtures.set.FixtureSet.meshes`).
+        (:attr:`ctfix.runtime.virtual_fixtures.set.FixtureSet.meshes`).
     outdir : path
     manifest : ctfix.manifest.Manifest, optional
         Written as ``manifest.json`` with the rest.

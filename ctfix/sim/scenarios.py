@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctfix.covtree import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, CovarianceTree
-from ctfix.fixtures.mesh import segment_clearance_mm
-from ctfix.fixtures.tool import ToolModel
+from ctfix.runtime.tool import ToolModel
+from ctfix.runtime.virtual_fixtures.mesh import segment_clearance_mm
 
 SCENARIOS = ("approach", "slide", "corner", "insertion", "plane", "random", "lever", "forbidden")
 # The hand's sideways push on the handle in the random scenario with a shaft, and in
@@ -158,7 +158,7 @@ def forbidden_point(
     The clearance ``sign * d - offset_mm`` (``d`` the signed distance) is continuous, so
     along a path from a point on the allowed side through a surface point to a point
     deeper than ``depth_mm`` bisection finds one at ``-depth_mm``: into a keep-out mesh
-    the path ends at its deepest interior point (:func:`~ctfix.fixtures.set.deepest_point`),
+    the path ends at its deepest interior point (:func:`~ctfix.runtime.virtual_fixtures.set.deepest_point`),
     out of a keep-in mesh it runs along the face normal.
 
     Parameters
@@ -186,7 +186,7 @@ def forbidden_point(
     ValueError
         No point of that depth (a keep-out structure thinner than it).
     """
-    from ctfix.fixtures.set import deepest_point
+    from ctfix.runtime.virtual_fixtures.set import deepest_point
 
     def clearance(x):
         return sign * tree.closest_point(x).signed_distance - offset_mm
@@ -330,7 +330,7 @@ def set_start(
 
     Parameters
     ----------
-    fixture_set : ctfix.fixtures.set.FixtureSet
+    fixture_set : ctfix.runtime.virtual_fixtures.set.FixtureSet
     rng : numpy.random.Generator
     clearance_mm : float
     candidates : int
@@ -392,7 +392,7 @@ def make_set_scenario(
 
     Parameters
     ----------
-    fixture_set : ctfix.fixtures.set.FixtureSet
+    fixture_set : ctfix.runtime.virtual_fixtures.set.FixtureSet
     duration_s : float
     rng : numpy.random.Generator
     max_speed_mm_s : float

@@ -6,9 +6,9 @@ from dataclasses import asdict
 
 import numpy as np
 
-from ctfix.compiled_tick import make_controller
-from ctfix.control import ControlConfig, TickResult
-from ctfix.robot.markI import MarkIGeometry
+from ctfix.runtime.control import ControlConfig, TickResult
+from ctfix.runtime.robot.markI import MarkIGeometry
+from ctfix.runtime.tick import make_controller
 from ctfix.sim.run import (
     Placement,
     SimConfig,
@@ -41,7 +41,7 @@ def simulate_set(
 
     Parameters
     ----------
-    fixture_set : ctfix.fixtures.set.FixtureSet
+    fixture_set : ctfix.runtime.virtual_fixtures.set.FixtureSet
     config : SimConfig
         ``scenario`` must be ``"random"`` unless ``scenario`` is given.
     control : ControlConfig

@@ -11,18 +11,18 @@ import numpy as np
 
 from ctfix.atomic import check_output_folder
 from ctfix.config import Config, option
-from ctfix.control import ControlConfig
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
-from ctfix.fixtures.mesh import fixture_refusal, scale_refusal
-from ctfix.fixtures.set import load_fixture_set
 from ctfix.manifest import Manifest
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
+from ctfix.runtime.control import ControlConfig
+from ctfix.runtime.solver import SOLVERS
+from ctfix.runtime.virtual_fixtures.mesh import fixture_refusal, scale_refusal
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.run import SimConfig, simulate, write_outputs
 from ctfix.sim.scenarios import SCENARIOS
 from ctfix.sim.set_run import simulate_set
-from ctfix.solver import SOLVERS
 from ctfix.stage import Stage
 
 # Beyond this a run is a mistake (hours of simulated time), not a test.

@@ -1,11 +1,11 @@
 """The compiled tick: one numba call per control tick for the Mark I and a mesh fixture set.
 
-:class:`~ctfix.control.FixtureController` is the readable reference: it asks each
+:class:`~ctfix.runtime.control.FixtureController` is the readable reference: it asks each
 fixture for its rows in Python, stacks them and calls a QP back end. For the common case,
-one :class:`~ctfix.fixtures.mesh.MeshFixtures` (a single mesh or a whole fixture set) on
+one :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures` (a single mesh or a whole fixture set) on
 the Mark I, :class:`CompiledController` runs the same tick in one compiled call
 (:func:`tick_kernel`): the tool points from the joints, every tree's query, the tip and
-shaft rows, the side, start and jump rules, the joint limits, the QP (:mod:`ctfix.qp`,
+shaft rows, the side, start and jump rules, the joint limits, the QP (:mod:`ctfix.runtime.qp`,
 exact dual active set), the lazy rows, the slow-zone cap and the recovery decisions.
 Only the switch logs (which change rarely) and the result record are Python. The
 controller gives the same ``dq`` as the reference to 1e-9 (tests/test_compiled_tick.py).
@@ -23,8 +23,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from ctfix import qp
-from ctfix.control import (
+from ctfix.runtime import qp
+from ctfix.runtime.control import (
     FIXTURE,
     FREE,
     JUMP_FACTOR,
@@ -36,11 +36,11 @@ from ctfix.control import (
     TickResult,
     jump_reason,
 )
-from ctfix.fixtures.base import N_JOINTS, too_deep_reason
-from ctfix.fixtures.limits import _limit_bounds
-from ctfix.fixtures.mesh import MeshFixtures, mesh_set_kernel
-from ctfix.robot.markI import MarkI, _jacobian_kernel, _orientation_kernel, _tip_kernel
-from ctfix.solver import quadratic_cost
+from ctfix.runtime.robot.markI import MarkI, _jacobian_kernel, _orientation_kernel, _tip_kernel
+from ctfix.runtime.solver import quadratic_cost
+from ctfix.runtime.virtual_fixtures.base import N_JOINTS, too_deep_reason
+from ctfix.runtime.virtual_fixtures.limits import _limit_bounds
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures, mesh_set_kernel
 
 # What the kernel's first return value says.
 OK, STOPPED_DEEP, JUMPED, TOO_MANY_ROWS, QP_FAILED, KINEMATICS_FAILED = 0, 1, 2, 3, 4, 5
@@ -57,7 +57,7 @@ class RobotArrays(NamedTuple):
 
 
 class TickParams(NamedTuple):
-    """The controller's settings (:class:`~ctfix.control.ControlConfig`) as numbers."""
+    """The controller's settings (:class:`~ctfix.runtime.control.ControlConfig`) as numbers."""
 
     dt: float
     v_max: float
@@ -74,7 +74,7 @@ class TickParams(NamedTuple):
 
 
 class MeshSet(NamedTuple):
-    """A :class:`~ctfix.fixtures.mesh.MeshFixtures`' transform, packed trees and buffers."""
+    """A :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures`' transform, packed trees and buffers."""
 
     T_mesh_from_robot: np.ndarray
     R_robot_from_mesh: np.ndarray
@@ -140,7 +140,7 @@ def _to_mesh(T, x):
 
 @njit(cache=True)
 def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
-    """One control tick, as :meth:`~ctfix.control.FixtureController.tick` with one mesh fixture set.
+    """One control tick, as :meth:`~ctfix.runtime.control.FixtureController.tick` with one mesh fixture set.
 
     Parameters
     ----------
@@ -155,7 +155,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     mesh : MeshSet
     mem : TickMemory
         Read and written: ``mem.dq`` receives the command.
-    ws : ctfix.qp.QPWorkspace
+    ws : ctfix.runtime.qp.QPWorkspace
         For ``p.max_rows`` rows.
 
     Returns
@@ -173,7 +173,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     stop : int
         The fixture too deep to recover from, or -1.
     qp_status : int
-        The last QP's status (:data:`ctfix.qp.OPTIMAL` when solved).
+        The last QP's status (:data:`ctfix.runtime.qp.OPTIMAL` when solved).
     """
     for j in range(N_JOINTS):
         mem.dq[j] = 0.0
@@ -264,7 +264,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     if not engaged:
         for k in range(mem.engaged.shape[0]):
             engaged |= mem.engaged[k]
-    # The jump rule (ctfix.control.FixtureController._jump), after the rows so that a
+    # The jump rule (ctfix.runtime.control.FixtureController._jump), after the rows so that a
     # buffer overflow's second call sees the same history.
     jumped = False
     if mem.last_valid[0]:
@@ -295,7 +295,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     # Rows: the joint limits (two-sided), then the fixture's. ``pending`` lists the rows of
     # A_out held back: the fixture's deferred ones (at its end) and, past max_rows, the
     # loosest one-sided rows (largest gap; recovery pushes are never held back), exact as
-    # ctfix.control._defer_loosest.
+    # ctfix.runtime.control._defer_loosest.
     A_out, upper_out, pending = mesh.A_out, mesh.upper_out, mesh.order
     lower_l, upper_l = _limit_bounds(q, robot.q_min, robot.q_max, robot.qdot_max * dt)
     A, lower, upper = mem.A_qp, mem.lower_qp, mem.upper_qp
@@ -379,14 +379,14 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         speed = math.sqrt(dpx * dpx + dpy * dpy + dpz * dpz) / dt
         if speed > cap:
             for j in range(N_JOINTS):
-                mem.dq[j] *= cap / speed  # exact for every row dq = 0 satisfies (ctfix.control)
+                mem.dq[j] *= cap / speed  # exact for every row dq = 0 satisfies (ctfix.runtime.control)
     return OK, rows, engaged, recovering, clearance, cap, -1, status
 
 
 def compilable(robot, fixtures: list, config: ControlConfig) -> bool:
     """Whether :class:`CompiledController` can run this controller: the Mark I, one
-    :class:`~ctfix.fixtures.mesh.MeshFixtures` (any number of trees) and no other fixture,
-    and the ``numba`` solver (:mod:`ctfix.qp`; ``daqp`` and ``osqp`` run the reference)."""
+    :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures` (any number of trees) and no other fixture,
+    and the ``numba`` solver (:mod:`ctfix.runtime.qp`; ``daqp`` and ``osqp`` run the reference)."""
     return (
         config.solver == "numba"
         and type(robot) is MarkI
@@ -396,9 +396,9 @@ def compilable(robot, fixtures: list, config: ControlConfig) -> bool:
 
 
 class CompiledController(FixtureController):
-    """:class:`~ctfix.control.FixtureController` with its tick in one compiled call.
+    """:class:`~ctfix.runtime.control.FixtureController` with its tick in one compiled call.
 
-    Same parameters, attributes, switch logs and results; the QP is :mod:`ctfix.qp`.
+    Same parameters, attributes, switch logs and results; the QP is :mod:`ctfix.runtime.qp`.
 
     Raises
     ------

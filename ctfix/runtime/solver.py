@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
-from ctfix import qp
+from ctfix.runtime import qp
 
 INF = 1e30
 
@@ -173,7 +173,7 @@ class OSQPSolver:
 
 
 class NumbaSolver:
-    """:func:`ctfix.qp.solve_qp_kernel`: DAQP's dual active-set method compiled with numba.
+    """:func:`ctfix.runtime.qp.solve_qp_kernel`: DAQP's dual active-set method compiled with numba.
 
     The kernel the compiled tick can call directly. Its workspace is allocated once, and
     grown if a tick brings more than ``max_rows`` rows.
@@ -214,7 +214,7 @@ SOLVERS = {"daqp": ActiveSetSolver, "osqp": OSQPSolver, "numba": NumbaSolver}
 
 
 def make_solver(name: str, n: int, max_rows: int = 64):
-    """A solver by name: ``"daqp"`` (default, exact active set), ``"osqp"`` or ``"numba"`` (:mod:`ctfix.qp`)."""
+    """A solver by name: ``"daqp"`` (default, exact active set), ``"osqp"`` or ``"numba"`` (:mod:`ctfix.runtime.qp`)."""
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r} (known: {', '.join(SOLVERS)})")
     return SOLVERS[name](n, max_rows)

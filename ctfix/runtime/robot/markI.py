@@ -263,7 +263,7 @@ class MarkI:
         """Linear 3x5 Jacobian of the tool point ``offset_mm`` from the tip toward the wrist.
 
         The point ``tip(q) - offset_mm * tool_axis(q)``, fixed in the tool (a point of the
-        shaft, see :meth:`ctfix.fixtures.tool.ToolModel.shaft_segment`), moves at
+        shaft, see :meth:`ctfix.runtime.tool.ToolModel.shaft_segment`), moves at
         ``v_tip + w x (s - tip)``: the tip's linear rows plus
         ``offset_mm * (tool_axis x w)`` (:func:`point_jacobian_kernel`).
 

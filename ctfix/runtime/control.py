@@ -34,11 +34,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ctfix.fixtures.base import N_JOINTS, Rows, TickState
-from ctfix.fixtures.limits import JointLimits
-from ctfix.fixtures.tool import ToolModel
-from ctfix.robot.markI import MarkI
-from ctfix.solver import make_solver, quadratic_cost
+from ctfix.runtime.robot.markI import MarkI
+from ctfix.runtime.solver import make_solver, quadratic_cost
+from ctfix.runtime.tool import ToolModel
+from ctfix.runtime.virtual_fixtures.base import N_JOINTS, Rows, TickState
+from ctfix.runtime.virtual_fixtures.limits import JointLimits
 
 FREE, FIXTURE = "free", "fixture"
 # Rows whose gap exceeds this many times the tick's expected tip motion (the commanded
@@ -67,7 +67,7 @@ class ControlConfig:
     tool_radius_mm : float
         Burr radius kept clear of every fixture surface.
     shaft_radius_mm, shaft_length_mm : float
-        The shaft capsule behind the burr (:class:`~ctfix.fixtures.tool.ToolModel`):
+        The shaft capsule behind the burr (:class:`~ctfix.runtime.tool.ToolModel`):
         with a length above 0 every keep-out mesh fixture also keeps the shaft its
         radius plus the fixture's margin away; 0 (the default) guards the tip alone,
         exactly as without a shaft.
@@ -78,8 +78,8 @@ class ControlConfig:
     damping : tuple of float
         Per-joint regularisation ``E`` (mm^2 per mm^2, per rad^2).
     solver : str
-        ``"numba"`` (:mod:`ctfix.qp`, exact active set; with the Mark I and one mesh
-        fixture set :func:`~ctfix.compiled_tick.make_controller` runs the whole tick
+        ``"numba"`` (:mod:`ctfix.runtime.qp`, exact active set; with the Mark I and one mesh
+        fixture set :func:`~ctfix.runtime.tick.make_controller` runs the whole tick
         compiled), ``"daqp"`` or ``"osqp"`` (this reference controller).
     max_rows : int
         Constraint rows the solver is padded to (OSQP) and the most a tick may use.
@@ -126,7 +126,7 @@ def _defer_loosest(A, lower, upper, lazy: Rows | None, keep: int) -> tuple:
     ``upper``: recovery pushes first); defer the rest with ``lazy``.
 
     A one-sided row ``A dq <= upper`` with ``upper >= 0`` holds at ``dq = 0``, as every
-    deferred row must (:class:`~ctfix.fixtures.base.Rows`); the controller adds back any
+    deferred row must (:class:`~ctfix.runtime.virtual_fixtures.base.Rows`); the controller adds back any
     that the solution violates, so deferring is exact.
     """
     one_sided = np.isneginf(lower) & (upper >= 0.0)
@@ -228,8 +228,8 @@ class FixtureController:
     robot : MarkI
         The controller's kinematic model (may differ from the real robot).
     fixtures : list
-        Fixture objects (see :mod:`ctfix.fixtures`); joint limits are always added. An
-        object guarding several regions (:class:`~ctfix.fixtures.mesh.MeshFixtures`)
+        Fixture objects (see :mod:`ctfix.runtime.virtual_fixtures`); joint limits are always added. An
+        object guarding several regions (:class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures`)
         counts as one fixture per region in :attr:`fixture_names`, clearances and the
         switch log.
     config : ControlConfig
@@ -399,7 +399,7 @@ class FixtureController:
         this tick's points and reach for the next.
 
         Between two ticks the tip moves by at most the last tick's reach bound
-        (:meth:`~ctfix.fixtures.base.TickState.reach_mm`: the joint speed limits), the
+        (:meth:`~ctfix.runtime.virtual_fixtures.base.TickState.reach_mm`: the joint speed limits), the
         shaft's far end by the shaft's. A pose that moved farther was not reached by the
         commanded motion (a glitch, a wrong joint order, a robot that moved on its own).
         """

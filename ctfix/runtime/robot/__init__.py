@@ -1,5 +1,5 @@
 """The simulated Galen Mark I: kinematics, Jacobian, limits, admittance."""
 
-from ctfix.robot.markI import MarkI, MarkIGeometry
+from ctfix.runtime.robot.markI import MarkI, MarkIGeometry
 
 __all__ = ["MarkI", "MarkIGeometry"]
