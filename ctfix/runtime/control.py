@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -64,13 +64,13 @@ class ControlConfig:
         Tool angular speed per newton-millimetre of handle torque.
     v_max_mm_s : float
         Recovery push-out speed limit, and the speed cap at a slow zone's outer edge.
-    tool_radius_mm : float
-        Burr radius kept clear of every fixture surface.
-    shaft_radius_mm, shaft_length_mm : float
-        The shaft capsule behind the burr (:class:`~ctfix.runtime.tool.ToolModel`):
-        with a length above 0 every keep-out mesh fixture also keeps the shaft its
-        radius plus the fixture's margin away; 0 (the default) guards the tip alone,
-        exactly as without a shaft.
+    tool_radius_mm, shaft_radius_mm, shaft_length_mm : float
+        The guarded tool (:attr:`tool`): the burr kept clear of every fixture surface
+        and the shaft capsule behind it, :class:`~ctfix.runtime.tool.ToolModel`'s
+        ``burr_radius_mm``, ``shaft_radius_mm`` and ``shaft_length_mm``, checked as one
+        (:meth:`with_tool` sets all three from a model). With a shaft length above 0
+        every keep-out mesh fixture also keeps the shaft its radius plus the fixture's
+        margin away; 0 (the default) guards the tip alone, exactly as without a shaft.
     eta : float
         Fraction of the clearance the tip may close per tick.
     rotation_weight_mm_per_rad : float
@@ -103,9 +103,8 @@ class ControlConfig:
     max_recovery_mm: float = 2.0
 
     def __post_init__(self):
-        # The shaft's sizes are checked as a ToolModel's (a one-line ValueError naming the
-        # field); the burr radius is left as it was accepted before shafts.
-        ToolModel(shaft_radius_mm=self.shaft_radius_mm, shaft_length_mm=self.shaft_length_mm)
+        # The tool's sizes are checked as a ToolModel's: a one-line ValueError naming the field.
+        _ = self.tool
 
     @property
     def dt(self) -> float:
@@ -118,6 +117,15 @@ class ControlConfig:
             burr_radius_mm=self.tool_radius_mm,
             shaft_radius_mm=self.shaft_radius_mm,
             shaft_length_mm=self.shaft_length_mm,
+        )
+
+    def with_tool(self, tool: ToolModel) -> "ControlConfig":
+        """This configuration guarding ``tool`` (its burr and its shaft)."""
+        return replace(
+            self,
+            tool_radius_mm=tool.burr_radius_mm,
+            shaft_radius_mm=tool.shaft_radius_mm,
+            shaft_length_mm=tool.shaft_length_mm,
         )
 
 

@@ -17,6 +17,7 @@ from ctfix.register.transform import load_json
 from ctfix.runtime.control import ControlConfig, FixtureController
 from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.tick import make_controller
+from ctfix.runtime.tool import ToolModel
 from ctfix.runtime.virtual_fixtures.mesh import MeshFixture, fixture_refusal
 from ctfix.runtime.virtual_fixtures.set import FixtureSet, load_fixture_set
 
@@ -75,7 +76,7 @@ def controller_from_source(
     if trees is None or name not in trees:
         trees = {name: _load_tree(path)}
     fixtures = [MeshFixture(trees[name], np.asarray(T_mesh_from_robot, float), name=name)]
-    config = ControlConfig(rate_hz=rate_hz, tool_radius_mm=tool_radius_mm)
+    config = ControlConfig(rate_hz=rate_hz).with_tool(ToolModel(burr_radius_mm=tool_radius_mm))
     controller = make_controller(MarkI(), fixtures, config)
     return controller, list(controller.fixture_names), trees
 

@@ -18,6 +18,7 @@ from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
 from ctfix.runtime.control import ControlConfig
 from ctfix.runtime.solver import SOLVERS
+from ctfix.runtime.tool import ToolModel, tool_option
 from ctfix.runtime.virtual_fixtures.mesh import fixture_refusal, scale_refusal
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.run import SimConfig, simulate, write_outputs
@@ -37,15 +38,13 @@ class EvaluateConfig(Config):
     duration_s: float = option(5.0, "Simulated time, s.", ge=0.001, le=3600.0, aliases=("--duration",))
     rate_hz: float = option(1000.0, "Control rate, Hz.", ge=1.0, le=100_000.0, aliases=("--rate",))
     seed: int = option(0, "Random seed of the scenario.")
-    tool_radius_mm: float = option(0.0, "Burr radius, mm.", ge=0.0, le=20.0, aliases=("--tool-radius",))
-    shaft_length_mm: float = option(
-        0.0,
+    tool_radius_mm: float = tool_option("burr_radius_mm", "Burr radius, mm.", aliases=("--tool-radius",))
+    shaft_length_mm: float = tool_option(
+        "shaft_length_mm",
         "Guarded shaft length behind the burr, mm (0: the tip alone; a fixture set's [tool] length wins).",
-        ge=0.0,
-        le=500.0,
         aliases=("--shaft-length",),
     )
-    shaft_radius_mm: float = option(0.0, "Shaft radius, mm.", ge=0.0, le=20.0, aliases=("--shaft-radius",))
+    shaft_radius_mm: float = tool_option("shaft_radius_mm", "Shaft radius, mm.", aliases=("--shaft-radius",))
     solver: str = option(
         "numba",
         "QP solver: numba (exact active set; the compiled tick), daqp or osqp (the Python reference tick).",
@@ -75,6 +74,15 @@ class EvaluateConfig(Config):
         ticks = self.duration_s * self.rate_hz
         if ticks > MAX_TICKS:
             raise ValueError(f"duration_s x rate_hz = {ticks:,.0f} ticks, more than {MAX_TICKS:,}")
+
+    @property
+    def tool(self) -> ToolModel:
+        """The burr and shaft these options give (a fixture set's ``[tool]`` may replace them)."""
+        return ToolModel(
+            burr_radius_mm=self.tool_radius_mm,
+            shaft_radius_mm=self.shaft_radius_mm,
+            shaft_length_mm=self.shaft_length_mm,
+        )
 
 
 def load_fixture_tree(path: str | os.PathLike) -> CovarianceTree:
@@ -129,13 +137,8 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
         start_depth_mm=config.start_depth_mm,
     )
     control = ControlConfig(
-        rate_hz=config.rate_hz,
-        tool_radius_mm=config.tool_radius_mm,
-        shaft_radius_mm=config.shaft_radius_mm,
-        shaft_length_mm=config.shaft_length_mm,
-        solver=config.solver,
-        max_recovery_mm=config.max_recovery_mm,
-    )
+        rate_hz=config.rate_hz, solver=config.solver, max_recovery_mm=config.max_recovery_mm
+    ).with_tool(config.tool)
     manifest = Manifest(stage="evaluate", parameters=asdict(config))
     if config.fixtures is not None:
         structures = inputs.get("structures")
