@@ -181,10 +181,15 @@ class MarkIGeometry:
 class MarkI:
     """Forward and inverse kinematics and the 6x5 Jacobian of the Mark I.
 
+    Satisfies :class:`ctfix.runtime.robot.base.Robot`.
+
     Parameters
     ----------
     geometry : MarkIGeometry
     """
+
+    name = "markI"
+    n_joints = 5
 
     def __init__(self, geometry: MarkIGeometry = MarkIGeometry()):
         self.geometry = geometry
@@ -258,6 +263,16 @@ class MarkI:
         if not ok:
             raise ValueError("delta stage configuration outside the workspace")
         return J
+
+    def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(tip(q), tool_axis(q), jacobian(q))``, the :class:`~ctfix.runtime.robot.base.Robot` tick call.
+
+        Raises
+        ------
+        ValueError
+            Outside the delta stage's workspace.
+        """
+        return self.tip(q), self.tool_axis(q), self.jacobian(q)
 
     def point_jacobian(self, q: np.ndarray, offset_mm: float) -> np.ndarray:
         """Linear 3x5 Jacobian of the tool point ``offset_mm`` from the tip toward the wrist.
