@@ -255,7 +255,7 @@ def test_multiplane_rejects_planes_outside_the_travel_box():
     fixture = MultiPlane(points, normals, travel_box_mm=2.0)
     ctl = FixtureController(robot, [fixture])
     res = ctl.tick(q, ctl.desired_from_wrench(np.array([0.0, 0.0, -5.0, 0, 0, 0])))
-    assert res.rows == 5 + 2  # joint limits and the two planes within 2 mm
+    assert res.rows == 5 + 3 + 2  # joint limits, the tool speed limit and the two planes within 2 mm
 
 
 def test_switching_is_logged():

@@ -38,7 +38,7 @@ from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.solver import make_solver, quadratic_cost
 from ctfix.runtime.tool import ToolModel
 from ctfix.runtime.virtual_fixtures.base import N_JOINTS, Rows, TickState
-from ctfix.runtime.virtual_fixtures.limits import JointLimits
+from ctfix.runtime.virtual_fixtures.limits import JointLimits, tool_speed_rows
 
 FREE, FIXTURE = "free", "fixture"
 # Rows whose gap exceeds this many times the tick's expected tip motion (the commanded
@@ -86,6 +86,11 @@ class ControlConfig:
     max_recovery_mm : float
         Deepest past a fixture's margin the tool may be pushed back from at the recovery
         speed; deeper (on the forbidden side by more than this), the tick stops the robot.
+    max_tool_speed_mm_s : float
+        Tool speed limit per axis of the robot base frame, at the tip and at every point of
+        the shaft (:func:`~ctfix.runtime.virtual_fixtures.limits.tool_speed_rows`). It bounds
+        how far the tool can move in one tick, so the fixtures need rows only for the
+        features within that reach. At least ``v_max_mm_s``, the recovery pushes' speed.
     """
 
     rate_hz: float = 1000.0
@@ -101,10 +106,17 @@ class ControlConfig:
     solver: str = "numba"
     max_rows: int = 256
     max_recovery_mm: float = 2.0
+    max_tool_speed_mm_s: float = 100.0
 
     def __post_init__(self):
         # The tool's sizes are checked as a ToolModel's: a one-line ValueError naming the field.
         _ = self.tool
+        # A recovery push moves the tool at up to v_max: the speed limit must leave room for it.
+        if not (math.isfinite(self.max_tool_speed_mm_s) and self.max_tool_speed_mm_s >= self.v_max_mm_s):
+            raise ValueError(
+                f"max_tool_speed_mm_s must be finite and at least v_max_mm_s ({self.v_max_mm_s:g}), "
+                f"not {self.max_tool_speed_mm_s}"
+            )
 
     @property
     def dt(self) -> float:
@@ -326,6 +338,7 @@ class FixtureController:
             qdot_max=self.robot.qdot_max,
             near_mm=LAZY_REACH_FACTOR * (float(np.linalg.norm(dx_desired[:3])) + c.v_max_mm_s * c.dt) / c.eta,
             max_recovery_mm=c.max_recovery_mm,
+            tool_step_mm=c.max_tool_speed_mm_s * c.dt,
         )
         if c.shaft_length_mm > 0.0:
             state.axis = self.robot.tool_axis(q)
@@ -350,7 +363,7 @@ class FixtureController:
             self.switches.append(Switch(self.ticks, self.ticks * c.dt, self.mode, mode))
             self.mode = mode
         self._log_fixture_switches(engaged_each)
-        rows = Rows.stack([self.limits.rows(state)] + parts)
+        rows = Rows.stack([self.limits.rows(state), tool_speed_rows(state)] + parts)
         self.ticks += 1
         report = (clearance, nearest, clearances, engaged_each)
         stop = jump or next((p.stop for p in parts if p.stop is not None), None)
@@ -407,17 +420,18 @@ class FixtureController:
         this tick's points and reach for the next.
 
         Between two ticks the tip moves by at most the last tick's reach bound
-        (:meth:`~ctfix.runtime.virtual_fixtures.base.TickState.reach_mm`: the joint speed limits), the
-        shaft's far end by the shaft's. A pose that moved farther was not reached by the
+        (:meth:`~ctfix.runtime.virtual_fixtures.base.TickState.joint_reach_mm`: the joint speed
+        limits, not the tool speed limit, so a robot that lags a tick is not taken for a
+        jump), the shaft's far end by the shaft's. A pose that moved farther was not reached by the
         commanded motion (a glitch, a wrong joint order, a robot that moved on its own).
         """
         if state.qdot_max is None:
             return None
         points = [state.tip]
-        reach = [state.reach_mm()]
+        reach = [state.joint_reach_mm()]
         if state.has_shaft:
             points.append(state.tip - state.shaft_length * np.asarray(state.axis, float))
-            reach.append(state.shaft_reach_mm())
+            reach.append(state.shaft_joint_reach_mm())
         points = np.array(points)
         last, last_reach = self._last_points, self._last_reach
         self._last_points, self._last_reach = points, np.array(reach)

@@ -38,7 +38,7 @@ from ctfix.runtime.control import (
 )
 from ctfix.runtime.robot.markI import MarkI, _jacobian_kernel, _orientation_kernel, _tip_kernel
 from ctfix.runtime.solver import quadratic_cost
-from ctfix.runtime.virtual_fixtures.base import N_JOINTS, too_deep_reason
+from ctfix.runtime.virtual_fixtures.base import N_JOINTS, SQRT3, too_deep_reason
 from ctfix.runtime.virtual_fixtures.limits import _limit_bounds
 from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures, mesh_set_kernel
 
@@ -66,6 +66,7 @@ class TickParams(NamedTuple):
     shaft_length: float
     shaft_radius: float
     max_recovery: float
+    tool_step: float
     travel_box: float
     ball: bool
     max_rows: int
@@ -190,25 +191,28 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     for r in range(3):
         axis[r] = -R[r, 2]
     dt, eta = p.dt, p.eta
-    reach = _reach(Jp, robot.qdot_max, dt)
+    # The joint limits' reach bounds the jump rule; the tool speed limit's, when smaller, the rows.
+    joint_reach = _reach(Jp, robot.qdot_max, dt)
+    speed_reach = SQRT3 * p.tool_step
+    reach = min(joint_reach, speed_reach)
     half = max(p.travel_box, 1.5 * reach)
     near = LAZY_REACH_FACTOR * (math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2]) + p.v_max * dt) / eta
     pm = _to_mesh(mesh.T_mesh_from_robot, tip)
     has_shaft = p.shaft_length > 0.0
     end = tip - p.shaft_length * axis
-    shaft_reach = 0.0
+    shaft_joint_reach = 0.0
+    far = np.empty((3, J.shape[1]))
     if has_shaft:
-        far = np.empty((3, J.shape[1]))
         for j in range(J.shape[1]):
             wx, wy, wz = J[3, j], J[4, j], J[5, j]
             far[0, j] = Jp[0, j] + p.shaft_length * (axis[1] * wz - axis[2] * wy)
             far[1, j] = Jp[1, j] + p.shaft_length * (axis[2] * wx - axis[0] * wz)
             far[2, j] = Jp[2, j] + p.shaft_length * (axis[0] * wy - axis[1] * wx)
-        shaft_reach = max(reach, _reach(far, robot.qdot_max, dt))
+        shaft_joint_reach = max(joint_reach, _reach(far, robot.qdot_max, dt))
         shaft_b = _to_mesh(mesh.T_mesh_from_robot, end)
-        shaft_half, shaft_bound = max(p.travel_box, 1.5 * shaft_reach), shaft_reach / eta
+        shaft_bound = min(shaft_joint_reach, speed_reach) / eta
     else:
-        shaft_b, shaft_half, shaft_bound = pm, 0.0, 0.0
+        shaft_b, shaft_bound = pm, 0.0
     n, n_lazy, clearance, cap, recovering, stop = mesh_set_kernel(
         pm,
         half,
@@ -226,7 +230,6 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         axis,
         p.shaft_length,
         p.shaft_radius,
-        shaft_half,
         shaft_bound,
         p.max_recovery,
         mesh.params,
@@ -284,10 +287,11 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     for r in range(3):
         mem.last_points[0, r] = tip[r]
         mem.last_points[1, r] = end[r]
-    mem.last_reach[0], mem.last_reach[1] = reach, shaft_reach
+    mem.last_reach[0], mem.last_reach[1] = joint_reach, shaft_joint_reach
     mem.last_valid[0] = True
     # Rows as the reference counts them (a fixture too deep to recover from gives none).
-    m = N_JOINTS + (0 if stop >= 0 else n)
+    n_speed = 6 if has_shaft else 3
+    m = N_JOINTS + n_speed + (0 if stop >= 0 else n)
     if jumped:
         return JUMPED, m, engaged, recovering, clearance, cap, -1, 0
     if stop >= 0:
@@ -304,12 +308,18 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         for c in range(N_JOINTS):
             A[j, c] = 1.0 if j == c else 0.0
         lower[j], upper[j] = lower_l[j], upper_l[j]
+    # The tool speed limit (ctfix.runtime.virtual_fixtures.limits.tool_speed_rows): the tip's
+    # linear rows, then the shaft's far end's.
+    for r in range(n_speed):
+        for c in range(N_JOINTS):
+            A[N_JOINTS + r, c] = Jp[r, c] if r < 3 else far[r - 3, c]
+        lower[N_JOINTS + r], upper[N_JOINTS + r] = -p.tool_step, p.tool_step
     n_pending = 0
     for i in range(A_out.shape[0] - n_lazy, A_out.shape[0]):
         pending[n_pending] = i
         n_pending += 1
     held = np.zeros(n, np.bool_)
-    if N_JOINTS + n > p.max_rows:
+    if N_JOINTS + n_speed + n > p.max_rows:
         count = 0
         for i in range(n):
             if upper_out[i] >= 0.0:
@@ -328,7 +338,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
                 held[ranked[r]] = True
                 pending[n_pending] = ranked[r]
                 n_pending += 1
-    rows = N_JOINTS
+    rows = N_JOINTS + n_speed
     for i in range(n):
         if held[i]:
             continue
@@ -424,6 +434,7 @@ class CompiledController(FixtureController):
             c.shaft_length_mm,
             c.shaft_radius_mm,
             c.max_recovery_mm,
+            c.max_tool_speed_mm_s * c.dt,
             set_.travel_box_mm,
             set_.travel_ball,
             c.max_rows,
