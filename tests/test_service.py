@@ -484,6 +484,52 @@ def test_slicer_registration_is_refused_while_engaged_and_taken_while_free(regis
     assert "registrations 1 taken, 2 refused" in "".join(srv.stdout)
 
 
+def test_a_stalled_viewer_costs_the_robot_nothing(tmp_path, context, registration):
+    # A viewer that connects and never reads: the structures' POLYDATA (1.8 MB, more than
+    # loopback buffers hold) never drains, so every stream frame for it finds the last
+    # one unsent. A healthy viewer beside it reports the server's counts.
+    sphere = tmp_path / "dense_sphere.stl"
+    trimesh.creation.icosphere(subdivisions=6, radius=SPHERE_RADIUS_MM).export(str(sphere))
+    reg = save_registration(registration, tmp_path / "T_mesh_from_robot.json")
+    srv = Server(sphere, "--registration", reg, "--tool-radius", TOOL_RADIUS_MM).wait_ready()
+    stalled = socket.socket()
+    stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    stalled.connect(("127.0.0.1", srv.igtl_port))
+    viewer = igtl_client(srv.igtl_port)
+    try:
+        wait_message(viewer, "FixtureStatus", until=lambda m: json.loads(m.string)["viewers"] == 2, timeout_s=30.0)
+        push, asked = toward_sphere(registration, 5.0), []
+
+        def wrench(i, q):
+            asked.append(time.monotonic())
+            return push(i, q)
+
+        with srv.socket(context) as sock:
+            t0 = time.monotonic()
+            _, log = paced_ticks(sock, ROBOT.home(), wrench, 2000, first_seq=1)
+            t1 = time.monotonic()
+        status = status_after(viewer, 2000)
+        streamed = [t for t, n, _ in viewer.incoming_messages.log if n == "ToolTipToMesh" and t0 <= t <= t1]
+    finally:
+        viewer.stop()
+        stalled.close()
+        srv.kill()
+    # Every reply came, in order (paced_ticks checked each one's sequence number) and
+    # without waiting on the viewer: a request path that did would have stalled for
+    # good, not for the milliseconds a loaded machine takes (a liveness bound, not a
+    # speed figure; benchmarks/bench_serve.py measures the round trip with a viewer on).
+    # The stalled viewer's frames were dropped, not queued, and it stayed connected
+    # while the healthy one was streamed to throughout.
+    assert status["ticks"] == 2000 and status["bad_requests"] == 0 and status["fail_safe_stops"] == 0
+    assert np.diff(asked).max() < 0.25
+    assert status["viewers"] == 2 and status["frames_skipped"] > 0, status
+    assert streamed and streamed[-1] - streamed[0] > 0.5 * (t1 - t0), "the healthy viewer was not streamed to"
+    controller = in_process_controller(sphere, registration)
+    for q, w, reply in log:
+        res = controller.tick(q, controller.desired_from_wrench(w))
+        assert (dq_of(reply) == res.dq).all() and reply[11] == res.rows
+
+
 def test_sigterm_stops_cleanly_and_reports_what_it_served(server, context):
     with server.socket(context) as sock:  # one tick of its own, so the counts are never all zero
         exchange(sock, request(1, ROBOT.home(), np.zeros(6)))

@@ -29,6 +29,7 @@ registration is swapped in.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import math
@@ -58,6 +59,10 @@ _HEADER = struct.Struct(">H12s20sIIQQ")
 MAX_INCOMING_BODY = 1 << 20
 # Beyond the structures' meshes, how much unsent data a viewer may hold before it is dropped.
 MAX_BACKLOG = 4 << 20
+# The kernel's send buffer per viewer, fixed (Linux would grow it to 4 MB): a viewer that
+# falls behind gets the newest pose within a few seconds' worth of frames, not minutes of
+# stale ones the kernel queued, and frames are skipped here instead.
+SEND_BUFFER_BYTES = 64 << 10
 _DEVICE_NAME_BYTES = 20
 
 
@@ -66,7 +71,11 @@ class _Peer:
         self.sock = sock
         self.address = address
         self.inbox = bytearray()
-        self.outbox = bytearray()
+        # Unsent messages as views, not one growing buffer: the structures' meshes (tens
+        # of MB for a real set) are sent from the bytes packed once, never copied while
+        # this thread holds the GIL the tick loop needs.
+        self.outbox: collections.deque[memoryview] = collections.deque()
+        self.pending = 0
         self.backlog_limit = MAX_BACKLOG
 
 
@@ -170,13 +179,14 @@ class SlicerLink:
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         peer = _Peer(sock, address)
         peer.backlog_limit = MAX_BACKLOG + len(self._meshes)
         self._peers.append(peer)
         self._selector.register(sock, selectors.EVENT_READ, peer)
         self.connections += 1
         logger.info("viewer connected from %s:%s", *address[:2])
-        self._send(peer, self._registration_message() + self._meshes)
+        self._send(peer, self._registration_message(), self._meshes)
 
     def _service(self, peer: _Peer, mask: int) -> None:
         if mask & selectors.EVENT_READ:
@@ -263,7 +273,7 @@ class SlicerLink:
         frames.append(_string(FIXTURE_STATUS, json.dumps(self._status(snap))))
         data = b"".join(frames)
         for peer in list(self._peers):
-            if peer.outbox:
+            if peer.pending:
                 self.frames_skipped += 1  # still sending the last one: the newest state wins
                 continue
             self._send(peer, data)
@@ -290,6 +300,8 @@ class SlicerLink:
             "fail_safe_stops": counts.fail_safe_stops,
             "registrations_taken": counts.registrations_taken,
             "registrations_refused": counts.registrations_refused,
+            "viewers": len(self._peers),
+            "frames_skipped": self.frames_skipped,
         }
 
     def _registration_message(self) -> bytes:
@@ -297,24 +309,33 @@ class SlicerLink:
         return _transform(MESH_TO_ROBOT, T_robot_from_mesh @ RAS_FROM_LPS)
 
     # -- sending -----------------------------------------------------------------------------
-    def _send(self, peer: _Peer, data: bytes) -> None:
+    def _send(self, peer: _Peer, *messages: bytes) -> None:
         if peer not in self._peers:
             return
-        peer.outbox += data
-        if len(peer.outbox) > peer.backlog_limit:
-            self._drop(peer, f"is {len(peer.outbox)} bytes behind")
+        for data in messages:
+            if data:
+                peer.outbox.append(memoryview(data))
+                peer.pending += len(data)
+        if peer.pending > peer.backlog_limit:
+            self._drop(peer, f"is {peer.pending} bytes behind")
             return
         self._flush(peer)
 
     def _flush(self, peer: _Peer) -> None:
-        try:
-            sent = peer.sock.send(peer.outbox)
-        except BlockingIOError:
-            sent = 0
-        except OSError as exc:
-            self._drop(peer, str(exc))
-            return
-        del peer.outbox[:sent]
+        while peer.outbox:
+            head = peer.outbox[0]
+            try:
+                sent = peer.sock.send(head)
+            except BlockingIOError:
+                break
+            except OSError as exc:
+                self._drop(peer, str(exc))
+                return
+            peer.pending -= sent
+            if sent < len(head):
+                peer.outbox[0] = head[sent:]
+                break
+            peer.outbox.popleft()
         events = selectors.EVENT_READ | (selectors.EVENT_WRITE if peer.outbox else 0)
         self._selector.modify(peer.sock, events, peer)
 

@@ -51,8 +51,15 @@ REQUEST_SIZE = REQUEST.size
 REPLY_SIZE = REPLY.size
 assert REQUEST_SIZE == 108 and REPLY_SIZE == 76  # the documented sizes; a C struct must match
 
-# Enough of the header to echo the sequence number once the layout is known to be ours.
-_HEADER = struct.Struct("<4sHHI")
+# The pieces the server packs and unpacks in place: both headers (enough of a request's
+# to echo its sequence number once the layout is known to be ours), a request's numbers
+# (dt, q, wrench, from offset 12) and a reply's fields after dq (from offset 52).
+HEADER = struct.Struct("<4sHHI")
+REQUEST_VALUES = struct.Struct("<12d")
+VALUES_OFFSET = HEADER.size
+REPLY_TAIL = struct.Struct("<diid")
+TAIL_OFFSET = VALUES_OFFSET + 8 * N_JOINTS
+assert HEADER.size + REQUEST_VALUES.size == REQUEST_SIZE and TAIL_OFFSET + REPLY_TAIL.size == REPLY_SIZE
 
 
 class Status(IntEnum):
@@ -130,7 +137,7 @@ def decode_request(data: bytes) -> Request:
     """
     if len(data) != REQUEST_SIZE:
         raise BadRequest(f"request is {len(data)} bytes, not {REQUEST_SIZE}")
-    magic, version, kind, seq = _HEADER.unpack_from(data)
+    magic, version, kind, seq = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise BadRequest(f"magic {magic!r} is not {MAGIC!r}")
     if version != VERSION:
@@ -160,6 +167,20 @@ def encode_reply(
 def bad_request_reply(seq: int = 0) -> bytes:
     """The reply to a refused request: status 4, ``dq = 0``, clearance ``nan``."""
     return encode_reply(Status.BAD_REQUEST, seq, np.zeros(N_JOINTS), math.nan)
+
+
+def message_buffer(size: int) -> np.ndarray:
+    """A zeroed ``size``-byte message buffer (uint8) whose float64 fields are aligned.
+
+    Both messages put their float64 fields at offsets 12 + 8k; this buffer starts 4 bytes
+    past an 8-byte boundary, so ``buffer[12:12 + 8 * n].view(numpy.float64)`` is an
+    aligned, contiguous float64 array: the type a compiled kernel is specialised for, and
+    the same for every buffer. ZeroMQ receives into it and sends from it
+    (:meth:`zmq.Socket.recv_into`, :meth:`zmq.Socket.send`).
+    """
+    block = np.zeros(size + 8, np.uint8)
+    start = -(block.ctypes.data + VALUES_OFFSET) % 8
+    return block[start : start + size]
 
 
 def decode_reply(data: bytes) -> Reply:

@@ -6,6 +6,16 @@ to a reply; it also swaps the registration when asked (:meth:`TickService.replac
 :class:`RobotEndpoint` is the transport: it binds the REP socket and answers every message
 it receives, bounded in count and time.
 
+The request path (receive, unpack, one tick, pack, send) works in place: ZeroMQ receives
+into the service's preallocated request buffer, whose ``q`` and wrench are aligned float64
+views the controller reads directly; the admittance is computed into a preallocated
+array; the reply is packed into a preallocated buffer that ZeroMQ sends from. Per request
+the service builds no numpy array, message or record of its own and formats no log line
+(only events are logged: pauses, refusals, fail-safe stops). What observers see of the
+latest tick (:attr:`TickService.snapshot`, read by the Slicer link's thread) is written
+into preallocated fields under a sequence counter (:class:`LatestTick`), never behind a
+lock the tick loop could wait on.
+
 Choices (docs/service.md explains them to a robot programmer):
 
 - **dt**: each request's ``dt`` is honoured. When it differs from the dt the controller
@@ -22,6 +32,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -35,12 +46,21 @@ from ctfix.runtime.control import FIXTURE, FREE, FixtureController
 from ctfix.runtime.tick import make_controller
 from ctfix.service.protocol import (
     DEFAULT_ROBOT_ADDRESS,
+    HEADER,
+    KIND_TICK,
+    MAGIC,
+    N_JOINTS,
+    REPLY_SIZE,
+    REPLY_TAIL,
+    REQUEST_SIZE,
+    REQUEST_VALUES,
+    TAIL_OFFSET,
+    VALUES_OFFSET,
+    VERSION,
     BadRequest,
-    Request,
     Status,
-    bad_request_reply,
     decode_request,
-    encode_reply,
+    message_buffer,
 )
 from ctfix.service.source import registration_problem, rigid
 
@@ -59,7 +79,12 @@ MAX_TORQUE_NMM = 1.0e5
 # A registration this close to the current one (any entry, mm or rotation) is the same
 # one come back through OpenIGTLink's float32.
 UNCHANGED_TOLERANCE = 1e-4
-_LOGGED_BAD = 20  # bad requests logged one by one; after that every 1000th
+_LOGGED = 20  # bad requests and fail-safe stops logged one by one; after that every 1000th
+# While the endpoint serves, another thread holding the GIL (the Slicer link packing a
+# frame, a registration being rebuilt) is asked to hand it over after this long, not
+# after CPython's default 5 ms: a reply waits at most about this for any other thread.
+SWITCH_INTERVAL_S = 1e-4
+_SMALLEST_DT_S = 5e-324  # dt must be > 0: the smallest positive double is the inclusive bound
 
 
 @dataclass
@@ -78,8 +103,8 @@ class ServiceCounts:
 
 @dataclass(frozen=True)
 class Snapshot:
-    """The latest served tick, for observers in other threads (published whole, so a
-    reader never sees half of one tick and half of the next).
+    """The latest served tick, as an observer in another thread reads it
+    (:meth:`LatestTick.read`: whole, never half of one tick and half of the next).
 
     Attributes
     ----------
@@ -119,6 +144,73 @@ class Snapshot:
     T_mesh_from_robot: np.ndarray
 
 
+class LatestTick:
+    """The newest served tick, handed from the tick loop to other threads without a lock
+    and without allocating (a sequence lock).
+
+    The writer bumps :attr:`version` to an odd number, overwrites the preallocated
+    fields and bumps it to even again; a reader copies the fields and keeps the copy
+    only when the version was even and unchanged across it. A reader never makes the
+    writer wait, and a slow reader only ever sees the newest tick: there is no queue.
+
+    Parameters
+    ----------
+    n_fixtures : int
+        Fixtures whose engagement is recorded.
+    """
+
+    # numbers[]: seq, time_s, status, fixture mode (1) or free (0), clearance_mm, nearest, ticks_since_reset
+    def __init__(self, n_fixtures: int):
+        self.version = 0
+        self.numbers = np.zeros(7)
+        self.numbers[4], self.numbers[5] = math.inf, -1.0
+        self.q = np.zeros(N_JOINTS)
+        self.engaged = np.zeros(n_fixtures, bool)
+        self.reason = "no tick yet"
+        self.served = False
+
+    def write(self, seq, time_s, q, status, result, ticks_since_reset) -> None:
+        """Publish a tick: ``q`` (5,) array, ``result`` its
+        :class:`~ctfix.runtime.control.TickResult`."""
+        self.version += 1
+        n = self.numbers
+        n[0], n[1], n[2], n[3] = seq, time_s, status, result.mode == FIXTURE
+        n[4], n[5], n[6] = result.clearance_mm, result.nearest_fixture, ticks_since_reset
+        np.copyto(self.q, q)
+        if result.engaged is None:
+            self.engaged.fill(False)
+        else:
+            np.copyto(self.engaged, result.engaged)
+        self.reason = result.status
+        self.served = True
+        self.version += 1
+
+    def read(self, T_mesh_from_robot: np.ndarray) -> Snapshot:
+        """A consistent copy, as a :class:`Snapshot` with this registration."""
+        while True:
+            version = self.version
+            if version % 2 == 0:
+                numbers, q, engaged = self.numbers.tolist(), self.q.copy(), self.engaged.copy()
+                reason, served = self.reason, self.served
+                if self.version == version:
+                    break
+            time.sleep(0)  # a write is under way in the tick loop's thread: let it finish
+        seq, time_s, status, fixture, clearance, nearest, since_reset = numbers
+        return Snapshot(
+            int(seq),
+            time_s,
+            q if served else None,
+            Status(int(status)),
+            FIXTURE if fixture else FREE,
+            clearance,
+            int(nearest),
+            tuple(np.flatnonzero(engaged).tolist()),
+            reason,
+            int(since_reset),
+            T_mesh_from_robot,
+        )
+
+
 class TickService:
     """Turns tick requests into replies with a :class:`FixtureController`.
 
@@ -137,6 +229,17 @@ class TickService:
         A pause longer than this resets the controller.
     clock : callable
         Monotonic time in seconds (tests pass their own).
+
+    Attributes
+    ----------
+    request_buffer : numpy.ndarray
+        The request message buffer (uint8, :data:`~ctfix.service.protocol.REQUEST_SIZE`)
+        that :meth:`handle_into` reads; receive into it.
+    reply_buffer : numpy.ndarray
+        The reply message buffer (uint8, :data:`~ctfix.service.protocol.REPLY_SIZE`)
+        that :meth:`handle_into` and :meth:`refuse` write; send it.
+    latest : LatestTick
+        The newest served tick, for other threads (:attr:`snapshot` reads it).
     """
 
     def __init__(
@@ -149,8 +252,11 @@ class TickService:
     ):
         self.robot = controller.robot
         self.config = controller.config
-        self._q_lo = (self.robot.q_min - Q_TOLERANCE).tolist()
-        self._q_hi = (self.robot.q_max + Q_TOLERANCE).tolist()
+        # Bounds of a request's numbers (dt, q, wrench), inclusive; NaN fails every one.
+        q_lo, q_hi = (self.robot.q_min - Q_TOLERANCE).tolist(), (self.robot.q_max + Q_TOLERANCE).tolist()
+        wrench_max = [MAX_FORCE_N] * 3 + [MAX_TORQUE_NMM] * 3
+        self._lo = (_SMALLEST_DT_S, *q_lo, *(-v for v in wrench_max))
+        self._hi = (DT_MAX_S, *q_hi, *wrench_max)
         self.fixture_names = list(controller.fixture_names)
         self.counts = ServiceCounts()
         self.gap_s = gap_s
@@ -161,11 +267,21 @@ class TickService:
         self._fixtures = list(controller.fixtures)
         self._dt_s = self.config.dt
         self._last_tick_s: float | None = None
-        self._engaged_before = False
+        self.request_buffer = message_buffer(REQUEST_SIZE)
+        values = self.request_buffer[VALUES_OFFSET:].view(np.float64)
+        self._q, self._wrench = values[1 : 1 + N_JOINTS], values[1 + N_JOINTS :]
+        self.reply_buffer = message_buffer(REPLY_SIZE)
+        self._reply_dq = self.reply_buffer[VALUES_OFFSET:TAIL_OFFSET].view(np.float64)
+        self._dx = np.zeros(6)
+        self._gains = np.zeros(6)
         self.controller = self._fresh_controller()
-        self.snapshot = Snapshot(
-            0, clock(), None, Status.FREE, FREE, math.inf, -1, (), "no tick yet", 0, np.array(T_mesh_from_robot, float)
-        )
+        self.latest = LatestTick(len(self.fixture_names))
+        self._T_mesh_from_robot = np.array(T_mesh_from_robot, float)
+
+    @property
+    def snapshot(self) -> Snapshot:
+        """The latest served tick (a consistent copy; safe from any thread)."""
+        return self.latest.read(self._T_mesh_from_robot)
 
     def warm_up(self) -> float:
         """Run one throwaway tick at the robot's home pose, so the first real tick does not
@@ -175,109 +291,123 @@ class TickService:
         return time.perf_counter() - t0
 
     # -- requests --------------------------------------------------------------------------
-    def handle(self, data: bytes) -> bytes:
-        """Answer one request message with one reply message (never raises on bad input)."""
-        try:
-            request = decode_request(data)
-            self._check(request)
-        except BadRequest as exc:
-            return self.refuse(exc.reason, exc.seq)
+    def handle_into(self, nbytes: int) -> None:
+        """Answer the request in :attr:`request_buffer` (a message of ``nbytes`` bytes,
+        more than the buffer holds when it was truncated) with a reply in
+        :attr:`reply_buffer` (never raises on bad input)."""
+        if nbytes != REQUEST_SIZE:
+            return self.refuse(f"request is {nbytes} bytes, not {REQUEST_SIZE}")
+        magic, version, kind, seq = HEADER.unpack_from(self.request_buffer)
+        if magic != MAGIC or version != VERSION or kind != KIND_TICK:
+            return self._refuse_request()
+        for value, lo, hi in zip(REQUEST_VALUES.unpack_from(self.request_buffer, VALUES_OFFSET), self._lo, self._hi):
+            if not lo <= value <= hi:
+                return self._refuse_request()
         with self._lock:
-            return self._serve(request)
+            self._serve(seq)
 
-    def refuse(self, reason: str, seq: int = 0) -> bytes:
-        """Count and log a bad request; its reply (status 4, ``dq = 0``)."""
+    def handle(self, data: bytes) -> bytes:
+        """Answer one request message with one reply message (never raises on bad input):
+        :meth:`handle_into` on a copy of ``data``."""
+        size = min(len(data), REQUEST_SIZE)
+        self.request_buffer[:size] = np.frombuffer(data, np.uint8, size)
+        self.handle_into(len(data))
+        return self.reply_buffer.tobytes()
+
+    def refuse(self, reason: str, seq: int = 0) -> None:
+        """Count and log a bad request; write its reply (status 4, ``dq = 0``, clearance
+        ``nan``) into :attr:`reply_buffer`."""
         self.counts.bad_requests += 1
         n = self.counts.bad_requests
-        if n <= _LOGGED_BAD or n % 1000 == 0:
-            more = " (from now on every 1000th is logged)" if n == _LOGGED_BAD else ""
+        if n <= _LOGGED or n % 1000 == 0:
+            more = " (from now on every 1000th is logged)" if n == _LOGGED else ""
             logger.warning("bad request %d (seq %d): %s%s", n, seq, reason, more)
-        return bad_request_reply(seq)
+        HEADER.pack_into(self.reply_buffer, 0, MAGIC, VERSION, Status.BAD_REQUEST, seq)
+        self._reply_dq.fill(0.0)
+        REPLY_TAIL.pack_into(self.reply_buffer, TAIL_OFFSET, math.nan, -1, 0, 0.0)
 
-    def _check(self, r: Request) -> None:
-        # On Python floats: on a 1 kHz tick after a sleep, each small numpy call costs
-        # microseconds of cold caches, and these are a dozen comparisons.
-        if not 0.0 < r.dt_s <= DT_MAX_S:
-            raise BadRequest(f"dt {r.dt_s:g} s is outside (0, {DT_MAX_S:g}]", r.seq)
-        for j, (v, lo, hi) in enumerate(zip(r.q.tolist(), self._q_lo, self._q_hi)):
-            if not lo <= v <= hi:
-                raise BadRequest(
-                    f"q[{j}] = {v:g} is outside the joint limits [{self.robot.q_min[j]:g}, "
-                    f"{self.robot.q_max[j]:g}] by more than {Q_TOLERANCE[j]:g}",
-                    r.seq,
-                )
-        w = r.wrench.tolist()
-        if max(map(abs, w[:3])) > MAX_FORCE_N or max(map(abs, w[3:])) > MAX_TORQUE_NMM:
-            raise BadRequest(
-                f"wrench {[round(v, 3) for v in w]} exceeds {MAX_FORCE_N:g} N or {MAX_TORQUE_NMM:g} N mm", r.seq
+    def _refuse_request(self) -> None:
+        """Refuse the request in the buffer, saying why (off the hot path: it may allocate)."""
+        try:
+            request = decode_request(self.request_buffer.tobytes())
+        except BadRequest as exc:
+            return self.refuse(exc.reason, exc.seq)
+        values = (request.dt_s, *request.q.tolist(), *request.wrench.tolist())
+        j = next(i for i, (v, lo, hi) in enumerate(zip(values, self._lo, self._hi)) if not lo <= v <= hi)
+        if j == 0:
+            why = f"dt {request.dt_s:g} s is outside (0, {DT_MAX_S:g}]"
+        elif j <= N_JOINTS:
+            k = j - 1
+            why = (
+                f"q[{k}] = {values[j]:g} is outside the joint limits [{self.robot.q_min[k]:g}, "
+                f"{self.robot.q_max[k]:g}] by more than {Q_TOLERANCE[k]:g}"
             )
+        else:
+            wrench = [round(v, 3) for v in values[1 + N_JOINTS :]]
+            why = f"wrench {wrench} exceeds {MAX_FORCE_N:g} N or {MAX_TORQUE_NMM:g} N mm"
+        self.refuse(why, request.seq)
 
-    def _serve(self, r: Request) -> bytes:
+    def _serve(self, seq: int) -> None:
         now = self.clock()
+        dt_s = REQUEST_VALUES.unpack_from(self.request_buffer, VALUES_OFFSET)[0]
         if self._last_tick_s is not None and now - self._last_tick_s > self.gap_s:
             self.counts.gaps += 1
             logger.info(
                 "no tick for %.0f ms (> %.0f ms): seq %d starts from a clean controller",
                 1e3 * (now - self._last_tick_s),
                 1e3 * self.gap_s,
-                r.seq,
+                seq,
             )
             self.controller = self._fresh_controller()
-        if r.dt_s != self._dt_s:
+        if dt_s != self._dt_s:
             self.counts.dt_changes += 1
-            logger.debug("dt %.6g s -> %.6g s: controller rebuilt for it", self._dt_s, r.dt_s)
-            self._dt_s = r.dt_s
+            logger.debug("dt %.6g s -> %.6g s: controller rebuilt for it", self._dt_s, dt_s)
+            self._dt_s = dt_s
             self.controller = self._fresh_controller()
-        c = self.controller
-        result = c.tick(r.q, c.desired_from_wrench(r.wrench))
+        # The controller's admittance (FixtureController.desired_from_wrench), computed in
+        # place in the same order of operations: dt * (gain * wrench), bit for bit.
+        np.multiply(self._wrench, self._gains, out=self._dx)
+        np.multiply(self._dx, self._tick_dt_s, out=self._dx)
+        result = self.controller.tick(self._q, self._dx)
         if result.fail_safe:
             status = Status.FAIL_SAFE
             self.counts.fail_safe_stops += 1
-            logger.warning("seq %d: fail-safe stop: %s", r.seq, result.status)
+            n = self.counts.fail_safe_stops
+            if n <= _LOGGED or n % 1000 == 0:
+                logger.warning("seq %d: fail-safe stop %d: %s", seq, n, result.status)
         elif result.recovering:
             status = Status.RECOVERING
         elif result.mode == FIXTURE:
             status = Status.ENGAGED
         else:
             status = Status.FREE
-        engaged = () if result.engaged is None else tuple(np.flatnonzero(result.engaged).tolist())
-        if bool(engaged) != self._engaged_before:
-            self._engaged_before = bool(engaged)
-            logger.debug("seq %d: %s", r.seq, "fixture engaged" if engaged else "free")
         self.counts.ticks += 1
         self._since_reset += 1
         done = self.clock()
-        if done - now > r.dt_s:
+        if done - now > dt_s:
             self.counts.deadline_misses += 1
         self._last_tick_s = done
-        self.snapshot = Snapshot(
-            r.seq,
-            done,
-            r.q,
-            status,
-            result.mode,
-            result.clearance_mm,
-            result.nearest_fixture,
-            engaged,
-            result.status,
-            self._since_reset,
-            self.snapshot.T_mesh_from_robot,
-        )
-        return encode_reply(
-            status,
-            r.seq,
-            result.dq,
+        HEADER.pack_into(self.reply_buffer, 0, MAGIC, VERSION, status, seq)
+        np.copyto(self._reply_dq, result.dq)
+        REPLY_TAIL.pack_into(
+            self.reply_buffer,
+            TAIL_OFFSET,
             result.clearance_mm,
             result.nearest_fixture,
             result.rows,
             result.elapsed_s * 1e6,
         )
+        self.latest.write(seq, done, self._q, status, result, self._since_reset)
 
     def _fresh_controller(self) -> FixtureController:
         """A controller with no history, for the current fixtures and dt."""
         self._since_reset = 0
         config = self.config if self._dt_s == self.config.dt else replace(self.config, rate_hz=1.0 / self._dt_s)
-        return make_controller(self.robot, self._fixtures, config)
+        controller = make_controller(self.robot, self._fixtures, config)
+        self._tick_dt_s = config.dt
+        self._gains[:3] = config.admittance_mm_s_per_n
+        self._gains[3:] = config.admittance_rad_s_per_nmm
+        return controller
 
     # -- registration ----------------------------------------------------------------------
     def replace_registration(self, T_mesh_from_robot: np.ndarray) -> tuple[bool, str]:
@@ -320,7 +450,7 @@ class TickService:
                 return self._registration_refused(problem)
             self._fixtures = fixtures
             self.controller = self._fresh_controller()
-            self.snapshot = replace(snap, T_mesh_from_robot=T)
+            self._T_mesh_from_robot = T
             self.counts.registrations_taken += 1
         logger.info("registration replaced (translation %s mm)", np.round(T[:3, 3], 3).tolist())
         return True, "registration taken"
@@ -413,19 +543,29 @@ class RobotEndpoint:
         deadline = math.inf if duration_s is None else time.monotonic() + duration_s
         limit = math.inf if max_requests is None else max_requests
         answered = 0
-        sock = self._socket
+        sock, service = self._socket, self.service
+        request, reply = service.request_buffer, service.reply_buffer
         sock.rcvtimeo = poll_ms  # a receive timeout costs less per request than a poll before it
-        while answered < limit and not stop.is_set() and time.monotonic() < deadline:
-            try:
-                frames = sock.recv_multipart()
-            except zmq.Again:
-                continue
-            if len(frames) == 1:
-                reply = self.service.handle(frames[0])
-            else:
-                reply = self.service.refuse(f"{len(frames)}-part message, not one {len(frames[0])}-byte frame")
-            sock.send(reply)
-            answered += 1
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        try:
+            while answered < limit and not stop.is_set() and time.monotonic() < deadline:
+                try:
+                    nbytes = sock.recv_into(request)
+                except zmq.Again:
+                    continue
+                if sock.get(zmq.RCVMORE):
+                    parts = 1
+                    while sock.get(zmq.RCVMORE):
+                        sock.recv()
+                        parts += 1
+                    service.refuse(f"{parts}-part message, not one {REQUEST_SIZE}-byte frame")
+                else:
+                    service.handle_into(nbytes)
+                sock.send(reply)
+                answered += 1
+        finally:
+            sys.setswitchinterval(interval)
         self.answered += answered
         return answered
 
