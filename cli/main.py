@@ -525,7 +525,7 @@ def batch(
         raise typer.Exit(1)
 
 
-app.command()(serve)
+deferred_command(app, config="ctfix.service.config:ServeConfig")(serve)
 
 
 def main() -> None:

@@ -557,11 +557,38 @@ def test_startup_problems_are_one_line_errors(tmp_path, sphere_path, registratio
         busy.listen(1)
         address = f"tcp://127.0.0.1:{busy.getsockname()[1]}"
         cases.append(((sphere_path, "--robot", address, "--igtl-port", "0"), f"{address}: cannot bind"))
+        cases += [  # refused by ServeConfig before anything is loaded
+            ((sphere_path, "--duration", "1e300"), "--duration-s = 1e+300 is outside 0.0..1000000.0"),
+            ((sphere_path, "--tool-radius", "25"), "--tool-radius-mm = 25.0 is outside 0.0..20.0"),
+            ((sphere_path, "--robot", "udp://127.0.0.1:5555"), "not a ZeroMQ address"),
+            ((sphere_path, "--robot", "tcp://127.0.0.1:70000"), "port '70000' is not 1..65535"),
+            ((sphere_path, "--igtl-port", "70000"), "--igtl-port = 70000 is outside"),
+            ((sphere_path, "--max-ticks", "0"), "--max-ticks = 0 is outside"),
+        ]
         procs = [run_cli("serve", *a) for a, _ in cases]
     for proc, (_, expected) in zip(procs, cases):
         err = proc.stderr
         assert proc.returncode != 0
         assert len(err.strip().splitlines()) == 1 and err.startswith("ctfix: error: ") and expected in err, err
+
+
+def test_print_config_gives_the_serve_table_its_options_and_a_file_read_the_same(tmp_path, sphere_path):
+    import tomllib
+
+    from ctfix.config import from_table
+    from ctfix.errors import InputError
+    from ctfix.service.config import ServeConfig
+
+    proc = run_cli("serve", sphere_path, "--tool-radius", "1.5", "--rate", "500", "--duration", "60", "--print-config")
+    assert proc.returncode == 0, proc.stderr
+    table = tomllib.loads(proc.stdout)["serve"]
+    config = from_table(ServeConfig, table)
+    assert config == ServeConfig(tool_radius_mm=1.5, rate_hz=500.0, duration_s=60.0)
+    assert config.robot == "tcp://127.0.0.1:5555" and config.igtl_port == 18944
+    with pytest.raises(InputError, match="serve.duration_s = 1e\\+300 is outside"):
+        from_table(ServeConfig, {"duration_s": 1e300}, tmp_path / "serve.toml", "serve")
+    with pytest.raises(InputError, match="unknown key serve.tool_radius"):
+        from_table(ServeConfig, {"tool_radius": 1.0}, tmp_path / "serve.toml", "serve")
 
 
 def test_the_protocol_module_packs_the_documented_offsets():

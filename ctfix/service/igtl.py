@@ -43,11 +43,11 @@ import numpy as np
 import pyigtl
 from pyigtl.messages import CRC64, MessageBase
 
+from ctfix.service.protocol import DEFAULT_IGTL_PORT
 from ctfix.service.server import TickService
 
 logger = logging.getLogger("ctfix.service.igtl")
 
-DEFAULT_IGTL_PORT = 18944
 TOOL_TIP_TO_MESH = "ToolTipToMesh"
 MESH_TO_ROBOT = "MeshToRobot"
 FIXTURE_STATUS = "FixtureStatus"

@@ -40,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 DEFAULT_ROBOT_ADDRESS = "tcp://127.0.0.1:5555"  # loopback: other hosts only when told
+DEFAULT_IGTL_PORT = 18944  # OpenIGTLink's customary port, Slicer's OpenIGTLinkIF default
 MAGIC = b"CTFX"
 VERSION = 1
 KIND_TICK = 1
