@@ -407,6 +407,16 @@ def register(
             + (f", FRE {m['fre_mm']:.3f} mm" if m["fre_mm"] is not None else "")
             + f"; outputs in {outdir}"
         )
+    quantiles = m.get("tre_quantiles_mm")
+    if quantiles and not as_json:
+        for i, q in enumerate(quantiles.get("targets", [])):
+            out_console.print(f"  target {i + 1}: TRE 95 % {q['p95']:.3f} mm, 99 % {q['p99']:.3f} mm", markup=False)
+        for name, q in quantiles.get("structures", {}).items():
+            out_console.print(
+                f"  {name}: largest TRE on its surface 95 % {q['p95_max']:.3f} mm, 99 % {q['p99_max']:.3f} mm",
+                markup=False,
+            )
+        out_console.print(f"  (from the registration's covariance: {quantiles['method']})", markup=False)
     if not m["passed"]:
         err_console.print(
             f"ctfix: warning: registration failed: {'; '.join(m['reasons'])} (kept: --allow-poor)", markup=False

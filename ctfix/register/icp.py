@@ -65,7 +65,9 @@ class ICPResult:
     weights: np.ndarray
 
 
-def _robust_weights(r: np.ndarray, params: ICPParams) -> np.ndarray:
+def robust_weights(r: np.ndarray, params: ICPParams) -> np.ndarray:
+    """Tukey biweights of signed residuals ``r`` (mm), scale ``1.4826 MAD`` floored at
+    ``params.min_scale_mm``."""
     scale = max(1.4826 * float(np.median(np.abs(r))), params.min_scale_mm)
     u = r / (params.tukey_c * scale)
     return np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
@@ -108,7 +110,7 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
     for it in range(1, params.max_iterations + 1):
         x = apply_transform(T, points)
         c, n, r = signed_residuals(tree, x, warm)
-        w = _robust_weights(r, params)
+        w = robust_weights(r, params)
         if w.sum() < 3:
             break
         cost = float(w @ r**2)
@@ -164,4 +166,4 @@ def icp(tree: CovarianceTree, points: np.ndarray, T_init: np.ndarray, params: IC
     # settled too: the verdict's residual checks judge the rest.
     converged = converged or moved < SETTLED_MM
     _, _, r = signed_residuals(tree, apply_transform(T, points), warm)
-    return ICPResult(T, it, converged, r, _robust_weights(r, params))
+    return ICPResult(T, it, converged, r, robust_weights(r, params))

@@ -20,9 +20,10 @@ from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.mesh import apply_transform
 from ctfix.register.global_start import candidates, robust_score
-from ctfix.register.icp import ICPParams, ICPResult, icp, signed_residuals
+from ctfix.register.icp import ICPParams, ICPResult, icp, robust_weights, signed_residuals
 from ctfix.register.paired import check_fiducials, fle_from_fre, fre, paired_point, predicted_tre
-from ctfix.register.transform import from_rt, rotation_about, rotation_angle_deg
+from ctfix.register.transform import covariance_record, from_rt, rotation_about, rotation_angle_deg
+from ctfix.register.uncertainty import fuse_registrations, icp_covariance, paired_covariance
 
 METHODS = ("auto", "fiducials", "icp", "kiss-icp")
 # The steps :func:`register` reports to its ``progress`` callback.
@@ -77,6 +78,18 @@ class Registration:
     fre_mm: float | None = None
     predicted_tre_mm: list | None = None
     timings_s: dict = field(default_factory=dict)
+    # The 6x6 error covariance (ctfix.register.uncertainty), about ``about_mm``; None when
+    # too few points carry weight to estimate it (a failed registration).
+    covariance: np.ndarray | None = None
+    about_mm: np.ndarray | None = None
+    covariance_method: str | None = None
+    covariance_details: dict = field(default_factory=dict)
+
+    def covariance_record(self) -> dict | None:
+        """The ``"covariance"`` entry of ``T_mesh_from_points.json``, or None."""
+        if self.covariance is None:
+            return None
+        return covariance_record(self.covariance, self.about_mm, self.covariance_method)
 
     def summary(self) -> dict:
         return {
@@ -92,6 +105,8 @@ class Registration:
             "predicted_tre_mm": self.predicted_tre_mm,
             "timings_s": self.timings_s,
             "T_mesh_from_points": self.T_mesh_from_points.tolist(),
+            "covariance": self.covariance_record(),
+            "covariance_details": self.covariance_details,
         }
 
 
@@ -333,6 +348,7 @@ def register(
     timings: dict = {}
     T0 = np.eye(4) if T_init is None else np.asarray(T_init, float)
     fre_mm = tre_pred = None
+    fiducial_part = T_fiducials = None
     used = method
     have_fiducials = fiducials_mesh is not None and fiducials_points is not None
     if method == "fiducials" and not have_fiducials:
@@ -347,10 +363,12 @@ def register(
         fp = np.array([fiducials_points[k] for k in labels])
         check_fiducials(fm, "mesh fiducials")
         check_fiducials(fp, "point fiducials")
-        T0 = paired_point(fm, fp)
+        T0 = T_fiducials = paired_point(fm, fp)
         fre_mm = fre(fm, fp, T0)
+        fle_mm = fle_from_fre(fre_mm, len(labels))
         if targets_mesh is not None and len(labels) > 2:
-            tre_pred = predicted_tre(fm, targets_mesh, fle_from_fre(fre_mm, len(labels))).tolist()
+            tre_pred = predicted_tre(fm, targets_mesh, fle_mm).tolist()
+        fiducial_part = paired_covariance(fm, fle_mm)
         used = "fiducials+icp"
     timings["initial_s"] = time.perf_counter() - t0
 
@@ -382,8 +400,24 @@ def register(
         timings["global_s"] = time.perf_counter() - t0
         used = ("icp+restarts+global-check" if restarted else "icp+global-check") if quick else "global+icp"
         r, inlier, frac, rms, reasons = _verdict(tree, points, result.T, verdict, result.converged, ambiguous_with)
+    t0 = time.perf_counter()
+    covariance = about = cov_method = None
+    details: dict = {}
+    weights = robust_weights(r, icp_params)
+    T = result.T
+    if (weights > 0).sum() >= 7:
+        covariance, about, details = icp_covariance(tree, points, T, weights)
+        cov_method = "surface point-to-plane"
+        if fiducial_part is not None:
+            # ICP alone ignores the fiducials: fusing both estimates is what earns their
+            # summed information (along a direction the surface leaves loose, ICP stays
+            # wherever it stalled, however well the fiducials fix it).
+            T, covariance, about = fuse_registrations(T, (covariance, about), T_fiducials, fiducial_part)
+            cov_method = "paired fiducials + surface point-to-plane"
+            r, inlier, frac, rms, reasons = _verdict(tree, points, T, verdict, result.converged, ambiguous_with)
+    timings["covariance_s"] = time.perf_counter() - t0
     return Registration(
-        result.T,
+        T,
         used,
         not reasons,
         reasons,
@@ -397,4 +431,8 @@ def register(
         fre_mm,
         tre_pred,
         timings,
+        covariance,
+        about,
+        cov_method,
+        details,
     )

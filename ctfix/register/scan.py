@@ -1,7 +1,8 @@
 """Simulated digitizer and surface scans of a mesh, with ground truth.
 
 Points are sampled area-uniformly on the faces of the mesh a probe can reach (all of
-them, or the cranial cap: upward faces in the top part), given isotropic Gaussian noise
+them; the cranial cap: upward faces in the top part; the left half; or a lateral patch
+around the leftmost point, partial coverages that leave some motions weakly constrained), given isotropic Gaussian noise
 whose 3D RMS is ``noise_mm`` (a digitizer's accuracy figure; per axis it is
 ``noise_mm / sqrt(3)``), a fraction replaced by outliers 5-30 mm off the surface, and
 expressed in a phantom frame related to the mesh frame by a known rigid
@@ -26,7 +27,10 @@ from ctfix.process import open3d
 from ctfix.register.io import write_fiducials_csv, write_ply
 from ctfix.register.transform import from_rt, rotation_about, save_json
 
-REGIONS = ("cap", "all")
+REGIONS = ("cap", "all", "half", "lateral")
+# The lateral patch: faces within this distance of the mesh's most lateral (+x, left) point,
+# about what a mastoidectomy's exposure lets a probe reach.
+LATERAL_PATCH_MM = 35.0
 
 
 @dataclass(frozen=True)
@@ -35,7 +39,11 @@ class ScanConfig(Config):
 
     points: int = option(200, "Points to sample.", ge=3, le=1_000_000)
     noise_mm: float = option(0.25, "3D RMS localisation noise, mm.", ge=0.0, le=10.0)
-    region: str = option("cap", "Where the probe touches: cap (cranial cap) or all.", choices=REGIONS)
+    region: str = option(
+        "cap",
+        "Where the probe touches: cap (cranial cap), all, half (the left half) or lateral (a 35 mm patch on the left).",
+        choices=REGIONS,
+    )
     outliers: float = option(0.0, "Fraction of outliers.", ge=0.0, le=0.9)
     rotation_deg: float | None = option(
         None, "Pose angle about a random axis (default: any rotation).", ge=0.0, le=180.0
@@ -67,7 +75,13 @@ def _faces_in_region(mesh: Mesh, region: str) -> np.ndarray:
     if region not in REGIONS:
         raise ValueError(f"region must be one of {', '.join(REGIONS)}, not {region!r}")
     unit = normal / np.maximum(2 * area, 1e-300)[:, None]
-    z = tri.mean(axis=1)[:, 2]
+    centre = tri.mean(axis=1)
+    if region == "half":
+        return np.where((centre[:, 0] > mesh.vertices[:, 0].mean()) & (unit[:, 0] > 0.0), area, 0.0)
+    if region == "lateral":
+        side = mesh.vertices[np.argmax(mesh.vertices[:, 0])]
+        return np.where(np.linalg.norm(centre - side, axis=1) < LATERAL_PATCH_MM, area, 0.0)
+    z = centre[:, 2]
     lo, hi = mesh.vertices[:, 2].min(), mesh.vertices[:, 2].max()
     cap = (z > lo + 0.55 * (hi - lo)) & (unit[:, 2] > 0.3)
     return np.where(cap, area, 0.0)

@@ -26,12 +26,15 @@ from ctfix.register.register import METHODS, Registration, check_points, registe
 from ctfix.register.register import STEPS as REGISTER_STEPS
 from ctfix.register.scan import ScanConfig, outer_surface, scan_from_config, write_scan
 from ctfix.register.transform import save_itk_tfm, save_json
+from ctfix.register.uncertainty import tre_quantiles_mm
 from ctfix.stage import Stage
 
 # Registration time grows with the points while 200 already meet the TRE target. On the
 # phantom's bone 20,000 took 7.7 s to register (and a minute more to plot), 5,000 took
 # 1.3 s, or 10 s when the local answer failed and the full global search ran.
 MAX_POINTS = 5_000
+# The TRE quantiles recorded and printed (from the registration's covariance).
+TRE_PROBABILITIES = (0.95, 0.99)
 # Named steps reported to the ``progress`` callback, for a progress display.
 STEPS = ("read", "outer surface", "tree", *REGISTER_STEPS, "write")
 
@@ -70,6 +73,9 @@ class RegisterConfig(Config):
     fiducials_mesh: str | None = option(None, "Fiducials in the mesh frame (CSV, .fcsv or .mrk.json).", path=True)
     fiducials_points: str | None = option(None, "The same fiducials in the points frame.", path=True)
     targets: str | None = option(None, "Targets in the mesh frame, for the predicted TRE.", path=True)
+    structures: str | None = option(
+        None, "A ctfix structures folder: also the largest 95/99 % TRE on each structure's surface.", path=True
+    )
     whole_mesh: bool = option(False, "Also match cavity surfaces (default: the outer surface a probe reaches).")
     allow_poor: bool = option(False, "Write the transform even if the verdict fails.")
     max_points: int = option(
@@ -94,6 +100,50 @@ class RegisterConfig(Config):
             rotation_deg=self.scan_rotation_deg,
             seed=self.scan_seed,
         )
+
+
+def read_structure_meshes(folder: str | os.PathLike) -> dict:
+    """The meshes of a ``ctfix structures`` folder by name, from its ``structures.json``.
+
+    Raises
+    ------
+    InputError
+        No folder, no or unreadable ``structures.json``, or a mesh it names that cannot be read.
+    """
+    import json
+
+    folder = Path(folder)
+    index = folder / "structures.json"
+    if not index.is_file():
+        raise InputError(folder, "not a ctfix structures folder (no structures.json; write one with ctfix structures)")
+    try:
+        records = json.loads(index.read_text(encoding="utf-8"))["structures"]
+        keys = ("ply", "stl", "mesh", "file")
+        files = {str(r["name"]): next(r[k] for k in keys if isinstance(r.get(k), str)) for r in records}
+    except (ValueError, KeyError, TypeError, StopIteration, UnicodeDecodeError) as exc:
+        raise InputError(index, f"not a structures index ({type(exc).__name__}: {exc})") from None
+    return {name: load_mesh(folder / name_file) for name, name_file in files.items()}
+
+
+def tre_quantiles(reg: Registration, targets_mesh: np.ndarray | None, structures: dict | None) -> dict | None:
+    """The 95 and 99 % TRE from the registration's covariance at each target and the largest
+    over each structure's vertices (manifest ``tre_quantiles_mm``), or None without a covariance."""
+    if reg.covariance is None or (targets_mesh is None and not structures):
+        return None
+    key = {p: f"p{round(100 * p)}" for p in TRE_PROBABILITIES}
+    out: dict = {"probabilities": list(TRE_PROBABILITIES), "method": reg.covariance_method}
+    if targets_mesh is not None:
+        q = tre_quantiles_mm(reg.covariance, reg.about_mm, targets_mesh, TRE_PROBABILITIES)
+        out["targets"] = [{key[p]: float(q[p][i]) for p in TRE_PROBABILITIES} for i in range(len(targets_mesh))]
+    if structures:
+        out["structures"] = {}
+        for name, mesh in structures.items():
+            q = tre_quantiles_mm(reg.covariance, reg.about_mm, mesh.vertices, TRE_PROBABILITIES, tabulated=True)
+            out["structures"][name] = {
+                **{f"{key[p]}_max": float(q[p].max()) for p in TRE_PROBABILITIES},
+                "at_mm": mesh.vertices[int(np.argmax(q[TRE_PROBABILITIES[-1]]))].tolist(),
+            }
+    return out
 
 
 def write_residual_plot(reg: Registration, path: Path) -> None:
@@ -132,6 +182,7 @@ def run_register(
     scan_dir: str | os.PathLike | None = None,
     max_points: int = MAX_POINTS,
     progress: Callable[[str], None] | None = None,
+    structures: str | os.PathLike | None = None,
 ) -> tuple[Registration, Manifest]:
     """Register a point file to a mesh file and write every output into ``outdir``.
 
@@ -156,6 +207,9 @@ def run_register(
         points are those of the subsample.
     progress : callable, optional
         Called with each of :data:`STEPS` as it begins.
+    structures : path, optional
+        A ``ctfix structures`` folder: the manifest's ``tre_quantiles_mm`` then also holds
+        the largest 95 and 99 % TRE over each structure's vertices.
 
     Returns
     -------
@@ -172,7 +226,7 @@ def run_register(
     """
     notify = progress or (lambda step: None)
     notify("read")
-    check_output_folder(outdir, [mesh_path, points_path, fiducials_mesh, fiducials_points, targets])
+    check_output_folder(outdir, [mesh_path, points_path, fiducials_mesh, fiducials_points, targets, structures])
     manifest = Manifest(stage="register")
     manifest.add_input("mesh", mesh_path)
     manifest.add_input("points", points_path)
@@ -201,6 +255,10 @@ def run_register(
     if targets is not None:
         tg = np.array(list(read_fiducials(targets).values()))
         manifest.add_input("targets", targets)
+    structure_meshes = None
+    if structures is not None:
+        structure_meshes = read_structure_meshes(structures)
+        manifest.add_input("structures", Path(structures) / "structures.json")
     # A closed mesh wound inward turns every residual's sign: ICP then converges, with a
     # good-looking fit, onto the wrong side of the surface.
     volume_mm3 = signed_volume(mesh.vertices, mesh.faces)
@@ -230,6 +288,7 @@ def run_register(
         "n_points": int(len(cloud.points)),
         "n_points_registered": int(len(points)),
         "registered_faces": surface.n_faces,
+        "tre_quantiles_mm": tre_quantiles(reg, tg, structure_meshes),
     }
     manifest.warnings.extend([] if reg.passed else [f"registration failed: {r}" for r in reg.reasons])
     if not reg.passed and not allow_poor:
@@ -249,6 +308,8 @@ def run_register(
             write_markups(fp, tmp / markups["fiducials_points"], name="fiducials_points")
         if reg.passed or allow_poor:
             extra = {"passed": reg.passed, "method": reg.method, "residual_rms_mm": reg.rms_mm}
+            if reg.covariance is not None:
+                extra["covariance"] = reg.covariance_record()
             save_json(reg.T_mesh_from_points, tmp / "T_mesh_from_points.json", extra=extra)
             save_itk_tfm(reg.T_mesh_from_points, tmp / "T_mesh_from_points.tfm")
             registered = apply_transform(reg.T_mesh_from_points, points)
@@ -298,6 +359,7 @@ def run_stage(config: RegisterConfig, inputs: dict, folder, progress=None) -> Ma
             scan_dir,
             config.max_points,
             progress,
+            config.structures,
         )
     return manifest
 

@@ -18,6 +18,14 @@ from ctfix.atomic import atomic_file
 from ctfix.bounds import coordinate_refusal
 from ctfix.errors import InputError
 
+# The "covariance" entry of a transform JSON (ctfix.register.uncertainty, docs/formats.md).
+ORDER = ("rx", "ry", "rz", "tx", "ty", "tz")
+UNITS = ("rad", "mm")
+# Symmetry and semidefiniteness are checked to this fraction of the largest entry: JSON
+# round trips and float sums leave ~1e-16 relative asymmetry, a hand edit far more.
+SYMMETRY_RTOL = 1e-6
+PSD_RTOL = 1e-9
+
 
 def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
@@ -50,11 +58,33 @@ def load_json(path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     InputError
-        Unreadable, not a finite 4x4 matrix, or a translation beyond
-        :data:`ctfix.bounds.MAX_COORDINATE_MM` (not millimetres).
+        Unreadable, not a finite 4x4 matrix, a translation beyond
+        :data:`ctfix.bounds.MAX_COORDINATE_MM` (not millimetres), or a ``"covariance"``
+        entry that :func:`covariance_refusal` refuses (a file without one loads).
     """
+    return _load(path)[0]
+
+
+def load_covariance(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """The checked ``"covariance"`` of a transform JSON: ``(covariance (6, 6), about_mm
+    (3,), method)``, or None when the file has none (older files, OpenIGTLink).
+
+    Raises
+    ------
+    InputError
+        As :func:`load_json`.
+    """
+    record = _load(path)[1]
+    if record is None:
+        return None
+    S = np.asarray(record["matrix"], float)
+    return 0.5 * (S + S.T), np.asarray(record["about_mm"], float), record["method"]
+
+
+def _load(path) -> tuple[np.ndarray, dict | None]:
     try:
-        T = np.asarray(json.loads(Path(path).read_text())["matrix"], float)
+        content = json.loads(Path(path).read_text())
+        T = np.asarray(content["matrix"], float)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(path, f"not a transform JSON ({exc})") from None
     if T.shape != (4, 4) or not np.isfinite(T).all():
@@ -62,7 +92,63 @@ def load_json(path: str | os.PathLike) -> np.ndarray:
     refusal = coordinate_refusal(T[:3, 3], "its translation's components")
     if refusal:
         raise InputError(path, refusal)
-    return T
+    record = content.get("covariance") if isinstance(content, dict) else None
+    if record is not None:
+        refusal = covariance_refusal(record)
+        if refusal:
+            raise InputError(path, refusal)
+    return T, record
+
+
+def covariance_record(covariance: np.ndarray, about_mm: np.ndarray, method: str) -> dict:
+    """The ``"covariance"`` entry of a transform JSON (docs/formats.md)."""
+    return {
+        "matrix": np.asarray(covariance, float).tolist(),
+        "order": list(ORDER),
+        "about_mm": np.asarray(about_mm, float).tolist(),
+        "units": list(UNITS),
+        "method": method,
+    }
+
+
+def covariance_refusal(record) -> str | None:
+    """Why a transform JSON's ``"covariance"`` entry is unusable, or None.
+
+    Checks: a table with ``matrix`` (6x6, finite, symmetric to :data:`SYMMETRY_RTOL` of
+    its largest entry, eigenvalues >= -:data:`PSD_RTOL` of the largest), ``order`` equal
+    to :data:`ORDER`, ``units`` to :data:`UNITS`, ``about_mm`` three finite numbers and
+    ``method`` a string.
+    """
+    if not isinstance(record, dict):
+        return "covariance must be a table with matrix, order, about_mm, units and method"
+    missing = [k for k in ("matrix", "order", "about_mm", "units", "method") if k not in record]
+    if missing:
+        return f"covariance lacks {', '.join(missing)}"
+    if record["order"] != list(ORDER):
+        return f"covariance order must be {list(ORDER)}, not {record['order']!r}"
+    if record["units"] != list(UNITS):
+        return f"covariance units must be {list(UNITS)}, not {record['units']!r}"
+    if not isinstance(record["method"], str):
+        return "covariance method must be a string"
+    try:
+        S = np.asarray(record["matrix"], float)
+        c = np.asarray(record["about_mm"], float)
+    except (TypeError, ValueError):
+        return "covariance matrix and about_mm must be numbers"
+    if S.shape != (6, 6):
+        return f"covariance matrix must be 6x6, not {'x'.join(map(str, S.shape)) or 'a scalar'}"
+    if not np.isfinite(S).all():
+        return "covariance matrix has NaN or infinite entries"
+    if c.shape != (3,) or not np.isfinite(c).all():
+        return "covariance about_mm must be three finite numbers"
+    top = float(np.abs(S).max())
+    asym = float(np.abs(S - S.T).max())
+    if asym > SYMMETRY_RTOL * top:
+        return f"covariance matrix is not symmetric (entries differ by {asym:.3g} from their transposes)"
+    low = float(np.linalg.eigvalsh(0.5 * (S + S.T)).min())
+    if low < -PSD_RTOL * top:
+        return f"covariance matrix is not positive semidefinite (eigenvalue {low:.3g})"
+    return None
 
 
 def save_itk_tfm(T_mesh_from_points: np.ndarray, path: str | os.PathLike) -> None:
