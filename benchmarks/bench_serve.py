@@ -2,15 +2,17 @@
 ZeroMQ echo, in the same run.
 
 ``ctfix serve`` runs as a subprocess (as a lab would run it), with a Slicer-like OpenIGTLink
-viewer connected unless ``--no-viewer``; a paced 1 kHz client pushes the tool onto a
-sphere and times each 108-byte request to its 76-byte reply. Anchors: the same ticks
-replayed in-process at the same pace (``FixtureController.tick``, no transport), and a
-Python REP socket that echoes a 76-byte reply (the transport alone). The server's own
-compute time per tick (the reply's ``solve_us``) is printed beside them, and the rate at
-which the viewer received the tool (ToolTipToMesh) while the robot ticked. Target
-(DESIGN.md): round trip p99 <= 1 ms.
+viewer connected unless ``--no-viewer``; a paced 1 kHz client (ZeroMQ REQ) pushes the tool
+onto a sphere and times each 108-byte request to its 76-byte reply. Anchors: the same
+ticks replayed in-process at the same pace (the controller ``serve`` builds,
+:func:`ctfix.service.source.controller_from_source`: the compiled tick, no transport), and
+a Python REP socket that echoes a 76-byte reply to the same REQ client (the transport
+alone). The server's own compute time per tick (the reply's ``solve_us``) is printed
+beside them, and the rate at which the viewer received the tool (ToolTipToMesh) while the
+robot ticked. Targets (DESIGN.md, issue 22): round trip median <= echo median + 1.2x the
+in-process tick median; p99 <= 1 ms with the viewer on, on an idle machine.
 
-    .venv/bin/python benchmarks/bench_serve.py [--seconds 5] [--subdivisions 5] [--no-viewer]
+    .venv/bin/python benchmarks/bench_serve.py [--requests 5000] [--subdivisions 5] [--no-viewer]
 """
 
 from __future__ import annotations
@@ -29,14 +31,12 @@ import numpy as np
 import trimesh
 import zmq
 
-from ctfix.covtree import CovarianceTree
-from ctfix.mesh import load_mesh
-from ctfix.runtime.control import ControlConfig, FixtureController
 from ctfix.runtime.robot.markI import MarkI
-from ctfix.runtime.virtual_fixtures.mesh import MeshFixture
 from ctfix.service.protocol import REPLY_SIZE, decode_reply, encode_request
+from ctfix.service.source import controller_from_source
 
 DT_S = 0.001
+TARGET_REQUESTS = 5000
 TOOL_RADIUS_MM = 1.0
 RADIUS_MM = 20.0
 
@@ -176,11 +176,13 @@ def stats(us: np.ndarray) -> tuple[float, float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=5.0, help="ticks per condition, in seconds at 1 kHz")
+    parser.add_argument("--requests", type=int, default=TARGET_REQUESTS, help="round trips per condition, at 1 kHz")
     parser.add_argument("--subdivisions", type=int, default=5, help="icosphere subdivisions (5: 20,480 faces)")
     parser.add_argument("--no-viewer", action="store_true", help="no OpenIGTLink viewer connected")
     args = parser.parse_args()
-    n = int(round(args.seconds / DT_S))
+    n = args.requests
+    if n < 100:
+        parser.error("--requests must be at least 100")
     robot = MarkI()
     with tempfile.TemporaryDirectory() as tmp:
         sphere = Path(tmp) / "sphere.stl"
@@ -194,10 +196,8 @@ def main() -> None:
             sphere, reg, T_mesh_from_robot, n, not args.no_viewer, robot
         )
         echo_us = echo_run([encode_request(i + 1, DT_S, q, w) for i, (q, w) in enumerate(log)])
-        tree = CovarianceTree.build(load_mesh(sphere))
-    controller = FixtureController(
-        robot, [MeshFixture(tree, T_mesh_from_robot)], ControlConfig(rate_hz=1 / DT_S, tool_radius_mm=TOOL_RADIUS_MM)
-    )
+        controller, _, trees = controller_from_source(sphere, T_mesh_from_robot, TOOL_RADIUS_MM, 1 / DT_S)
+        n_faces = trees["sphere"].topology.n_faces
     tick_us = np.zeros(n)
     start = time.perf_counter()
     for i, (q, w) in enumerate(log):  # paced like the others: a tick after a sleep runs on colder caches
@@ -210,7 +210,7 @@ def main() -> None:
 
     load = os.getloadavg()[0]
     print(
-        f"{n} ticks at 1 kHz, {tree.topology.n_faces:,} faces, viewer {'off' if args.no_viewer else 'on'}, "
+        f"{n} ticks at 1 kHz, {n_faces:,} faces, viewer {'off' if args.no_viewer else 'on'}, "
         f"load average {load:.2f} on {os.cpu_count()} cores"
     )
     print(f"{'what':<34}{'median us':>11}{'p99 us':>10}{'max us':>10}")
@@ -225,8 +225,15 @@ def main() -> None:
     (tm, tp, _), (em, ep, _), (sm, sp, _) = (stats(us) for _, us in rows[:3])
     print(f"serve / in-process tick: median {sm / tm:.2f}x, p99 {sp / tp:.2f}x")
     print(f"serve / bare echo:       median {sm / em:.2f}x, p99 {sp / ep:.2f}x")
+    bound = em + 1.2 * tm
     over = int((serve_us > 1000).sum())
+    print(
+        f"target median <= echo median + 1.2x tick median = {em:.1f} + 1.2 x {tm:.1f} = {bound:.1f} us: "
+        f"{'met' if sm <= bound else 'NOT met'} ({sm:.1f} us)"
+    )
     print(f"target p99 <= 1000 us: {'met' if sp <= 1000 else 'NOT met'} ({over} of {n} round trips over 1 ms)")
+    if args.no_viewer or n < TARGET_REQUESTS:
+        print(f"(the targets are for >= {TARGET_REQUESTS:,} requests with the viewer on: this run is not that check)")
     if not args.no_viewer:
         print(f"Slicer stream during the ticks: {stream_hz:.1f} ToolTipToMesh per second (the link sends 30)")
 
