@@ -1,6 +1,7 @@
 """``ctfix serve``: the fixture controller as a service for a real robot, with a live view in 3D Slicer.
 
 - :mod:`~ctfix.service.protocol`: the fixed binary request and reply layout;
+- :mod:`~ctfix.service.config`: :class:`ServeConfig`, the command's typed options;
 - :mod:`~ctfix.service.source`: the controller built from what ``ctfix serve`` guards;
 - :mod:`~ctfix.service.server`: the tick policy (:class:`TickService`) and the ZeroMQ
   REP endpoint (:class:`RobotEndpoint`);
@@ -28,6 +29,8 @@ _HOMES = {
     "controller_from_source": "source",
     "load_registration": "source",
     "TickService": "server",
+    "LatestTick": "server",
+    "ServeConfig": "config",
     "RobotEndpoint": "server",
     "SlicerLink": "igtl",
 }
