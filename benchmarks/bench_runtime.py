@@ -16,7 +16,8 @@ The compiled tick is timed beside an older commit's tick on the same mesh, side 
 in one run (``--against COMMIT``, a temporary git worktree of it runs
 the same driver, alternating with this tree, best median of each kept), and the
 temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``) with a
-1 mm burr on a 60 mm shaft beside the same set without the shaft (``--temporal-bone``).
+1 mm burr on a 60 mm shaft beside the same set without the shaft and the tip-only tick on
+the phantom head's segmented skull (``--temporal-bone``).
 
     .venv/bin/python benchmarks/bench_runtime.py [--quick] [--shaft-only]
     .venv/bin/python benchmarks/bench_runtime.py --against 66c77e2 [--mesh BONE.ply]
@@ -158,13 +159,25 @@ def against_commit(commit: str, mesh: Path, duration: float, rounds: int = 3) ->
     return results
 
 
+def head_skull(folder: Path) -> Path:
+    """The bundled phantom head's segmented bone (``ctfix segment``), the tip-only anchor mesh."""
+    import subprocess
+
+    exe = Path(sys.executable).with_name("ctfix")
+    phantom = Path(__file__).resolve().parents[1] / "data" / "phantom_head.nii.gz"
+    subprocess.run([str(exe), "segment", str(phantom), "-o", str(folder / "segment")], check=True, capture_output=True)
+    return folder / "segment" / "bone.ply"
+
+
 def temporal_bone(duration: float) -> dict:
-    """The temporal-bone phantom's set: burr + 60 mm shaft against the same set tip-only, random pushes."""
+    """The temporal-bone phantom's set: burr + 60 mm shaft against the same set without the
+    shaft, and the tip-only tick on the phantom head's skull, random pushes, one run."""
     import subprocess
     import tempfile
     from dataclasses import replace
 
-    from ctfix.runtime.virtual_fixtures.set import load_fixture_set
+    from ctfix.mesh import load_mesh
+    from ctfix.runtime.virtual_fixtures.set import Tool, load_fixture_set
     from ctfix.sim.set_run import simulate_set
 
     exe = Path(sys.executable).with_name("ctfix")
@@ -178,12 +191,15 @@ def temporal_bone(duration: float) -> dict:
         fs = load_fixture_set(Path(tmp) / "tb_fixtures.toml")
         faces = {f.name: t.topology.n_faces for f, t in zip(fs.fixtures, fs.trees)}
         out = {"faces": faces}
-        for label, shaft in (("burr + shaft", True), ("burr only", False)):
-            control = fs.control_config(ControlConfig())
-            if not shaft:
-                control = replace(control, shaft_length_mm=0.0, shaft_radius_mm=0.0)
-            m = simulate_set(fs, SimConfig(scenario="random", duration_s=duration, seed=1), control).metrics
-            out[label] = m
+        burr_only = replace(fs, tool=Tool(burr_radius_mm=fs.tool.burr_radius_mm))
+        for label, set_ in (("burr + shaft", fs), ("burr only", burr_only)):
+            config = SimConfig(scenario="random", duration_s=duration, seed=1)
+            out[label] = simulate_set(set_, config, set_.control_config(ControlConfig())).metrics
+        skull = head_skull(Path(tmp))
+        tree = CovarianceTree.build(load_mesh(skull))
+        out["skull faces"] = tree.topology.n_faces
+        config = SimConfig(scenario="random", duration_s=duration, seed=1)
+        out["tip only, skull"] = simulate(tree, config, ControlConfig()).metrics
     return out
 
 
@@ -199,14 +215,9 @@ def main() -> None:
     if args.against:
         mesh = args.mesh
         if mesh is None:
-            import subprocess
             import tempfile
 
-            mesh = Path(tempfile.mkdtemp()) / "segment"
-            exe = Path(sys.executable).with_name("ctfix")
-            phantom = Path(__file__).resolve().parents[1] / "data" / "phantom_head.nii.gz"
-            subprocess.run([str(exe), "segment", str(phantom), "-o", str(mesh)], check=True, capture_output=True)
-            mesh = mesh / "bone.ply"
+            mesh = head_skull(Path(tempfile.mkdtemp()))
         from ctfix.mesh import load_mesh
 
         res = against_commit(args.against, mesh, args.duration)
@@ -225,14 +236,18 @@ def main() -> None:
         tb = temporal_bone(args.duration)
         print(f"temporal-bone set, random pushes, {args.duration:g} s at 1 kHz; faces {tb['faces']}")
         print(f"{'tool':>13s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s} {'min clearance mm':>17s}")
-        for label in ("burr + shaft", "burr only"):
+        for label in ("burr + shaft", "burr only", "tip only, skull"):
             m = tb[label]
             print(
                 f"{label:>13s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
-                f"{m['fail_safe_stops']:6d} {m['min_clearance_mm']:17.4f}"
+                f"{m['fail_safe_stops']:6d} {m.get('min_clearance_mm', float('nan')):17.4f}"
             )
-        ratio = tb["burr + shaft"]["tick_us"]["p99"] / tb["burr only"]["tick_us"]["p99"]
-        print(f"  shaft / no-shaft p99 ratio {ratio:.2f} (target <= 1.3)")
+        p99 = {k: tb[k]["tick_us"]["p99"] for k in ("burr + shaft", "burr only", "tip only, skull")}
+        print(f"  shaft / no-shaft p99 ratio {p99['burr + shaft'] / p99['burr only']:.2f} (target <= 1.3)")
+        print(
+            f"  set with shaft / tip-only skull ({tb['skull faces']} faces) p99 ratio "
+            f"{p99['burr + shaft'] / p99['tip only, skull']:.2f} (target <= 2)"
+        )
         return
     subs = (5, 6) if args.quick else (5, 6, 7, 8)
     CovarianceTree.build(bumpy_sphere(2))
