@@ -10,6 +10,20 @@ W weighs rotation against translation and E damps the rotational joints more tha
 delta stage, which keeps a 6-DOF fixture from answering a tip constraint with a jerk of
 the wrist. A failed or infeasible solve commands ``dq = 0`` and says why.
 
+Any robot of :class:`~ctfix.runtime.robot.base.Robot` with N <= 7 joints is driven the
+same way: every row is on its (6, N) Jacobian. An arm other than the Mark I takes
+``E = arm_damping I`` (damped least squares: near a singularity the smallest singular
+values of ``W J`` fall below ``sqrt(arm_damping)`` and the damping, not the task, bounds
+``dq``; the tick reports the manipulability ``sqrt(det(J_p J_p'))`` it saw), slows each
+joint before its position limit (``joint_slow_zone``,
+:class:`~ctfix.runtime.virtual_fixtures.limits.JointLimits`), and with N > 6 adds a
+posture term on the null space of ``J``: ``null_space_weight ||P (dq - g dt (q_home - q))||^2``
+with ``P = I - (WJ)' (WJ (WJ)' + arm_damping I)^-1 WJ``, the (damped) projector onto the
+joint motions the task does not see, ``g = null_space_gain_per_s``. It leaves the task
+untouched (``W J P = arm_damping (WJ (WJ)' + arm_damping I)^-1 W J``, ~0 away from a
+singularity) and pulls the self-motion back toward the home posture with time constant
+``1 / g``, so a 7-joint arm does not drift in its null space.
+
 A fixture may defer rows that this tick's motion is unlikely to reach (``Rows.lazy``),
 and a tick with more rows than ``max_rows`` defers its loosest: the QP is solved
 without them, the deferred rows the solution violates are added and it is solved
@@ -37,7 +51,7 @@ import numpy as np
 from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.solver import make_solver, quadratic_cost
 from ctfix.runtime.tool import ToolModel
-from ctfix.runtime.virtual_fixtures.base import N_JOINTS, Rows, TickState
+from ctfix.runtime.virtual_fixtures.base import Rows, TickState, mark_i_rotation_lock
 from ctfix.runtime.virtual_fixtures.limits import JointLimits, tool_speed_rows
 
 FREE, FIXTURE = "free", "fixture"
@@ -48,6 +62,8 @@ LAZY_REACH_FACTOR = 2.0
 # the slack, for rounding and the bound's first-order error) did not get there by the
 # commanded motion: the reported pose jumped, and the tick stops the robot.
 JUMP_FACTOR, JUMP_SLACK_MM = 1.5, 0.01
+#: The most joints the controller drives (a redundant 7-joint arm such as the Panda).
+MAX_JOINTS = 7
 
 
 @dataclass(frozen=True)
@@ -76,7 +92,18 @@ class ControlConfig:
     rotation_weight_mm_per_rad : float
         Task weight of orientation error against tip error.
     damping : tuple of float
-        Per-joint regularisation ``E`` (mm^2 per mm^2, per rad^2).
+        The Mark I's per-joint regularisation ``E`` (mm^2 per mm^2, per rad^2).
+    arm_damping : float
+        ``E`` of every joint of any other robot, mm^2 per joint unit^2 (module notes).
+    joint_slow_zone : float
+        Any robot but the Mark I: within this distance of a position limit (joint units)
+        a joint is slowed, to 0 at the limit
+        (:class:`~ctfix.runtime.virtual_fixtures.limits.JointLimits`).
+    null_space_weight : float
+        Weight of the posture term of a robot with more than 6 joints, mm^2 per rad^2
+        (module notes; 0: none).
+    null_space_gain_per_s : float
+        How fast that term pulls the self-motion back toward home, 1/s.
     solver : str
         ``"numba"`` (:mod:`ctfix.runtime.qp`, exact active set; with the Mark I and one mesh
         fixture set :func:`~ctfix.runtime.tick.make_controller` runs the whole tick
@@ -103,6 +130,10 @@ class ControlConfig:
     eta: float = 0.9
     rotation_weight_mm_per_rad: float = 100.0
     damping: tuple = (1e-6, 1e-6, 1e-6, 10.0, 10.0)
+    arm_damping: float = 1.0
+    joint_slow_zone: float = 0.1
+    null_space_weight: float = 100.0
+    null_space_gain_per_s: float = 2.0
     solver: str = "numba"
     max_rows: int = 256
     max_recovery_mm: float = 2.0
@@ -178,7 +209,7 @@ class TickResult:
     Attributes
     ----------
     dq : numpy.ndarray
-        (5,) joint increment to command (zeros on a fail-safe stop).
+        (N,) joint increment to command (zeros on a fail-safe stop).
     mode : str
         ``"free"`` or ``"fixture"``.
     rows, status, fail_safe, elapsed_s, recovering
@@ -201,6 +232,10 @@ class TickResult:
         With a guarded shaft, its clearance per entry of
         :attr:`FixtureController.fixture_names` as the fixtures saw it at the tick's
         start (``inf`` where a fixture did not look or does not hold the shaft).
+    manipulability : float
+        ``sqrt(det(J_p J_p'))`` of the tip's linear Jacobian at the tick (mm^3 per joint
+        unit^3): near 0 the robot is near a singularity; nan where not computed (a stop
+        before the kinematics, the compiled tick).
     """
 
     dq: np.ndarray
@@ -216,6 +251,18 @@ class TickResult:
     engaged: np.ndarray | None = None
     speed_cap_mm_s: float = np.inf
     shaft_clearances_mm: np.ndarray | None = None
+    manipulability: float = math.nan
+
+
+def manipulability(Jp: np.ndarray) -> float:
+    """``sqrt(det(J_p J_p'))`` of a (3, N) linear Jacobian (Yoshikawa's measure), 0 at a singularity."""
+    M = Jp @ Jp.T
+    det = (
+        M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+        - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+        + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])
+    )
+    return math.sqrt(max(det, 0.0))
 
 
 @dataclass
@@ -245,8 +292,9 @@ class FixtureController:
 
     Parameters
     ----------
-    robot : MarkI
-        The controller's kinematic model (may differ from the real robot).
+    robot : Robot
+        The controller's kinematic model (may differ from the real robot): the Mark I
+        or any :class:`~ctfix.runtime.robot.base.Robot` with at most :data:`MAX_JOINTS` joints.
     fixtures : list
         Fixture objects (see :mod:`ctfix.runtime.virtual_fixtures`); joint limits are always added. An
         object guarding several regions (:class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures`)
@@ -262,17 +310,32 @@ class FixtureController:
         Changes between free motion and fixture mode.
     fixture_switches : list of FixtureSwitch
         Changes of each region between free and engaged.
+
+    Raises
+    ------
+    ValueError
+        A robot with more than :data:`MAX_JOINTS` joints, or Mark I damping of the wrong length.
     """
 
-    def __init__(self, robot: MarkI, fixtures: list, config: ControlConfig = ControlConfig()):
+    def __init__(self, robot, fixtures: list, config: ControlConfig = ControlConfig()):
+        n = int(robot.n_joints)
+        if not 1 <= n <= MAX_JOINTS:
+            raise ValueError(f"the controller drives 1 to {MAX_JOINTS} joints, not {n} ({robot.name})")
         self.robot = robot
+        self.n_joints = n
         self.fixtures = list(fixtures)
         self.config = config
-        self.limits = JointLimits(robot.q_min, robot.q_max, robot.qdot_max)
-        self.solver = make_solver(config.solver, N_JOINTS, config.max_rows)
+        mark_i = isinstance(robot, MarkI)
+        self.limits = JointLimits(robot.q_min, robot.q_max, robot.qdot_max, 0.0 if mark_i else config.joint_slow_zone)
+        self.solver = make_solver(config.solver, n, config.max_rows)
         w = config.rotation_weight_mm_per_rad
         self.W = np.diag([1.0, 1.0, 1.0, w, w, w])
-        self.E = np.diag(np.asarray(config.damping, float))
+        self.E = np.diag(np.asarray(config.damping, float) if mark_i else np.full(n, config.arm_damping))
+        if self.E.shape != (n, n):
+            raise ValueError(f"damping needs {n} values, not {len(config.damping)}")
+        self._rotation_lock = mark_i_rotation_lock() if mark_i else None
+        # The posture term of a redundant arm (module notes): its home, or None.
+        self._q_home = robot.home() if n > 6 and config.null_space_weight > 0.0 else None
         self.mode = FREE
         self.switches: list[Switch] = []
         self.fixture_switches: list[FixtureSwitch] = []
@@ -307,7 +370,7 @@ class FixtureController:
         Parameters
         ----------
         q : numpy.ndarray
-            (5,) measured joint positions.
+            (N,) measured joint positions.
         dx_desired : numpy.ndarray
             (6,) desired tip displacement (mm) and rotation vector (rad) this tick.
         tip_measured : numpy.ndarray, optional
@@ -322,9 +385,14 @@ class FixtureController:
         c = self.config
         q = np.asarray(q, float)
         dx_desired = np.asarray(dx_desired, float)
+        axis = None
         try:
-            J = self.robot.jacobian(q)
-            tip = self.robot.tip(q) if tip_measured is None else np.asarray(tip_measured, float)
+            if tip_measured is None or c.shaft_length_mm > 0.0:
+                tip, axis, J = self.robot.kinematics(q)
+            else:
+                J = self.robot.jacobian(q)
+            if tip_measured is not None:
+                tip = np.asarray(tip_measured, float)
         except (ValueError, np.linalg.LinAlgError) as exc:
             return self._stop(t0, f"kinematics failed: {exc}", 0)
         state = TickState(
@@ -339,9 +407,10 @@ class FixtureController:
             near_mm=LAZY_REACH_FACTOR * (float(np.linalg.norm(dx_desired[:3])) + c.v_max_mm_s * c.dt) / c.eta,
             max_recovery_mm=c.max_recovery_mm,
             tool_step_mm=c.max_tool_speed_mm_s * c.dt,
+            rotation_lock=self._rotation_lock,
         )
         if c.shaft_length_mm > 0.0:
-            state.axis = self.robot.tool_axis(q)
+            state.axis = axis
             state.shaft_length, state.shaft_radius = c.shaft_length_mm, c.shaft_radius_mm
         jump = self._jump(state)
         parts = [f.rows(state) for f in self.fixtures]
@@ -370,6 +439,8 @@ class FixtureController:
         if stop is not None:
             return self._stop(t0, stop, len(rows), *report)
         H, f = quadratic_cost(J, dx_desired, self.W, self.E)
+        if self._q_home is not None:
+            H, f = self._with_posture(H, f, J, q)
         A, lower, upper, lazy = rows.A, rows.lower, rows.upper, rows.lazy
         if len(upper) > c.max_rows:
             A, lower, upper, lazy = _defer_loosest(A, lower, upper, lazy, c.max_rows // 2)
@@ -413,7 +484,17 @@ class FixtureController:
             *report[2:],
             cap,
             self._shaft_clearances(parts) if c.shaft_length_mm > 0.0 else None,
+            manipulability(J[:3]),
         )
+
+    def _with_posture(self, H: np.ndarray, f: np.ndarray, J: np.ndarray, q: np.ndarray) -> tuple:
+        """``H, f`` plus the null-space posture term ``w ||P (dq - g dt (q_home - q))||^2`` (module notes)."""
+        c = self.config
+        WJ = self.W @ J
+        P = np.eye(self.n_joints) - WJ.T @ np.linalg.solve(WJ @ WJ.T + c.arm_damping * np.eye(6), WJ)
+        PtP = P.T @ P
+        target = (c.null_space_gain_per_s * c.dt) * (self._q_home - q)
+        return H + 2.0 * c.null_space_weight * PtP, f - 2.0 * c.null_space_weight * (PtP @ target)
 
     def _jump(self, state: TickState) -> str | None:
         """Why the tool points cannot have got here from the last tick, or None; records
@@ -474,5 +555,15 @@ class FixtureController:
     ) -> TickResult:
         elapsed = time.perf_counter() - t0
         return TickResult(
-            np.zeros(N_JOINTS), self.mode, n_rows, reason, True, elapsed, False, clearance, nearest, clearances, engaged
+            np.zeros(self.n_joints),
+            self.mode,
+            n_rows,
+            reason,
+            True,
+            elapsed,
+            False,
+            clearance,
+            nearest,
+            clearances,
+            engaged,
         )
