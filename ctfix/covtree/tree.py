@@ -86,6 +86,26 @@ class BuildParams:
     leaf_size: int = 4
 
 
+class TreeArrays(NamedTuple):
+    """The arrays a tree's compiled queries read (:mod:`ctfix.covtree.query`,
+    :mod:`ctfix.covtree.segment`), for kernels that call them directly.
+
+    ``tri`` is (9, slots) triangle coordinates in slot order, ``tri_feat`` each slot's
+    feature ids, ``feat_normals`` every feature's (pseudo)normal, ``offsets`` the first
+    feature id of each kind (faces, edges, vertices) and ``seen`` the query's per-feature
+    flags (all False between queries).
+    """
+
+    nodes_f: np.ndarray
+    nodes_i: np.ndarray
+    tri: np.ndarray
+    tri_feat: np.ndarray
+    feat_normals: np.ndarray
+    offsets: np.ndarray
+    perm: np.ndarray
+    seen: np.ndarray
+
+
 class CovarianceTree:
     """Covariance tree over a triangle mesh with exact float64 queries.
 
@@ -181,6 +201,14 @@ class CovarianceTree:
         """Whether the mesh is watertight but wound inward (negative enclosed volume):
         its signed distances are exact for that winding, negative outside the solid."""
         return self.topology.inside_out
+
+    @property
+    def arrays(self) -> TreeArrays:
+        """The tree's arrays as its compiled queries take them (shared, not copied)."""
+        return TreeArrays(
+            self.nodes_f, self.nodes_i, self._tri, self._tri_feat, self._feat_normals, self._offsets, self.perm,
+            self._seen,
+        )  # fmt: skip
 
     @property
     def n_nodes(self) -> int:

@@ -40,7 +40,15 @@ from ctfix.runtime.robot.markI import MarkI, _jacobian_kernel, _orientation_kern
 from ctfix.runtime.solver import quadratic_cost
 from ctfix.runtime.virtual_fixtures.base import N_JOINTS, SQRT3, too_deep_reason
 from ctfix.runtime.virtual_fixtures.limits import _limit_bounds
-from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures, mesh_set_kernel
+from ctfix.runtime.virtual_fixtures.mesh import (
+    FixtureReport,
+    KernelBuffers,
+    MeshFixtures,
+    PackArrays,
+    SideMemory,
+    ToolQuery,
+    mesh_set_kernel,
+)
 
 # What the kernel's first return value says.
 OK, STOPPED_DEEP, JUMPED, TOO_MANY_ROWS, QP_FAILED, KINEMATICS_FAILED = 0, 1, 2, 3, 4, 5
@@ -75,35 +83,14 @@ class TickParams(NamedTuple):
 
 
 class MeshSet(NamedTuple):
-    """A :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures`' transform, packed trees and buffers."""
+    """A :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures`' transform, packed trees,
+    buffers and side memory, and the rows held back this tick."""
 
     T_mesh_from_robot: np.ndarray
     R_robot_from_mesh: np.ndarray
-    params: np.ndarray
-    index: np.ndarray
-    feat_offsets: np.ndarray
-    aabb: np.ndarray
-    nodes_f: np.ndarray
-    nodes_i: np.ndarray
-    tri_flat: np.ndarray
-    tri_feat: np.ndarray
-    perm: np.ndarray
-    feat_normals: np.ndarray
-    seen: np.ndarray
-    stack: np.ndarray
-    scratch: np.ndarray
-    feat_f: np.ndarray
-    feat_i: np.ndarray
-    closest_out: np.ndarray
-    A_out: np.ndarray
-    upper_out: np.ndarray
-    seg_scratch: np.ndarray
-    seg_f: np.ndarray
-    seg_i: np.ndarray
-    Js: np.ndarray
-    side_p: np.ndarray
-    side_sd: np.ndarray
-    side_valid: np.ndarray
+    arrays: PackArrays
+    buffers: KernelBuffers
+    side: SideMemory
     order: np.ndarray  # (len(A_out),) int64: the rows held back this tick
 
 
@@ -213,7 +200,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         shaft_bound = min(shaft_joint_reach, speed_reach) / eta
     else:
         shaft_b, shaft_bound = pm, 0.0
-    n, n_lazy, clearance, cap, recovering, stop = mesh_set_kernel(
+    tool_query = ToolQuery(
         pm,
         half,
         mesh.R_robot_from_mesh,
@@ -232,34 +219,10 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         p.shaft_radius,
         shaft_bound,
         p.max_recovery,
-        mesh.params,
-        mesh.index,
-        mesh.feat_offsets,
-        mesh.aabb,
-        mesh.nodes_f,
-        mesh.nodes_i,
-        mesh.tri_flat,
-        mesh.tri_feat,
-        mesh.perm,
-        mesh.feat_normals,
-        mesh.seen,
-        mesh.stack,
-        mesh.scratch,
-        mesh.feat_f,
-        mesh.feat_i,
-        mesh.closest_out,
-        mesh.A_out,
-        mesh.upper_out,
-        mesh.seg_scratch,
-        mesh.seg_f,
-        mesh.seg_i,
-        mesh.Js,
-        mem.clearances,
-        mem.engaged,
-        mem.shaft_clearances,
-        mesh.side_p,
-        mesh.side_sd,
-        mesh.side_valid,
+    )
+    report = FixtureReport(mem.clearances, mem.engaged, mem.shaft_clearances)
+    n, n_lazy, clearance, cap, recovering, stop = mesh_set_kernel(
+        tool_query, mesh.arrays, mesh.buffers, mesh.side, report
     )
     if n < 0:
         return n, 0, False, False, clearance, cap, -1, 0
@@ -300,7 +263,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     # A_out held back: the fixture's deferred ones (at its end) and, past max_rows, the
     # loosest one-sided rows (largest gap; recovery pushes are never held back), exact as
     # ctfix.runtime.control._defer_loosest.
-    A_out, upper_out, pending = mesh.A_out, mesh.upper_out, mesh.order
+    A_out, upper_out, pending = mesh.buffers.A_out, mesh.buffers.upper_out, mesh.order
     lower_l, upper_l = _limit_bounds(q, robot.q_min, robot.q_max, robot.qdot_max * dt)
     A, lower, upper = mem.A_qp, mem.lower_qp, mem.upper_qp
     capacity = A.shape[0]
@@ -463,37 +426,13 @@ class CompiledController(FixtureController):
     def _bind(self) -> None:
         """The fixture set's arrays as the kernel's bundle (again after its buffers grew)."""
         f = self.fixtures[0]
-        (params, index, feat_offsets, aabb, nodes_f, nodes_i, tri_flat, tri_feat, perm, feat_normals, seen, stack,
-         scratch, feat_f, feat_i, closest, A_out, upper_out, seg_scratch, seg_f, seg_i, Js) = f._static  # fmt: skip
         self._mesh = MeshSet(
             f.T_mesh_from_robot,
             f.R_robot_from_mesh,
-            params,
-            index,
-            feat_offsets,
-            aabb,
-            nodes_f,
-            nodes_i,
-            tri_flat,
-            tri_feat,
-            perm,
-            feat_normals,
-            seen,
-            stack,
-            scratch,
-            feat_f,
-            feat_i,
-            closest,
-            A_out,
-            upper_out,
-            seg_scratch,
-            seg_f,
-            seg_i,
-            Js,
-            f._side_p,
-            f._side_sd,
-            f._side_valid,
-            np.zeros(len(A_out), np.int64),
+            f.arrays,
+            f.buffers,
+            f.side,
+            np.zeros(len(f.buffers.upper_out), np.int64),
         )
 
     def tick(self, q: np.ndarray, dx_desired: np.ndarray, tip_measured: np.ndarray | None = None) -> TickResult:
