@@ -44,6 +44,7 @@ def test_print_config_lists_every_option_of_the_stage_command(stage, printed_con
         assert name in printed[stage], name
         # The same default, unless the pipeline file sets it.
         expected = pipeline_file.get(name, param.default)
+        expected = list(expected) if isinstance(expected, tuple) else expected  # X Y Z options: a TOML array
         assert printed[stage][name] == expected, (name, printed[stage][name], expected)
 
 

@@ -1,4 +1,5 @@
-"""Run a scenario: the controller drives a simulated Mark I against the fixtures."""
+"""Run a scenario: the controller drives a simulated robot (the Mark I, or any
+:class:`~ctfix.runtime.robot.base.Robot`) against the fixtures."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 from ctfix.covtree import CovarianceTree
 from ctfix.mesh import apply_transform
 from ctfix.runtime.control import FIXTURE, ControlConfig, FixtureController, TickResult
+from ctfix.runtime.robot.base import Robot
 from ctfix.runtime.robot.markI import MarkI, MarkIGeometry
 from ctfix.runtime.tick import make_controller
 from ctfix.runtime.virtual_fixtures import InsertionAxis, MeshFixture, Plane
@@ -132,18 +134,39 @@ class Placement:
     real robot's home tip position.
     """
 
-    model: MarkI
-    real: MarkI
+    model: Robot
+    real: Robot
     q0: np.ndarray
     T_robot_from_mesh: np.ndarray
     T_mesh_from_robot: np.ndarray
 
     @classmethod
-    def at_start(cls, scenario: Scenario, config: SimConfig, geometry: MarkIGeometry) -> "Placement":
-        model = MarkI(geometry)
-        real = MarkI(
-            geometry.perturbed(config.calibration_error_mm, config.seed) if config.calibration_error_mm else geometry
-        )
+    def at_start(
+        cls,
+        scenario: Scenario,
+        config: SimConfig,
+        geometry: MarkIGeometry = MarkIGeometry(),
+        robot: Robot | None = None,
+    ) -> "Placement":
+        """The Mark I of ``geometry`` (its real twin perturbed by the calibration error), or
+        ``robot`` as both model and real robot, at its home pose.
+
+        Raises
+        ------
+        ValueError
+            A calibration error with a robot other than the Mark I.
+        """
+        if robot is None:
+            model = MarkI(geometry)
+            real = MarkI(
+                geometry.perturbed(config.calibration_error_mm, config.seed)
+                if config.calibration_error_mm
+                else geometry
+            )
+        elif config.calibration_error_mm:
+            raise ValueError(f"a calibration error perturbs the Mark I's geometry; {robot.name} has none to perturb")
+        else:
+            model = real = robot
         q = model.home()
         T_robot_from_mesh = np.eye(4)
         T_robot_from_mesh[:3, 3] = real.tip(q) - scenario.start
@@ -183,7 +206,7 @@ def drive(
     dt = control.dt
     n = int(round(config.duration_s / dt))
     out = {k: np.zeros(n) for k in ("t", "mode", "rows", "tick_us", "fail", "lateral")}
-    q_log, tip_log, shaft_log = np.zeros((n, 5)), np.zeros((n, 3)), np.zeros((n, 3))
+    q_log, tip_log, shaft_log = np.zeros((n, len(place.q0))), np.zeros((n, 3)), np.zeros((n, 3))
     shaft_mm = control.shaft_length_mm
     real, q = place.real, place.q0
     seg, seg_start = 0, 0.0
@@ -279,8 +302,11 @@ def simulate(
     geometry: MarkIGeometry = MarkIGeometry(),
     scenario: Scenario | None = None,
     T_true_from_registered: np.ndarray | None = None,
+    robot: Robot | None = None,
 ) -> SimResult:
     """Simulate ``config.scenario`` (or the given ``scenario``) against the mesh of ``tree``.
+
+    The robot is the Mark I of ``geometry``, or ``robot`` (model and real robot alike).
 
     With ``T_true_from_registered`` (the registration's error: the true mesh pose from
     the registered one), the fixture guards the registered mesh while the phantom sits at
@@ -300,7 +326,7 @@ def simulate(
         scenario = make_scenario(
             config.scenario, tree, config.duration_s, rng, config.max_speed_mm_s, control.tool, config.start_depth_mm
         )
-    place = Placement.at_start(scenario, config, geometry)
+    place = Placement.at_start(scenario, config, geometry, robot)
     model, q = place.model, place.q0
     home_tip = place.real.tip(q)
     fixtures: list = [MeshFixture(tree, place.T_mesh_from_robot, config.travel_box_mm)]
@@ -340,6 +366,7 @@ def simulate(
         "ticks": n,
         "rate_hz": control.rate_hz,
         "solver": control.solver,
+        **({} if robot is None else {"robot": robot.name, "joints": robot.n_joints}),
         "tool_radius_mm": r,
         "faces": tree.topology.n_faces,
         "tick_us": tick_metrics(trace),

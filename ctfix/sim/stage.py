@@ -1,5 +1,6 @@
-"""The evaluate stage: drive the simulated Mark I against the mesh fixture and report
-penetration, tick times and mode switches (what ``ctfix simulate`` runs)."""
+"""The evaluate stage: drive the simulated robot (the Mark I, or an arm from URDF) against
+the mesh fixture and report penetration, tick times and mode switches (what ``ctfix
+simulate`` runs)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from ctfix.errors import InputError
 from ctfix.manifest import Manifest
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
-from ctfix.runtime.control import ControlConfig
+from ctfix.runtime.control import MAX_JOINTS, ControlConfig
+from ctfix.runtime.robot.examples import ROBOT_NAMES, make_robot
+from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.solver import SOLVERS
 from ctfix.runtime.tool import ToolModel, tool_option
 from ctfix.runtime.virtual_fixtures.mesh import fixture_refusal, scale_refusal
@@ -68,9 +71,23 @@ class EvaluateConfig(Config):
         gt=0.0,
         le=100.0,
     )
+    robot: str = option("markI", "The simulated robot: " + ", ".join(ROBOT_NAMES) + ", or a URDF file.")
+    tool_frame: str | None = option(None, "URDF robots: the link carrying the tool (its +z is the tool axis).")
+    base_frame: str | None = option(None, "URDF robots: the base link (default: the URDF's root).")
+    tool_offset_mm: tuple[float, float, float] = option(
+        (0.0, 0.0, 0.0), "URDF robots: the tip in the tool frame, X Y Z mm."
+    )
 
     def __post_init__(self):
         super().__post_init__()
+        offset = self.tool_offset_mm
+        if not (
+            isinstance(offset, (list, tuple))
+            and len(offset) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in offset)
+        ):
+            raise ValueError(f"tool_offset_mm must be three finite numbers (mm), not {offset!r}")
+        object.__setattr__(self, "tool_offset_mm", tuple(float(v) for v in offset))
         ticks = self.duration_s * self.rate_hz
         if ticks > MAX_TICKS:
             raise ValueError(f"duration_s x rate_hz = {ticks:,.0f} ticks, more than {MAX_TICKS:,}")
@@ -128,6 +145,14 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
     against the ``tree`` input's mesh.
     """
     check_output_folder(folder, [inputs.get("tree"), config.fixtures])
+    robot = make_robot(config.robot, config.tool_frame, config.base_frame, config.tool_offset_mm)
+    if not isinstance(robot, MarkI):
+        if config.fixtures is not None:
+            raise InputError(config.fixtures, f"a fixture set is simulated with the Mark I only, not {robot.name}")
+        if config.calibration_error_mm:
+            raise InputError(None, f"--calibration-error-mm perturbs the Mark I's geometry, not {robot.name}'s")
+        if robot.n_joints > MAX_JOINTS:
+            raise InputError(robot.urdf, f"{robot.n_joints} joints; the controller drives at most {MAX_JOINTS}")
     sim = SimConfig(
         scenario=config.scenario,
         duration_s=config.duration_s,
@@ -153,7 +178,8 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
     else:
         tree = load_fixture_tree(inputs["tree"])
         truth = registration_error(inputs.get("scan_truth"), inputs.get("registration"))
-        result, meshes = simulate(tree, sim, control, T_true_from_registered=truth), tree.mesh
+        arm = None if isinstance(robot, MarkI) else robot
+        result, meshes = simulate(tree, sim, control, T_true_from_registered=truth, robot=arm), tree.mesh
         manifest.add_input("tree", inputs["tree"])
     manifest.metrics = result.metrics
     manifest.outputs = {
