@@ -308,6 +308,10 @@ def run_register(
             write_markups(fp, tmp / markups["fiducials_points"], name="fiducials_points")
         if reg.passed or allow_poor:
             extra = {"passed": reg.passed, "method": reg.method, "residual_rms_mm": reg.rms_mm}
+            # What it is a registration of: a fixture set's [registration] compares these.
+            extra["mesh_sha256"] = mesh.sha256()
+            if "structures" in manifest.inputs:
+                extra["structures_json_sha256"] = manifest.inputs["structures"]["sha256"]
             if reg.covariance is not None:
                 extra["covariance"] = reg.covariance_record()
             save_json(reg.T_mesh_from_points, tmp / "T_mesh_from_points.json", extra=extra)

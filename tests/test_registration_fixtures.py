@@ -1,0 +1,186 @@
+"""Fixture sets that carry the registration's uncertainty: margins inflated feature by
+feature (ctfix.runtime.virtual_fixtures.inflation), the [registration] table's refusals,
+and the runtime against the inflated margin, each against an independent oracle (dense
+sampling, closed forms on a sphere)."""
+
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.stats import chi2
+
+from ctfix.covtree import CovarianceTree
+from ctfix.errors import InputError
+from ctfix.mesh import Mesh, save_mesh
+from ctfix.register.transform import covariance_record, save_json
+from ctfix.register.uncertainty import displacement_covariance, normal_sigma_mm
+from ctfix.runtime.virtual_fixtures.inflation import coverage_factor, error_rank, feature_inflations_mm
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
+
+RNG_COVARIANCE = np.random.default_rng(23)
+
+
+def random_covariance(rng, rotation_rad=2e-3, translation_mm=0.3) -> np.ndarray:
+    M = rng.normal(size=(6, 6)) * np.r_[[rotation_rad] * 3, [translation_mm] * 3][:, None]
+    return M @ M.T
+
+
+def sphere_tree(radius=10.0, subdivisions=2, centre=(0.0, 0.0, 0.0)) -> CovarianceTree:
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return CovarianceTree.build(Mesh(np.asarray(s.vertices) + centre, np.asarray(s.faces)))
+
+
+def test_feature_inflation_bounds_sigma_over_every_feature():
+    """Dense barycentric samples of each face: sigma_n along the face normal never exceeds the
+    face's inflation / k; samples along each edge and at each vertex, in random directions,
+    never exceed the edge's or vertex's."""
+    rng = np.random.default_rng(1)
+    tree = sphere_tree(subdivisions=2, centre=(30.0, -20.0, 15.0))
+    S, about = random_covariance(rng), np.array([-40.0, 10.0, 5.0])
+    k = 2.7
+    inflation = feature_inflations_mm(tree, S, about, k)
+    topo, x, faces = tree.topology, tree.mesh.vertices, tree.mesh.faces
+    assert inflation.shape == (topo.n_faces + topo.n_edges + topo.n_vertices,)
+    w = rng.dirichlet(np.ones(3), 200)  # (200, 3) barycentric
+    points = np.einsum("sj,fjk->fsk", w, x[faces])  # (F, 200, 3)
+    normals = np.repeat(topo.face_normals[:, None, :], 200, axis=1)
+    sigma = normal_sigma_mm(S, about, points.reshape(-1, 3), normals.reshape(-1, 3)).reshape(-1, 200)
+    face = inflation[: topo.n_faces]
+    assert (sigma.max(axis=1) <= face / k + 1e-12).all()
+    assert (sigma.max(axis=1) >= 0.98 * face / k).all()  # and tight: attained at a vertex
+    t = rng.uniform(0, 1, (50, 1))
+    edge = inflation[topo.n_faces : topo.n_faces + topo.n_edges]
+    for e, (a, b) in enumerate(topo.edges[:200]):
+        p = x[a] + t * (x[b] - x[a])
+        u = rng.normal(size=(50, 3))
+        assert normal_sigma_mm(S, about, p, u).max() <= edge[e] / k + 1e-12
+    vertex = inflation[topo.n_faces + topo.n_edges :]
+    u = rng.normal(size=(len(x), 3))
+    assert (normal_sigma_mm(S, about, x, u) <= vertex / k + 1e-12).all()
+    # sqrt(lambda_max) is attained in its own direction.
+    C = displacement_covariance(S, about, x)
+    top = np.linalg.eigh(C)[1][:, :, -1]
+    np.testing.assert_allclose(normal_sigma_mm(S, about, x, top), vertex / k, rtol=1e-9)
+
+
+def test_coverage_factor_is_a_simultaneous_chi_square_bound():
+    """k^2 = chi-square quantile at the covariance's rank; sampled errors inside the ellipsoid
+    move every point by at most k sigma along every direction at once."""
+    assert coverage_factor(0.99, 6) == pytest.approx(np.sqrt(chi2.ppf(0.99, 6)))
+    assert coverage_factor(0.99, 3) == pytest.approx(np.sqrt(chi2.ppf(0.99, 3)))
+    assert coverage_factor(0.99, 6, "per_point") == pytest.approx(2.326, abs=1e-3)
+    rng = np.random.default_rng(2)
+    S, about = random_covariance(rng), np.zeros(3)
+    assert error_rank(S) == 6
+    translation = np.zeros((6, 6))
+    translation[3:, 3:] = np.eye(3)
+    assert error_rank(translation) == 3
+    tree = sphere_tree(subdivisions=1, centre=(50.0, 0.0, 0.0))
+    k = coverage_factor(0.99, 6)
+    inflation = feature_inflations_mm(tree, S, about, k)[tree.topology.n_faces + tree.topology.n_edges :]
+    theta = rng.multivariate_normal(np.zeros(6), S, 20_000)
+    x = tree.mesh.vertices
+    d = np.cross(theta[:, None, :3], x - about) + theta[:, None, 3:]  # (samples, V, 3)
+    worst = (np.linalg.norm(d, axis=2) / inflation).max(axis=1)
+    assert np.mean(worst <= 1.0) >= 0.99  # simultaneous over every vertex and direction
+
+
+# --- the [registration] table -------------------------------------------------------------
+
+
+def write_set(folder, registration: str, role="keep_out", radius=10.0, margin=0.5, burr=0.5):
+    save_mesh(sphere_tree(radius=radius, subdivisions=3).mesh, folder / "ball.stl")
+    (folder / "set.toml").write_text(
+        f'[tool]\nburr_radius_mm = {burr}\n[[fixture]]\nmesh = "ball.stl"\nrole = "{role}"\nmargin_mm = {margin}\n'
+        + registration
+    )
+    return folder / "set.toml"
+
+
+def write_registration(path, S=None, about=(0.0, 0.0, 0.0), **extra):
+    record = dict(extra)
+    if S is not None:
+        record["covariance"] = covariance_record(S, np.asarray(about, float), "test")
+    save_json(np.eye(4), path, extra=record)
+
+
+def translation_covariance(sigma_mm: float) -> np.ndarray:
+    S = np.zeros((6, 6))
+    S[3:, 3:] = np.eye(3) * sigma_mm**2
+    return S
+
+
+def test_registration_inflates_each_margin(tmp_path):
+    write_registration(tmp_path / "reg.json", translation_covariance(0.1))
+    fs = load_fixture_set(write_set(tmp_path, '[registration]\nfile = "reg.json"\nconfidence = 0.99\n'))
+    k = np.sqrt(chi2.ppf(0.99, 3))  # a translation-only covariance has rank 3
+    assert fs.registration.k == pytest.approx(k)
+    assert not fs.registration.fallback_used
+    np.testing.assert_allclose(fs.inflations_mm[0], 0.1 * k, rtol=1e-12)  # isotropic: the same everywhere
+    summary = fs.registration_summary()["structures"][0]
+    assert summary["least_mm"] == pytest.approx(0.1 * k) and summary["largest_mm"] == pytest.approx(0.1 * k)
+    # Clearance is reported beyond the inflated margin: at 13 mm from the centre of a
+    # 10 mm sphere (faceted: the mesh's distance), 13 - d_mesh... beyond 0.5 + 0.5 + k 0.1.
+    p = np.array([13.0, 0.0, 0.0])
+    sd = fs.trees[0].closest_point(p).signed_distance
+    assert fs.clearances_mm(p)[0] == pytest.approx(sd - 1.0 - 0.1 * k)
+
+
+def test_fallback_tre_when_the_registration_has_no_covariance(tmp_path):
+    write_registration(tmp_path / "reg.json")
+    table = '[registration]\nfile = "reg.json"\nconfidence = 0.95\nfallback_tre_mm = 0.6\n'
+    fs = load_fixture_set(write_set(tmp_path, table))
+    k = np.sqrt(chi2.ppf(0.95, 3))
+    assert fs.registration.fallback_used and fs.registration.method == "fallback_tre_mm"
+    np.testing.assert_allclose(fs.inflations_mm[0], k * 0.6 / np.sqrt(3), rtol=1e-12)
+    assert fs.registration_summary()["fallback_used"] is True
+
+
+@pytest.mark.parametrize(
+    "table, reg, message",
+    [
+        ('file = "reg.json"\nconfidence = 0.5\n', {}, "confidence"),
+        ('file = "reg.json"\nconfidence = 0.999999\n', {}, "confidence"),
+        ('file = "reg.json"\n', {}, "carries no covariance; give fallback_tre_mm"),
+        ('file = "nope.json"\n', {}, "no such registration file"),
+        ("confidence = 0.9\n", {}, "needs a file"),
+        ('file = "reg.json"\nmesh = "ball.stl"\n', {"mesh_sha256": "0" * 64}, "a registration of another mesh"),
+        ('file = "reg.json"\nmesh = "ball.stl"\n', {}, "records no mesh SHA-256"),
+        ('file = "reg.json"\nwhat = 1\n', {}, "what"),
+    ],
+)
+def test_registration_refusals(tmp_path, table, reg, message):
+    S = None if "no covariance" in message else translation_covariance(0.1)
+    write_registration(tmp_path / "reg.json", S, **reg)
+    with pytest.raises(InputError, match=message) as err:
+        load_fixture_set(write_set(tmp_path, "[registration]\n" + table))
+    assert "\n" not in str(err.value)
+
+
+def test_registration_of_the_same_mesh_loads(tmp_path):
+    path = write_set(tmp_path, '[registration]\nfile = "reg.json"\nmesh = "ball.stl"\n')
+    from ctfix.mesh import load_mesh
+
+    write_registration(
+        tmp_path / "reg.json", translation_covariance(0.1), mesh_sha256=load_mesh(tmp_path / "ball.stl").sha256()
+    )
+    assert load_fixture_set(path).registration is not None
+
+
+def test_covariance_not_positive_semidefinite_is_refused(tmp_path):
+    S = translation_covariance(0.1)
+    S[3, 3] = -0.01
+    record = {"covariance": covariance_record(S, np.zeros(3), "test")}
+    save_json(np.eye(4), tmp_path / "reg.json", extra=record)
+    with pytest.raises(InputError, match="reg.json.*not positive semidefinite"):
+        load_fixture_set(write_set(tmp_path, '[registration]\nfile = "reg.json"\n'))
+
+
+def test_keep_in_region_the_inflation_leaves_no_room(tmp_path):
+    """A 2 mm ball holds a 0.5 mm burr with 1 mm of margin (1.5 < 2), not once a 0.3 mm
+    translation error at 99 % (k 0.3 = 1.03 mm) is added."""
+    write_registration(tmp_path / "reg.json", translation_covariance(0.3))
+    table = '[registration]\nfile = "reg.json"\n'
+    load_fixture_set(write_set(tmp_path, "", role="keep_in", radius=2.0, margin=1.0))
+    with pytest.raises(InputError, match="fixture ball: .*registration inflation up to 1.0.*too thin for the tool"):
+        load_fixture_set(write_set(tmp_path, table, role="keep_in", radius=2.0, margin=1.0))
