@@ -3,6 +3,7 @@ feature (ctfix.runtime.virtual_fixtures.inflation), the [registration] table's r
 and the runtime against the inflated margin, each against an independent oracle (dense
 sampling, closed forms on a sphere)."""
 
+import json
 
 import numpy as np
 import pytest
@@ -184,3 +185,106 @@ def test_keep_in_region_the_inflation_leaves_no_room(tmp_path):
     load_fixture_set(write_set(tmp_path, "", role="keep_in", radius=2.0, margin=1.0))
     with pytest.raises(InputError, match="fixture ball: .*registration inflation up to 1.0.*too thin for the tool"):
         load_fixture_set(write_set(tmp_path, table, role="keep_in", radius=2.0, margin=1.0))
+
+
+# --- the runtime against the inflated margin, and the true clearance -------------------------
+
+
+def ball_set(folder, S, about=(0.0, 0.0, 0.0), margin=0.5, burr=0.5):
+    write_registration(folder / "reg.json", S, about)
+    return load_fixture_set(write_set(folder, '[registration]\nfile = "reg.json"\n', margin=margin, burr=burr))
+
+
+def open3d_distance(mesh: Mesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unsigned distance and closest triangle of each point, by Open3D (float32)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
+    q = o3d.core.Tensor(points.astype(np.float32))
+    found = scene.compute_closest_points(q)
+    d = np.linalg.norm(found["points"].numpy() - points, axis=1)
+    return d, found["primitive_ids"].numpy().astype(int)
+
+
+def test_runtime_keeps_the_inflated_margin(tmp_path):
+    """Random pushes at a 10 mm ball with an anisotropic error (rotation about a point 60 mm
+    off and a translation): at every tick, by Open3D, the tip keeps burr + margin + the
+    inflation of the closest triangle's features (the least of face, edges and vertices,
+    what any row there enforces) to within 0.05 mm; with an isotropic error (one inflation
+    everywhere, k sigma in closed form) the full inflated margin."""
+    from ctfix.sim.run import SimConfig
+    from ctfix.sim.set_run import simulate_set
+
+    rng = np.random.default_rng(7)
+    cases = {"anisotropic": (random_covariance(rng, 3e-3, 0.15), (60.0, 0.0, 0.0)), "isotropic": None}
+    S_iso = translation_covariance(0.12)
+    cases["isotropic"] = (S_iso, (0.0, 0.0, 0.0))
+    for name, (S, about) in cases.items():
+        folder = tmp_path / name
+        folder.mkdir()
+        fs = ball_set(folder, S, about)
+        result = simulate_set(fs, SimConfig(duration_s=1.5, seed=3))
+        tree, inflation = fs.trees[0], fs.inflations_mm[0]
+        d, tri = open3d_distance(tree.mesh, result.tip_mm)
+        topo = tree.topology
+        faces, edges = tree.mesh.faces[tri], topo.face_edges[tri]
+        least = np.minimum.reduce(
+            [inflation[tri], *(inflation[topo.n_faces + edges[:, j]] for j in range(3)),
+             *(inflation[topo.n_faces + topo.n_edges + faces[:, j]] for j in range(3))]
+        )  # fmt: skip
+        clearance = d - 1.0 - least
+        assert clearance.min() >= -0.05, (name, clearance.min())
+        assert (d - 1.0).min() < 1.0 + inflation.max()  # the pushes did reach the margin
+        if name == "isotropic":
+            k = np.sqrt(chi2.ppf(0.99, 3))
+            np.testing.assert_allclose(inflation, k * 0.12, rtol=1e-12)
+            assert (d - 1.0 - k * 0.12).min() >= -0.05
+            assert (d - 1.0 - k * 0.12).min() <= 0.05  # and it was reached, not avoided
+
+
+def test_registration_error_file_shifts_the_true_clearance(tmp_path):
+    """``simulate --fixtures --registration-error FILE``: the true ball is 0.4 mm along +x
+    of the registered one, so the true clearance at each tick is the analytic distance of
+    the tip from the shifted ball beyond burr + margin (the faceted mesh within 0.03 mm),
+    against the plain margin; metrics and trajectory.npz carry it."""
+    from ctfix.sim.stage import EvaluateConfig, run_stage
+
+    fs_path = write_set(tmp_path, '[registration]\nfile = "reg.json"\n')
+    write_registration(tmp_path / "reg.json", translation_covariance(0.1))
+    shift = np.eye(4)
+    shift[:3, 3] = [0.4, 0.0, 0.0]
+    save_json(shift, tmp_path / "error.json", name="T_registered_from_true")
+    config = EvaluateConfig(
+        fixtures=str(fs_path), registration_error=str(tmp_path / "error.json"), duration_s=1.0, seed=2
+    )
+    manifest = run_stage(config, {}, tmp_path / "out")
+    npz = np.load(tmp_path / "out" / "trajectory.npz")
+    tip, true, clearance = npz["tip_mm"], npz["clearance_true_mm"], npz["clearance_mm"]
+    assert true.shape == clearance.shape == (len(tip), 1)
+    # The mesh lies inside the sphere through its vertices, at most its sagitta (0.06 mm) in.
+    gap = true[:, 0] - (np.linalg.norm(tip - [0.4, 0.0, 0.0], axis=1) - 10.0 - 1.0)
+    assert gap.min() >= -1e-9 and gap.max() <= 0.06
+    mesh = load_fixture_set(fs_path).trees[0].mesh
+    np.testing.assert_allclose(true[:, 0], open3d_distance(mesh, tip - [0.4, 0.0, 0.0])[0] - 1.0, atol=1e-4)
+    # The registered clearance: the same path against the unshifted ball, beyond the inflated margin.
+    k = np.sqrt(chi2.ppf(0.99, 3))
+    np.testing.assert_allclose(clearance[:, 0], open3d_distance(mesh, tip)[0] - 1.0 - 0.1 * k, atol=1e-4)
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["fixtures"][0]["min_clearance_true_mm"] == pytest.approx(true.min())
+    assert m["registration_error"]["trials"] == 1 and m["registration"]["structures"][0]["name"] == "ball"
+    assert manifest.metrics["registration"]["k"] == pytest.approx(k)
+
+
+def test_registration_error_refusals(tmp_path):
+    from ctfix.sim.stage import EvaluateConfig, run_stage
+
+    fs_path = write_set(tmp_path, '[registration]\nfile = "reg.json"\n')
+    write_registration(tmp_path / "reg.json", translation_covariance(0.1))
+    save_json(np.eye(4), tmp_path / "error.json")
+    several = EvaluateConfig(fixtures=str(fs_path), registration_error=str(tmp_path / "error.json"), trials=3)
+    with pytest.raises(InputError, match="one trial, not 3"):
+        run_stage(several, {}, tmp_path / "a")
+    sample = EvaluateConfig(fixtures=str(fs_path), registration_error="sample")
+    with pytest.raises(InputError, match=r"give it as \[registration\] mesh"):
+        run_stage(sample, {}, tmp_path / "b")

@@ -71,7 +71,9 @@ class SimResult:
     ``clearance_mm`` (ticks x fixtures: distance beyond margin + tool radius, positive
     is safe), ``fixture_names`` and ``fixture_switches``; its ``signed_distance_mm`` is
     the smallest clearance plus the tool radius, so that ``signed_distance_mm - r`` is
-    the distance to the nearest margin in either kind of result.
+    the distance to the nearest margin in either kind of result. Simulated with a
+    registration error, ``clearance_true_mm`` is the clearance beyond the plain margin
+    against the structures' true pose: (ticks, fixtures), or (trials, ticks, fixtures).
     """
 
     t: np.ndarray
@@ -90,11 +92,14 @@ class SimResult:
     fixture_switches: list | None = None
     shaft_end_mm: np.ndarray | None = None
     shaft_clearance_mm: np.ndarray | None = None
+    clearance_true_mm: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         extra = {}
         if self.clearance_mm is not None:
             extra = {"clearance_mm": self.clearance_mm, "fixture_names": np.array(self.fixture_names, dtype=str)}
+        if self.clearance_true_mm is not None:
+            extra["clearance_true_mm"] = self.clearance_true_mm
         if self.shaft_end_mm is not None:
             extra.update(shaft_end_mm=self.shaft_end_mm, shaft_clearance_mm=self.shaft_clearance_mm)
         return {

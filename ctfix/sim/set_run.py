@@ -6,6 +6,7 @@ from dataclasses import asdict
 
 import numpy as np
 
+from ctfix.mesh import apply_transform
 from ctfix.runtime.control import ControlConfig, TickResult
 from ctfix.runtime.robot.markI import MarkIGeometry
 from ctfix.runtime.tick import make_controller
@@ -30,6 +31,7 @@ def simulate_set(
     control: ControlConfig = ControlConfig(),
     geometry: MarkIGeometry = MarkIGeometry(),
     scenario: Scenario | None = None,
+    true_poses=None,
 ) -> SimResult:
     """Simulate the ``random`` scenario (or the given ``scenario``) against a fixture set.
 
@@ -50,6 +52,11 @@ def simulate_set(
     geometry : MarkIGeometry
     scenario : Scenario, optional
         In the structures' frame.
+    true_poses : sequence of numpy.ndarray, optional
+        One 4x4 ``T_registered_from_true`` per trial: where the structures really are
+        (a point ``x`` of a structure mesh sits at ``T x`` in the registered frame the
+        fixtures guard). The controller never sees it; the tip's path is measured
+        against each.
 
     Returns
     -------
@@ -57,7 +64,13 @@ def simulate_set(
         With ``clearance_mm`` (ticks x fixtures), ``fixture_names`` and
         ``fixture_switches``; ``metrics["fixtures"]`` holds, per fixture, its minimum
         clearance, ticks engaged, ticks within 1 mm of its margin and, with a slow zone,
-        the largest tip speed inside it and that speed over the zone's cap.
+        the largest tip speed inside it and that speed over the zone's cap. With
+        ``true_poses``: ``clearance_true_mm`` (beyond the plain margin, against the true
+        pose: ticks x fixtures for one trial, trials x ticks x fixtures for more), per
+        fixture ``min_clearance_true_mm`` (over every trial) and, for several trials,
+        ``trials_below_zero`` and ``min_clearance_true_mm_per_trial``. With a
+        ``[registration]``, ``metrics["registration"]`` (its k, method, whether the
+        fallback was used, and per structure the least, largest and mean inflation).
 
     Raises
     ------
@@ -107,6 +120,11 @@ def simulate_set(
     before = np.vstack([fixture_set.clearances_mm(start_tip), clearance[:-1]])
     nearest = clearance.min(axis=1)
     penetration = np.maximum(-nearest, 0.0)
+    true = None
+    if true_poses is not None:
+        true = np.stack(
+            [fixture_set.clearances_mm(apply_transform(np.linalg.inv(E), trace.tip_mm), False) for E in true_poses]
+        )
     shaft = None
     if control.shaft_length_mm > 0.0:
         margins = np.array([f.margin_mm for f in fixture_set.fixtures])
@@ -134,9 +152,13 @@ def simulate_set(
             "ticks_penetrating": int((penetration > 0).sum()),
         },
         "fixtures": [
-            _fixture_metrics(spec, tree, clearance[:, k], before[:, k], engaged[:, k], speed, control)
+            {
+                **_fixture_metrics(spec, tree, clearance[:, k], before[:, k], engaged[:, k], speed, control),
+                **({} if true is None else _true_metrics(true[:, :, k])),
+            }
             for k, (spec, tree) in enumerate(zip(fixture_set.fixtures, fixture_set.trees))
         ],
+        **({} if fixture_set.registration is None else {"registration": fixture_set.registration_summary()}),
         **({} if shaft is None else {"shaft": shaft_metrics(shaft, nearest, control)}),
         **motion_metrics(trace, controller, config),
     }
@@ -157,7 +179,17 @@ def simulate_set(
         [asdict(s) for s in controller.fixture_switches],
         None if shaft is None else trace.shaft_end_mm,
         shaft,
+        None if true is None else (true[0] if len(true) == 1 else true),
     )
+
+
+def _true_metrics(true: np.ndarray) -> dict:
+    """One fixture's clearance against the true pose, (trials, ticks)."""
+    worst = true.min(axis=1)
+    out = {"min_clearance_true_mm": float(worst.min())}
+    if len(true) > 1:
+        out.update(trials_below_zero=int((worst < 0.0).sum()), min_clearance_true_mm_per_trial=worst.tolist())
+    return out
 
 
 def _fixture_metrics(spec, tree, clearance, before, engaged, speed, control: ControlConfig) -> dict:

@@ -24,6 +24,7 @@ from ctfix.runtime.solver import SOLVERS
 from ctfix.runtime.tool import ToolModel, tool_option
 from ctfix.runtime.virtual_fixtures.mesh import fixture_refusal, scale_refusal
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
+from ctfix.sim.registration_error import true_poses
 from ctfix.sim.run import SimConfig, simulate, write_outputs
 from ctfix.sim.scenarios import SCENARIOS
 from ctfix.sim.set_run import simulate_set
@@ -71,6 +72,12 @@ class EvaluateConfig(Config):
         gt=0.0,
         le=100.0,
     )
+    registration_error: str | None = option(
+        None,
+        "With --fixtures: the structures' true pose differs from the registered one by this transform JSON "
+        "(T_registered_from_true), or by the errors of fresh simulated scans registered by ctfix (sample).",
+    )
+    trials: int = option(1, "With --registration-error sample: registration errors measured.", ge=1, le=10_000)
     robot: str = option("markI", "The simulated robot: " + ", ".join(ROBOT_NAMES) + ", or a URDF file.")
     tool_frame: str | None = option(None, "URDF robots: the link carrying the tool (its +z is the tool axis).")
     base_frame: str | None = option(None, "URDF robots: the base link (default: the URDF's root).")
@@ -173,9 +180,16 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
             burr_radius_mm=config.tool_radius_mm or None,
         )
         control = fixture_set.control_config(replace(control, tool_radius_mm=0.0))
-        result, meshes = simulate_set(fixture_set, sim, control), fixture_set.meshes
+        poses, error = None, None
+        if config.registration_error is not None:
+            poses, error = true_poses(config.registration_error, fixture_set, config.trials, config.seed)
+        result, meshes = simulate_set(fixture_set, sim, control, true_poses=poses), fixture_set.meshes
+        if error is not None:
+            result.metrics["registration_error"] = {**error, "trials": len(poses)}
         manifest.add_input("fixtures", config.fixtures)
     else:
+        if config.registration_error is not None:
+            raise InputError(config.registration_error, "--registration-error goes with --fixtures SET.toml")
         tree = load_fixture_tree(inputs["tree"])
         truth = registration_error(inputs.get("scan_truth"), inputs.get("registration"))
         arm = None if isinstance(robot, MarkI) else robot
