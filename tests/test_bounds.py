@@ -140,7 +140,10 @@ REFUSALS = {
         ["serve", "m.stl", "--registration", "T_far.json"],
         ["T_far.json", "translation's components reach 1e+12 mm"],
     ),
-    "serve, --rate 1e12": (["serve", "m.stl", "--rate", "1e12"], ["--rate", "less than or equal to 100000"]),
+    "serve, --rate 1e12": (
+        ["serve", "m.stl", "--rate", "1e12"],
+        ["--rate-hz = 1000000000000.0", "outside 10.0..100000.0"],
+    ),
     "serve, --tool-radius 1e12": (["serve", "m.stl", "--tool-radius", "1e12"], ["--tool-radius"]),
     "batch, --scan-timeout 1e300": (
         ["batch", "pipeline.toml", ".", "-o", "out", "--scan-timeout", "1e300"],
