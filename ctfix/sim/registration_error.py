@@ -29,38 +29,18 @@ SCAN = ScanConfig(points=200, noise_mm=0.25, region="cap", outliers=0.05, rotati
 MAX_DRAWS_PER_TRIAL = 5
 
 
-def sampled_true_poses(mesh: Mesh, trials: int, seed: int = 0, scan: ScanConfig = SCAN) -> tuple[list, dict]:
-    """``trials`` registration errors of simulated scans of ``mesh``, each registered by
-    :func:`ctfix.register.register.register` (``auto``) on the mesh's outer surface.
+def sampled_registrations(mesh: Mesh, seed: int = 0, scan: ScanConfig = SCAN):
+    """Registrations of fresh simulated scans of ``mesh``, each by
+    :func:`ctfix.register.register.register` (``auto``) on the mesh's outer surface: an
+    endless generator of ``(T_registered_from_true, registration)``, or ``(None, registration)``
+    for one that failed its verdict (it never reaches the runtime).
 
-    Parameters
-    ----------
-    mesh : Mesh
-        The mesh the registration is of (the bone), in the structures' frame.
-    trials : int
-    seed : int
-        Scan ``i`` uses seed ``seed * 100_003 + i``.
-    scan : ScanConfig
-
-    Returns
-    -------
-    poses : list of numpy.ndarray
-        ``T_registered_from_true`` of each registration that passed its verdict.
-    stats : dict
-        ``scans`` drawn, ``failed`` verdicts, and the true error's largest displacement
-        over the mesh's vertices per trial (``error_mm``: median and max).
-
-    Raises
-    ------
-    InputError
-        Fewer than ``trials`` of ``MAX_DRAWS_PER_TRIAL * trials`` scans registered.
+    Scan ``i`` uses seed ``seed * 100_003 + i``.
     """
     tree = CovarianceTree.build(outer_surface(mesh))
     reach = outer_faces(mesh)
-    poses, drawn, errors = [], 0, []
-    while len(poses) < trials:
-        if drawn >= MAX_DRAWS_PER_TRIAL * trials:
-            raise InputError(None, f"only {len(poses)} of {drawn} simulated scans passed their registration verdict")
+    drawn = 0
+    while True:
         cfg = replace(scan, seed=seed * 100_003 + drawn)
         drawn += 1
         s = simulate_scan(
@@ -75,9 +55,35 @@ def sampled_true_poses(mesh: Mesh, trials: int, seed: int = 0, scan: ScanConfig 
             reachable=reach,
         )
         reg = register(tree, s.points, method="auto")
-        if not reg.passed:
+        yield (reg.T_mesh_from_points @ s.T_points_from_mesh if reg.passed else None), reg
+
+
+def sampled_true_poses(mesh: Mesh, trials: int, seed: int = 0, scan: ScanConfig = SCAN) -> tuple[list, dict]:
+    """``trials`` registration errors of simulated scans of ``mesh`` that passed their
+    verdict (:func:`sampled_registrations`).
+
+    Returns
+    -------
+    poses : list of numpy.ndarray
+        ``T_registered_from_true`` of each.
+    stats : dict
+        ``scans`` drawn, ``failed`` verdicts, and the true error's largest displacement
+        over the mesh's vertices per trial (``error_mm``: median and max).
+
+    Raises
+    ------
+    InputError
+        Fewer than ``trials`` of ``MAX_DRAWS_PER_TRIAL * trials`` scans registered.
+    """
+    poses, drawn, errors = [], 0, []
+    registrations = sampled_registrations(mesh, seed, scan)
+    while len(poses) < trials:
+        if drawn >= MAX_DRAWS_PER_TRIAL * trials:
+            raise InputError(None, f"only {len(poses)} of {drawn} simulated scans passed their registration verdict")
+        T, _ = next(registrations)
+        drawn += 1
+        if T is None:
             continue
-        T = reg.T_mesh_from_points @ s.T_points_from_mesh
         poses.append(T)
         moved = mesh.vertices @ (T[:3, :3] - np.eye(3)).T + T[:3, 3]
         errors.append(float(np.linalg.norm(moved, axis=1).max()))
@@ -123,4 +129,4 @@ def _scan_record(scan: ScanConfig) -> dict:
     return {"points": scan.points, "noise_mm": scan.noise_mm, "region": scan.region, "outliers": scan.outliers}
 
 
-__all__ = ["SAMPLE", "SCAN", "sampled_true_poses", "true_poses"]
+__all__ = ["SAMPLE", "SCAN", "sampled_registrations", "sampled_true_poses", "true_poses"]
