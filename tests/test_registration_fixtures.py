@@ -288,3 +288,10 @@ def test_registration_error_refusals(tmp_path):
     sample = EvaluateConfig(fixtures=str(fs_path), registration_error="sample")
     with pytest.raises(InputError, match=r"give it as \[registration\] mesh"):
         run_stage(sample, {}, tmp_path / "b")
+
+
+def test_per_point_statistic(tmp_path):
+    write_registration(tmp_path / "reg.json", translation_covariance(0.1))
+    fs = load_fixture_set(write_set(tmp_path, '[registration]\nfile = "reg.json"\nstatistic = "per_point"\n'))
+    assert fs.registration.k == pytest.approx(2.3263, abs=1e-4)
+    np.testing.assert_allclose(fs.inflations_mm[0], 0.1 * fs.registration.k, rtol=1e-12)
