@@ -62,16 +62,16 @@ def hand_force(scenario, place, control, q, i):
     return force
 
 
-def lockstep(make_fixtures, scenario, control, ticks, jumps=(), calibration_error_mm=0.0):
+def lockstep(make_fixtures, scenario, control, ticks, jumps=(), calibration_error_mm=0.0, robot=None):
     """Drive the reference and the compiled controller side by side; the largest dq difference."""
     config = SimConfig(calibration_error_mm=calibration_error_mm)
-    place = Placement.at_start(scenario, config, MarkIGeometry())
+    place = Placement.at_start(scenario, config, MarkIGeometry(), robot)
     ref = FixtureController(place.model, [make_fixtures(place.T_mesh_from_robot)], replace(control, solver="numba"))
     fast = CompiledController(place.model, [make_fixtures(place.T_mesh_from_robot)], control)
     q, worst, seen = place.q0.copy(), 0.0, set()
     for i in range(ticks):
         if i in jumps:
-            q = q + np.array([3.0, -2.0, 1.0, 0.0, 0.0])
+            q = q + np.array([3.0, -2.0, 1.0, 0.0, 0.0])[: len(q)]
         dx = ref.desired_from_wrench(hand_force(scenario, place, control, q, i))
         tip = place.real.tip(q) if calibration_error_mm else None
         a, b = ref.tick(q, dx, tip), fast.tick(q, dx, tip)
@@ -163,3 +163,17 @@ def test_other_fixture_kinds_use_the_reference(ball_tree):
     assert type(make_controller(robot, [MeshFixture(ball_tree, np.eye(4))], ControlConfig(solver="daqp"))) is (
         FixtureController
     )
+
+
+@pytest.mark.parametrize("name, scenario", [("panda", "random"), ("panda", "lever"), ("ur5", "random")])
+def test_an_arm_ticks_the_same(ball_tree, name, scenario):
+    """URDF arms (Pinocchio kinematics passed in per tick): the compiled tick's dq is the
+    reference's, posture term and joint-limit slow zone included."""
+    from ctfix.runtime.robot.examples import make_robot
+
+    robot = make_robot(name)
+    control = ControlConfig(tool_radius_mm=1.0, shaft_length_mm=40.0, shaft_radius_mm=1.5)
+    sc = make_scenario(scenario, ball_tree, 2.0, np.random.default_rng(2), tool=control.tool)
+    assert isinstance(make_controller(robot, [MeshFixture(ball_tree, np.eye(4))], control), CompiledController)
+    worst, seen = lockstep(lambda T: MeshFixture(ball_tree, T), sc, control, 2000, robot=robot)
+    assert worst <= AGREE and "fixture" in seen

@@ -38,8 +38,8 @@ from ctfix.runtime.control import (
 )
 from ctfix.runtime.robot.markI import MarkI, _jacobian_kernel, _orientation_kernel, _tip_kernel
 from ctfix.runtime.solver import quadratic_cost
-from ctfix.runtime.virtual_fixtures.base import N_JOINTS, SQRT3, too_deep_reason
-from ctfix.runtime.virtual_fixtures.limits import _limit_bounds
+from ctfix.runtime.virtual_fixtures.base import SQRT3, too_deep_reason
+from ctfix.runtime.virtual_fixtures.limits import _bounds, _limit_bounds
 from ctfix.runtime.virtual_fixtures.mesh import (
     FixtureReport,
     KernelBuffers,
@@ -55,13 +55,26 @@ OK, STOPPED_DEEP, JUMPED, TOO_MANY_ROWS, QP_FAILED, KINEMATICS_FAILED = 0, 1, 2,
 
 
 class RobotArrays(NamedTuple):
-    """The Mark I's geometry and limits: ``lengths`` is (arm, wrist, tool) mm."""
+    """The robot's limits and, for the Mark I, its geometry (``lengths`` is arm, wrist,
+    tool, mm; an arm's kinematics come in per tick as :class:`Kinematics`)."""
 
     rail_xy: np.ndarray
     lengths: np.ndarray
     q_min: np.ndarray
     q_max: np.ndarray
     qdot_max: np.ndarray
+    slow_zone: np.ndarray  # (N,) joint-limit slow zone (JointLimits; zeros: plain bounds)
+    q_home: np.ndarray  # (N,) the posture term's target (ControlConfig.null_space_weight)
+
+
+class Kinematics(NamedTuple):
+    """An arm's tip (3,), tool axis (3,) and (6, N) Jacobian at this tick, robot frame
+    (:meth:`~ctfix.runtime.robot.base.Robot.kinematics`); unused for the Mark I, whose
+    kinematics the tick computes itself."""
+
+    tip: np.ndarray
+    axis: np.ndarray
+    J: np.ndarray
 
 
 class TickParams(NamedTuple):
@@ -80,6 +93,9 @@ class TickParams(NamedTuple):
     max_rows: int
     W: np.ndarray
     E: np.ndarray
+    null_weight: float  # the posture term's weight (0: none)
+    null_gain: float  # its gain, 1/s
+    arm_damping: float  # the damping of its null-space projector
 
 
 class MeshSet(NamedTuple):
@@ -100,11 +116,11 @@ class TickMemory(NamedTuple):
     last_points: np.ndarray  # (2, 3) tip and shaft end, robot frame
     last_reach: np.ndarray  # (2,)
     last_valid: np.ndarray  # (1,) bool
-    dq: np.ndarray  # (5,)
+    dq: np.ndarray  # (N,)
     clearances: np.ndarray  # (F,)
     engaged: np.ndarray  # (F,) bool
     shaft_clearances: np.ndarray  # (F,)
-    A_qp: np.ndarray  # (max_rows, 5)
+    A_qp: np.ndarray  # (max_rows, N)
     lower_qp: np.ndarray
     upper_qp: np.ndarray
     info: np.ndarray  # (4,) float: a jump's distance, the reach it exceeded and which point
@@ -127,17 +143,19 @@ def _to_mesh(T, x):
 
 
 @njit(cache=True)
-def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
+def tick_kernel(q, dx, tip_measured, use_measured, kin, robot, p, mesh, mem, ws):
     """One control tick, as :meth:`~ctfix.runtime.control.FixtureController.tick` with one mesh fixture set.
 
     Parameters
     ----------
     q : numpy.ndarray
-        (5,) joint positions.
+        (N,) joint positions.
     dx : numpy.ndarray
         (6,) desired tip displacement (mm) and rotation vector (rad).
     tip_measured : numpy.ndarray
         (3,) tracked tip, used when ``use_measured``.
+    kin : Kinematics or None
+        An arm's kinematics at ``q``; ``None``: the Mark I's, computed here.
     robot : RobotArrays
     p : TickParams
     mesh : MeshSet
@@ -163,20 +181,24 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     qp_status : int
         The last QP's status (:data:`ctfix.runtime.qp.OPTIMAL` when solved).
     """
-    for j in range(N_JOINTS):
+    N = q.shape[0]
+    for j in range(N):
         mem.dq[j] = 0.0
-    arm, wrist, tool = robot.lengths[0], robot.lengths[1], robot.lengths[2]
-    tip, ok = _tip_kernel(q, robot.rail_xy, arm, wrist, tool)
-    J, ok_j = _jacobian_kernel(q, robot.rail_xy, arm, wrist, tool)
-    if not (ok and ok_j):
-        return KINEMATICS_FAILED, 0, False, False, np.inf, np.inf, -1, 0
+    if kin is None:
+        arm, wrist, tool = robot.lengths[0], robot.lengths[1], robot.lengths[2]
+        tip, ok = _tip_kernel(q, robot.rail_xy, arm, wrist, tool)
+        J, ok_j = _jacobian_kernel(q, robot.rail_xy, arm, wrist, tool)
+        if not (ok and ok_j):
+            return KINEMATICS_FAILED, 0, False, False, np.inf, np.inf, -1, 0
+        R = _orientation_kernel(q[3], q[4])
+        axis = np.empty(3)
+        for r in range(3):
+            axis[r] = -R[r, 2]
+    else:
+        tip, axis, J = kin.tip.copy(), kin.axis, kin.J
     if use_measured:
         tip = tip_measured.copy()
     Jp = J[:3]
-    R = _orientation_kernel(q[3], q[4])
-    axis = np.empty(3)
-    for r in range(3):
-        axis[r] = -R[r, 2]
     dt, eta = p.dt, p.eta
     # The joint limits' reach bounds the jump rule; the tool speed limit's, when smaller, the rows.
     joint_reach = _reach(Jp, robot.qdot_max, dt)
@@ -254,7 +276,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     mem.last_valid[0] = True
     # Rows as the reference counts them (a fixture too deep to recover from gives none).
     n_speed = 6 if has_shaft else 3
-    m = N_JOINTS + n_speed + (0 if stop >= 0 else n)
+    m = N + n_speed + (0 if stop >= 0 else n)
     if jumped:
         return JUMPED, m, engaged, recovering, clearance, cap, -1, 0
     if stop >= 0:
@@ -264,25 +286,34 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
     # loosest one-sided rows (largest gap; recovery pushes are never held back), exact as
     # ctfix.runtime.control._defer_loosest.
     A_out, upper_out, pending = mesh.buffers.A_out, mesh.buffers.upper_out, mesh.order
-    lower_l, upper_l = _limit_bounds(q, robot.q_min, robot.q_max, robot.qdot_max * dt)
+    step_l = robot.qdot_max * dt
+    if robot.slow_zone.any():
+        # JointLimits' slow zone: a joint near a position limit moves toward it by at most
+        # step * distance / zone.
+        zone = np.maximum(robot.slow_zone, step_l)
+        toward_min = step_l * np.minimum(np.maximum((q - robot.q_min) / zone, 0.0), 1.0)
+        toward_max = step_l * np.minimum(np.maximum((robot.q_max - q) / zone, 0.0), 1.0)
+        lower_l, upper_l = _bounds(q, robot.q_min, robot.q_max, toward_min, toward_max)
+    else:
+        lower_l, upper_l = _limit_bounds(q, robot.q_min, robot.q_max, step_l)
     A, lower, upper = mem.A_qp, mem.lower_qp, mem.upper_qp
     capacity = A.shape[0]
-    for j in range(N_JOINTS):
-        for c in range(N_JOINTS):
+    for j in range(N):
+        for c in range(N):
             A[j, c] = 1.0 if j == c else 0.0
         lower[j], upper[j] = lower_l[j], upper_l[j]
     # The tool speed limit (ctfix.runtime.virtual_fixtures.limits.tool_speed_rows): the tip's
     # linear rows, then the shaft's far end's.
     for r in range(n_speed):
-        for c in range(N_JOINTS):
-            A[N_JOINTS + r, c] = Jp[r, c] if r < 3 else far[r - 3, c]
-        lower[N_JOINTS + r], upper[N_JOINTS + r] = -p.tool_step, p.tool_step
+        for c in range(N):
+            A[N + r, c] = Jp[r, c] if r < 3 else far[r - 3, c]
+        lower[N + r], upper[N + r] = -p.tool_step, p.tool_step
     n_pending = 0
     for i in range(A_out.shape[0] - n_lazy, A_out.shape[0]):
         pending[n_pending] = i
         n_pending += 1
     held = np.zeros(n, np.bool_)
-    if N_JOINTS + n_speed + n > p.max_rows:
+    if N + n_speed + n > p.max_rows:
         count = 0
         for i in range(n):
             if upper_out[i] >= 0.0:
@@ -301,19 +332,26 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
                 held[ranked[r]] = True
                 pending[n_pending] = ranked[r]
                 n_pending += 1
-    rows = N_JOINTS + n_speed
+    rows = N + n_speed
     for i in range(n):
         if held[i]:
             continue
         if rows >= capacity:
             return TOO_MANY_ROWS, rows + 1, engaged, recovering, clearance, cap, -1, 0
-        for c in range(N_JOINTS):
+        for c in range(N):
             A[rows, c] = A_out[i, c]
         lower[rows], upper[rows] = -qp.INF, upper_out[i]
         rows += 1
     H, f = quadratic_cost(J, dx, p.W, p.E)
-    lo = np.full(N_JOINTS, -qp.INF)
-    hi = np.full(N_JOINTS, qp.INF)
+    if p.null_weight > 0.0:
+        # The posture term (ctfix.runtime.control.FixtureController._with_posture).
+        WJ = p.W @ J
+        P = np.eye(N) - WJ.T @ np.linalg.solve(WJ @ WJ.T + p.arm_damping * np.eye(6), WJ)
+        PtP = P.T @ P
+        target = (p.null_gain * dt) * (robot.q_home - q)
+        H, f = H + 2.0 * p.null_weight * PtP, f - 2.0 * p.null_weight * (PtP @ target)
+    lo = np.full(N, -qp.INF)
+    hi = np.full(N, qp.INF)
     status, _ = qp.solve_qp_kernel(ws, H, f, A[:rows], lower[:rows], upper[:rows], lo, hi, qp.MAX_ITER, False)
     # Each round adds the held-back rows the solution violates (at least one), until none is.
     while status == qp.OPTIMAL and n_pending > 0:
@@ -322,12 +360,12 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         while k < n_pending:
             i = pending[k]
             a = 0.0
-            for c in range(N_JOINTS):
+            for c in range(N):
                 a += A_out[i, c] * ws.x[c]
             if a > upper_out[i]:
                 if rows >= p.max_rows or rows >= capacity:
                     return TOO_MANY_ROWS, rows + 1, engaged, recovering, clearance, cap, -1, status
-                for c in range(N_JOINTS):
+                for c in range(N):
                     A[rows, c] = A_out[i, c]
                 lower[rows], upper[rows] = -qp.INF, upper_out[i]
                 rows += 1
@@ -341,28 +379,29 @@ def tick_kernel(q, dx, tip_measured, use_measured, robot, p, mesh, mem, ws):
         status, _ = qp.solve_qp_kernel(ws, H, f, A[:rows], lower[:rows], upper[:rows], lo, hi, qp.MAX_ITER, False)
     if status != qp.OPTIMAL:
         return QP_FAILED, rows, engaged, recovering, clearance, cap, -1, status
-    for j in range(N_JOINTS):
+    for j in range(N):
         mem.dq[j] = ws.x[j]
     if cap < np.inf:
         dpx, dpy, dpz = 0.0, 0.0, 0.0
-        for j in range(N_JOINTS):
+        for j in range(N):
             dpx += Jp[0, j] * mem.dq[j]
             dpy += Jp[1, j] * mem.dq[j]
             dpz += Jp[2, j] * mem.dq[j]
         speed = math.sqrt(dpx * dpx + dpy * dpy + dpz * dpz) / dt
         if speed > cap:
-            for j in range(N_JOINTS):
+            for j in range(N):
                 mem.dq[j] *= cap / speed  # exact for every row dq = 0 satisfies (ctfix.runtime.control)
     return OK, rows, engaged, recovering, clearance, cap, -1, status
 
 
 def compilable(robot, fixtures: list, config: ControlConfig) -> bool:
-    """Whether :class:`CompiledController` can run this controller: the Mark I, one
-    :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures` (any number of trees) and no other fixture,
-    and the ``numba`` solver (:mod:`ctfix.runtime.qp`; ``daqp`` and ``osqp`` run the reference)."""
+    """Whether :class:`CompiledController` can run this controller: one
+    :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures` (any number of trees) and no
+    other fixture, and the ``numba`` solver (:mod:`ctfix.runtime.qp`; ``daqp`` and
+    ``osqp`` run the reference), on the Mark I or any robot with ``kinematics(q)``."""
     return (
         config.solver == "numba"
-        and type(robot) is MarkI
+        and (type(robot) is MarkI or hasattr(robot, "kinematics"))
         and len(fixtures) == 1
         and isinstance(fixtures[0], MeshFixtures)
     )
@@ -372,6 +411,8 @@ class CompiledController(FixtureController):
     """:class:`~ctfix.runtime.control.FixtureController` with its tick in one compiled call.
 
     Same parameters, attributes, switch logs and results; the QP is :mod:`ctfix.runtime.qp`.
+    The Mark I's kinematics run inside the compiled tick; another robot's
+    (``robot.kinematics(q)``, Pinocchio for a URDF arm) are computed first and passed in.
 
     Raises
     ------
@@ -379,13 +420,25 @@ class CompiledController(FixtureController):
         When :func:`compilable` is false.
     """
 
-    def __init__(self, robot: MarkI, fixtures: list, config: ControlConfig = ControlConfig()):
+    def __init__(self, robot, fixtures: list, config: ControlConfig = ControlConfig()):
         if not compilable(robot, fixtures, config):
-            raise ValueError("the compiled tick runs the Mark I with one mesh fixture set")
+            raise ValueError("the compiled tick runs one mesh fixture set with the numba solver")
         super().__init__(robot, fixtures, config)
-        g = robot.geometry
+        N = self.n_joints
+        self._mark_i = type(robot) is MarkI
+        if self._mark_i:
+            g = robot.geometry
+            rail_xy, lengths = robot.rail_xy, np.array([g.arm_mm, g.wrist_mm, g.tool_mm])
+        else:
+            rail_xy, lengths = np.zeros((3, 2)), np.zeros(3)
         self._robot = RobotArrays(
-            robot.rail_xy, np.array([g.arm_mm, g.wrist_mm, g.tool_mm]), robot.q_min, robot.q_max, robot.qdot_max
+            rail_xy,
+            lengths,
+            np.asarray(robot.q_min, float),
+            np.asarray(robot.q_max, float),
+            np.asarray(robot.qdot_max, float),
+            self.limits.slow_zone,
+            np.zeros(N) if self._q_home is None else np.asarray(self._q_home, float),
         )
         c = config
         set_ = self.fixtures[0]
@@ -403,22 +456,25 @@ class CompiledController(FixtureController):
             c.max_rows,
             self.W,
             self.E,
+            0.0 if self._q_home is None else c.null_space_weight,
+            c.null_space_gain_per_s,
+            c.arm_damping,
         )
         F = len(self.fixture_names)
         self._memory = TickMemory(
             np.zeros((2, 3)),
             np.zeros(2),
             np.zeros(1, np.bool_),
-            np.zeros(N_JOINTS),
+            np.zeros(N),
             np.empty(F),
             np.zeros(F, np.bool_),
             np.empty(F),
-            np.zeros((c.max_rows, N_JOINTS)),
+            np.zeros((c.max_rows, N)),
             np.zeros(c.max_rows),
             np.zeros(c.max_rows),
             np.zeros(4),
         )
-        self._qp = qp.make_workspace(N_JOINTS, c.max_rows)
+        self._qp = qp.make_workspace(N, c.max_rows)
         self._no_tip = np.zeros(3)
         self._entry = None
         self._bind()
@@ -426,6 +482,8 @@ class CompiledController(FixtureController):
     def _bind(self) -> None:
         """The fixture set's arrays as the kernel's bundle (again after its buffers grew)."""
         f = self.fixtures[0]
+        if f.buffers.A_out.shape[1] != self.n_joints:
+            f.fit_joints(self.n_joints)  # the kernel writes n_joints columns and checks none
         self._mesh = MeshSet(
             f.T_mesh_from_robot,
             f.R_robot_from_mesh,
@@ -439,13 +497,20 @@ class CompiledController(FixtureController):
         t0 = time.perf_counter()
         q = np.ascontiguousarray(q, dtype=np.float64)
         dx = np.ascontiguousarray(dx_desired, dtype=np.float64)
-        if q.shape != (N_JOINTS,) or dx.shape != (6,):
-            raise ValueError(f"q must be ({N_JOINTS},) and dx_desired (6,), not {q.shape} and {dx.shape}")
+        N = self.n_joints
+        if q.shape != (N,) or dx.shape != (6,):
+            raise ValueError(f"q must be ({N},) and dx_desired (6,), not {q.shape} and {dx.shape}")
         measured = tip_measured is not None
         tip = np.ascontiguousarray(tip_measured, dtype=np.float64) if measured else self._no_tip
+        kin = None
+        if not self._mark_i:
+            try:
+                kin = Kinematics(*self.robot.kinematics(q))
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                return self._stop(t0, f"kinematics failed: {exc}", 0)
         mem = self._memory
         while True:
-            args = (q, dx, tip, measured, self._robot, self._params, self._mesh, mem, self._qp)
+            args = (q, dx, tip, measured, kin, self._robot, self._params, self._mesh, mem, self._qp)
             code, rows, engaged, recovering, clearance, cap, stop, status = self._call(args)
             if code >= 0:
                 break
