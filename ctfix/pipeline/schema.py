@@ -3,18 +3,23 @@
 A pipeline file names the stages that run and has one table per stage; each table is
 checked against that stage's typed configuration (:mod:`ctfix.config`), so an unknown key,
 a wrong type or an out-of-range value is an error that names the key and the file.
+
+A ``[robot]`` table (:mod:`ctfix.runtime.robot.table`) names the robot of every stage that
+drives one (``evaluate``); a stage table's own robot keys override it, and it overrides a
+fixture set's ``[robot]``.
 """
 
 from __future__ import annotations
 
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ctfix.config import Config, from_table, to_toml, toml_value
+from ctfix.config import Config, from_table, to_toml, toml_value, with_values
 from ctfix.errors import InputError
 from ctfix.pipeline.stages import DEFAULT_STAGES, EXTERNAL, STAGES, producer
+from ctfix.runtime.robot.table import ROBOT_KEYS, read_robot_table, resolve_robot
 
 
 @dataclass(frozen=True)
@@ -47,7 +52,7 @@ def parse_pipeline(data: dict, path=None) -> Pipeline:
         Unknown keys, wrong types or out-of-range values, an empty or misordered stage
         list, a stage whose inputs no earlier stage makes; naming the key and the file.
     """
-    known = {"name", "stages", *STAGES}
+    known = {"name", "stages", "robot", *STAGES}
     for key in data:
         if key not in known:
             raise InputError(path, f"unknown key {key} (known: {', '.join(sorted(known))})")
@@ -68,6 +73,11 @@ def parse_pipeline(data: dict, path=None) -> Pipeline:
     if not isinstance(name, str):
         raise InputError(path, f"name must be str, not {name!r}")
     configs = {s: from_table(STAGES[s].config, data.get(s, {}), path, s) for s in STAGES}
+    if "robot" in data:
+        robot = read_robot_table(data["robot"], path)
+        for s, config in configs.items():
+            if all(hasattr(config, k) for k in ROBOT_KEYS):
+                configs[s] = with_values(config, asdict(resolve_robot(config, robot)), path, s)
     return Pipeline(name=name, stages=tuple(stages), configs=configs)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from ctfix.mesh import apply_transform
 from ctfix.runtime.control import ControlConfig, TickResult
+from ctfix.runtime.robot.base import Robot
 from ctfix.runtime.robot.markI import MarkIGeometry
 from ctfix.runtime.tick import make_controller
 from ctfix.sim.run import (
@@ -32,14 +33,15 @@ def simulate_set(
     geometry: MarkIGeometry = MarkIGeometry(),
     scenario: Scenario | None = None,
     true_poses=None,
+    robot: Robot | None = None,
 ) -> SimResult:
     """Simulate the ``random`` scenario (or the given ``scenario``) against a fixture set.
 
     The tip starts where every fixture is satisfied (:func:`~ctfix.sim.scenarios.set_start`)
     and the simulated hand pushes at up to ``config.max_speed_mm_s`` toward each
     keep-out margin and out through each keep-in wall in turn. The structures are placed
-    in the robot's workspace as :func:`~ctfix.sim.run.simulate` places a mesh; ``tip_mm``
-    and every distance are in the structures' frame.
+    in the robot's workspace as :func:`~ctfix.sim.run.simulate` places a mesh (the robot's
+    home tip at the start); ``tip_mm`` and every distance are in the structures' frame.
 
     Parameters
     ----------
@@ -57,6 +59,8 @@ def simulate_set(
         (a point ``x`` of a structure mesh sits at ``T x`` in the registered frame the
         fixtures guard). The controller never sees it; the tip's path is measured
         against each.
+    robot : Robot, optional
+        The robot instead of the Mark I of ``geometry`` (model and real robot alike).
 
     Returns
     -------
@@ -100,7 +104,7 @@ def simulate_set(
             fixture_set, config.duration_s, rng, config.max_speed_mm_s, tool=control.tool, forbidden=forbidden
         )
     fixture_set.check_start(scenario.start)
-    place = Placement.at_start(scenario, config, geometry)
+    place = Placement.at_start(scenario, config, geometry, robot)
     controller = make_controller(
         place.model, [fixture_set.mesh_fixtures(place.T_mesh_from_robot, config.travel_box_mm)], control
     )
@@ -134,6 +138,7 @@ def simulate_set(
         "ticks": n,
         "rate_hz": control.rate_hz,
         "solver": control.solver,
+        **({} if robot is None else {"robot": robot.name, "joints": robot.n_joints}),
         "tool_radius_mm": control.tool_radius_mm,
         "fixture_set": str(fixture_set.path),
         "faces": int(sum(t.topology.n_faces for t in fixture_set.trees)),

@@ -18,8 +18,9 @@ from ctfix.manifest import Manifest
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
 from ctfix.runtime.control import MAX_JOINTS, ControlConfig
-from ctfix.runtime.robot.examples import ROBOT_NAMES, make_robot
+from ctfix.runtime.robot.examples import ROBOT_NAMES
 from ctfix.runtime.robot.markI import MarkI
+from ctfix.runtime.robot.table import checked_offset, resolve_robot, robot_option
 from ctfix.runtime.solver import SOLVERS
 from ctfix.runtime.tool import ToolModel, tool_option
 from ctfix.runtime.virtual_fixtures.mesh import fixture_refusal, scale_refusal
@@ -78,23 +79,18 @@ class EvaluateConfig(Config):
         "(T_registered_from_true), or by the errors of fresh simulated scans registered by ctfix (sample).",
     )
     trials: int = option(1, "With --registration-error sample: registration errors measured.", ge=1, le=10_000)
-    robot: str = option("markI", "The simulated robot: " + ", ".join(ROBOT_NAMES) + ", or a URDF file.")
-    tool_frame: str | None = option(None, "URDF robots: the link carrying the tool (its +z is the tool axis).")
-    base_frame: str | None = option(None, "URDF robots: the base link (default: the URDF's root).")
-    tool_offset_mm: tuple[float, float, float] = option(
-        (0.0, 0.0, 0.0), "URDF robots: the tip in the tool frame, X Y Z mm."
+    robot: str | None = robot_option(
+        "robot",
+        doc="The simulated robot: " + ", ".join(ROBOT_NAMES) + ", or a URDF file "
+        "(default: a fixture set's or the pipeline's [robot], else markI).",
     )
+    tool_frame: str | None = robot_option("tool_frame")
+    base_frame: str | None = robot_option("base_frame")
+    tool_offset_mm: tuple[float, float, float] | None = robot_option("tool_offset_mm")
 
     def __post_init__(self):
         super().__post_init__()
-        offset = self.tool_offset_mm
-        if not (
-            isinstance(offset, (list, tuple))
-            and len(offset) == 3
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in offset)
-        ):
-            raise ValueError(f"tool_offset_mm must be three finite numbers (mm), not {offset!r}")
-        object.__setattr__(self, "tool_offset_mm", tuple(float(v) for v in offset))
+        object.__setattr__(self, "tool_offset_mm", checked_offset(self.tool_offset_mm))
         ticks = self.duration_s * self.rate_hz
         if ticks > MAX_TICKS:
             raise ValueError(f"duration_s x rate_hz = {ticks:,.0f} ticks, more than {MAX_TICKS:,}")
@@ -152,10 +148,17 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
     against the ``tree`` input's mesh.
     """
     check_output_folder(folder, [inputs.get("tree"), config.fixtures])
-    robot = make_robot(config.robot, config.tool_frame, config.base_frame, config.tool_offset_mm)
-    if not isinstance(robot, MarkI):
-        if config.fixtures is not None:
-            raise InputError(config.fixtures, f"a fixture set is simulated with the Mark I only, not {robot.name}")
+    fixture_set = None
+    if config.fixtures is not None:
+        structures = inputs.get("structures")
+        fixture_set = load_fixture_set(
+            config.fixtures,
+            structures_dir=None if structures is None else Path(structures).parent,
+            burr_radius_mm=config.tool_radius_mm or None,
+        )
+    robot = resolve_robot(config, None if fixture_set is None else fixture_set.robot).make()
+    arm = None if isinstance(robot, MarkI) else robot
+    if arm is not None:
         if config.calibration_error_mm:
             raise InputError(None, f"--calibration-error-mm perturbs the Mark I's geometry, not {robot.name}'s")
         if robot.n_joints > MAX_JOINTS:
@@ -172,18 +175,13 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
         rate_hz=config.rate_hz, solver=config.solver, max_recovery_mm=config.max_recovery_mm
     ).with_tool(config.tool)
     manifest = Manifest(stage="evaluate", parameters=asdict(config))
-    if config.fixtures is not None:
-        structures = inputs.get("structures")
-        fixture_set = load_fixture_set(
-            config.fixtures,
-            structures_dir=None if structures is None else Path(structures).parent,
-            burr_radius_mm=config.tool_radius_mm or None,
-        )
+    if fixture_set is not None:
         control = fixture_set.control_config(replace(control, tool_radius_mm=0.0))
         poses, error = None, None
         if config.registration_error is not None:
             poses, error = true_poses(config.registration_error, fixture_set, config.trials, config.seed)
-        result, meshes = simulate_set(fixture_set, sim, control, true_poses=poses), fixture_set.meshes
+        result = simulate_set(fixture_set, sim, control, true_poses=poses, robot=arm)
+        meshes = fixture_set.meshes
         if error is not None:
             result.metrics["registration_error"] = {**error, "trials": len(poses)}
         manifest.add_input("fixtures", config.fixtures)
@@ -192,7 +190,6 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
             raise InputError(config.registration_error, "--registration-error goes with --fixtures SET.toml")
         tree = load_fixture_tree(inputs["tree"])
         truth = registration_error(inputs.get("scan_truth"), inputs.get("registration"))
-        arm = None if isinstance(robot, MarkI) else robot
         result, meshes = simulate(tree, sim, control, T_true_from_registered=truth, robot=arm), tree.mesh
         manifest.add_input("tree", inputs["tree"])
     manifest.metrics = result.metrics
