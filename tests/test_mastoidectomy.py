@@ -2,6 +2,7 @@
 simulation, checked against Open3D on the meshes and against the analytic surfaces."""
 
 import json
+import shutil
 
 import numpy as np
 import open3d as o3d
@@ -9,6 +10,7 @@ import pytest
 from conftest import ROOT, run_cli
 
 from ctfix.mesh import load_mesh
+from ctfix.register.transform import load_json
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.structures.phantom import phantom_structures
 
@@ -77,3 +79,59 @@ def test_a_pipeline_with_structures_needs_a_segmentation(tmp_path, phantom_path)
     proc = run_cli("run", PIPELINE, phantom_path, "-o", tmp_path / "out")
     assert proc.returncode == 2 and proc.stderr.strip().endswith("stage structures needs --segmentation")
     assert not (tmp_path / "out").exists()
+
+
+@pytest.fixture(scope="module")
+def registered_run(run, tmp_path_factory):
+    """The phantom run again with ``[registration] confidence = 0.99`` in its fixture set and
+    1 s of simulation: every stage but evaluate is skipped (a copy of ``run``'s folder)."""
+    out, _ = run
+    base = tmp_path_factory.mktemp("registered")
+    (base / "fixture_sets").mkdir()
+    shipped = (PIPELINE.parent / "fixture_sets" / "mastoidectomy.toml").read_text()
+    (base / "fixture_sets" / "mastoidectomy.toml").write_text(shipped + "\n[registration]\nconfidence = 0.99\n")
+    pipeline = PIPELINE.read_text().replace("duration_s = 3.0", "duration_s = 1.0")
+    assert pipeline != PIPELINE.read_text()
+    (base / "mastoidectomy.toml").write_text(pipeline)
+    shutil.copytree(out, base / "out")
+    args = ["run", base / "mastoidectomy.toml", ROOT / "data" / "phantom_head.nii.gz", "--segmentation", SEGMENTATION]
+    report = json.loads(run_cli(*args, "-o", base / "out", "--json", check=True).stdout)
+    return base / "out", report
+
+
+def test_a_pipeline_inflates_the_set_for_its_own_registration(registered_run):
+    out, report = registered_run
+    assert [report[s]["status"] for s in ("segment", "structures", "build", "register")] == ["skipped"] * 4
+    assert report["evaluate"]["status"] == "ran"
+    metrics = json.loads((out / "evaluate" / "metrics.json").read_text())
+    reg = metrics["registration"]
+    assert reg["file"] == str((out / "register" / "T_mesh_from_points.json").resolve())
+    recorded = json.loads((out / "register" / "T_mesh_from_points.json").read_text())["covariance"]
+    assert not reg["fallback_used"] and reg["method"] == recorded["method"]
+    summary = {s["name"]: s for s in reg["structures"]}
+    assert all(0.0 < s["least_mm"] <= s["mean_mm"] <= s["largest_mm"] for s in summary.values())
+    # The clearance the controller kept is beyond the inflated margin: the plain one
+    # (Open3D) less the closest feature's inflation, within that structure's range.
+    traj = np.load(out / "evaluate" / "trajectory.npz")
+    fixture_set = load_fixture_set(
+        PIPELINE.parent / "fixture_sets" / "mastoidectomy.toml", structures_dir=out / "structures"
+    )
+    r, tips = fixture_set.tool.burr_radius_mm, traj["tip_mm"]
+    truth = load_json(out / "register" / "scan" / "points.truth.json")
+    # The tip in the true structures' frame: where the registration put them is off by
+    # the simulated scan's error (T_true_from_registered).
+    E = truth @ np.linalg.inv(load_json(out / "register" / "T_mesh_from_points.json"))
+    tips_true = tips @ E[:3, :3].T + E[:3, 3]
+    for k, spec in enumerate(fixture_set.fixtures):
+        sign = 1.0 if spec.role == "keep_out" else -1.0
+        mesh_path = out / "structures" / f"{spec.name}.ply"
+        plain = sign * _signed_distance(mesh_path, tips) - spec.margin_mm - r
+        s = summary[spec.name]
+        # Where the closest feature differs between the two, only the range holds.
+        inflation = plain - traj["clearance_mm"][:, k]
+        assert inflation.min() >= s["least_mm"] - 2e-3 and inflation.max() <= s["largest_row_mm"] + 2e-3, spec.name
+        assert traj["clearance_mm"][:, k].min() >= -TOLERANCE_MM, spec.name
+        true_plain = sign * _signed_distance(mesh_path, tips_true) - spec.margin_mm - r
+        np.testing.assert_allclose(true_plain, traj["clearance_true_mm"][:, k], atol=2e-3)
+        assert metrics["fixtures"][k]["min_clearance_true_mm"] == pytest.approx(true_plain.min(), abs=2e-3)
+    assert metrics["registration_error"]["trials"] == 1

@@ -146,15 +146,23 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
     from the ``structures`` input when a pipeline made them, else from the set's own
     folder; its burr radius replaced by ``tool_radius_mm`` when that is set); otherwise
     against the ``tree`` input's mesh.
+
+    In a pipeline with a register stage (the ``registration`` input), a set's
+    ``[registration]`` is that stage's result (its file, and the ``mesh`` input as the
+    mesh it is of); and with the simulated scan's truth (``scan_truth``) and no
+    ``registration_error``, the structures' true pose is the one that scan's registration
+    missed (one trial), as the single-mesh form's ``penetration_true_mm`` is measured.
     """
     check_output_folder(folder, [inputs.get("tree"), config.fixtures])
     fixture_set = None
     if config.fixtures is not None:
-        structures = inputs.get("structures")
+        structures, registration = inputs.get("structures"), inputs.get("registration")
         fixture_set = load_fixture_set(
             config.fixtures,
             structures_dir=None if structures is None else Path(structures).parent,
             burr_radius_mm=config.tool_radius_mm or None,
+            registration_file=registration,
+            registration_mesh=None if registration is None else inputs.get("mesh"),
         )
     robot = resolve_robot(config, None if fixture_set is None else fixture_set.robot).make()
     arm = None if isinstance(robot, MarkI) else robot
@@ -178,8 +186,11 @@ def run_stage(config: EvaluateConfig, inputs: dict, folder, progress=None) -> Ma
     if fixture_set is not None:
         control = fixture_set.control_config(replace(control, tool_radius_mm=0.0))
         poses, error = None, None
+        truth = registration_error(inputs.get("scan_truth"), inputs.get("registration"))
         if config.registration_error is not None:
             poses, error = true_poses(config.registration_error, fixture_set, config.trials, config.seed)
+        elif truth is not None:
+            poses, error = [np.linalg.inv(truth)], {"source": str(inputs["scan_truth"])}
         result = simulate_set(fixture_set, sim, control, true_poses=poses, robot=arm)
         meshes = fixture_set.meshes
         if error is not None:
@@ -209,7 +220,7 @@ STAGE = Stage(
     config=EvaluateConfig,
     run=run_stage,
     inputs=("tree",),
-    optional=("registration", "scan_truth", "structures"),
+    optional=("registration", "scan_truth", "structures", "mesh"),
     outputs={"metrics": "metrics.json", "trajectory": "trajectory.npz"},
     figures=("distance.png", "ticks.png", "path.png"),
     summary={"penetration_max_mm": "penetration_mm.max", "tick_p99_us": "tick_us.p99"},
