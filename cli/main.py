@@ -356,12 +356,49 @@ def simulate(
             out_console.print(
                 f"  {f['name']} ({f['role']}): min clearance {f['min_clearance_mm']:.3f} mm, "
                 f"{f['ticks_engaged']} ticks engaged, {f['ticks_near_margin']} within 1 mm of the margin"
-                + ("" if slow is None else f", fastest {slow:.1f} mm/s in its slow zone")
+                + ("" if slow is None else f", fastest {slow:.1f} mm/s in its slow zone"),
+                markup=False,
             )
         if len(fixtures) > len(nearest):
             out_console.print(f"  ... and {len(fixtures) - len(nearest)} farther fixtures (all in metrics.json)")
+        _print_registration(m)
         out_console.print(
             f"outputs in {outdir}: trajectory.npz, metrics.json, distance.png, ticks.png, path.png, manifest.json"
+        )
+
+
+def _print_registration(m: dict) -> None:
+    """A fixture set's ``[registration]`` (margin + inflation per structure) and, with
+    ``--registration-error``, each fixture's least clearance against the true pose."""
+    reg = m.get("registration")
+    if reg is not None:
+        source = "no covariance: fallback_tre_mm" if reg["fallback_used"] else reg["method"]
+        out_console.print(
+            f"registration {reg['file']} ({source}): confidence {reg['confidence']:g}, k {reg['k']:.3f}; "
+            "margin + inflation (least / largest / mean):",
+            markup=False,
+        )
+        for s in reg["structures"]:
+            out_console.print(
+                f"  {s['name']}: {s['margin_mm']:.3f} + {s['least_mm']:.3f} / {s['largest_mm']:.3f} / "
+                f"{s['mean_mm']:.3f} mm",
+                markup=False,
+            )
+    error = m.get("registration_error")
+    if error is None:
+        return
+    trials = error["trials"]
+    out_console.print(
+        f"against the true pose ({error['source']}, {trials} trial{'s' if trials > 1 else ''}), "
+        "least clearance beyond the plain margin:",
+        markup=False,
+    )
+    for f in m["fixtures"]:
+        below = f.get("trials_below_zero")
+        out_console.print(
+            f"  {f['name']}: {f['min_clearance_true_mm']:.3f} mm"
+            + ("" if below is None else f", {below} of {trials} trials below zero"),
+            markup=False,
         )
 
 

@@ -295,3 +295,29 @@ def test_per_point_statistic(tmp_path):
     fs = load_fixture_set(write_set(tmp_path, '[registration]\nfile = "reg.json"\nstatistic = "per_point"\n'))
     assert fs.registration.k == pytest.approx(2.3263, abs=1e-4)
     np.testing.assert_allclose(fs.inflations_mm[0], 0.1 * fs.registration.k, rtol=1e-12)
+
+
+def test_simulate_prints_the_registration_and_the_true_clearance(tmp_path):
+    """``ctfix simulate --fixtures`` reports, per structure, margin + inflation (least /
+    largest / mean) and, with ``--registration-error``, each fixture's least true clearance,
+    the figures of metrics.json."""
+    from conftest import run_cli
+
+    fs_path = write_set(tmp_path, '[registration]\nfile = "reg.json"\nfallback_tre_mm = 0.2\n')
+    write_registration(tmp_path / "reg.json")  # no covariance: the fallback stands in
+    shift = np.eye(4)
+    shift[:3, 3] = [0.3, 0.0, 0.0]
+    save_json(shift, tmp_path / "error.json", name="T_registered_from_true")
+    out = tmp_path / "out"
+    args = ["simulate", "--fixtures", fs_path, "--registration-error", tmp_path / "error.json", "-o", out]
+    lines = run_cli(*args, "--duration", "0.3", check=True).stdout.splitlines()
+    m = json.loads((out / "metrics.json").read_text())
+    reg, s = m["registration"], m["registration"]["structures"][0]
+    head = next(i for i, line in enumerate(lines) if line.startswith("registration "))
+    assert "(no covariance: fallback_tre_mm)" in lines[head] and f"k {reg['k']:.3f}" in lines[head]
+    assert lines[head + 1].split() == [
+        "ball:", f"{s['margin_mm']:.3f}", "+", f"{s['least_mm']:.3f}", "/", f"{s['largest_mm']:.3f}", "/",
+        f"{s['mean_mm']:.3f}", "mm",
+    ]  # fmt: skip
+    assert "1 trial)" in lines[head + 2] and "error.json" in lines[head + 2]
+    assert lines[head + 3].strip() == f"ball: {m['fixtures'][0]['min_clearance_true_mm']:.3f} mm"
