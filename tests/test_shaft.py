@@ -10,7 +10,7 @@ from test_runtime import tree_of
 
 from ctfix.runtime.control import ControlConfig
 from ctfix.runtime.robot import MarkI
-from ctfix.runtime.virtual_fixtures.base import TickState, lock_rotation_rows
+from ctfix.runtime.virtual_fixtures.base import TickState, VirtualFixture, lock_rotation_rows
 from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.run import SimConfig, simulate
@@ -100,7 +100,7 @@ def test_the_shaft_keeps_its_margin_on_a_cavity(scenario):
         assert np.abs(res.q[:, 4]).max() > 0.1  # the wrist tilted
 
 
-class LockedOrientation:
+class LockedOrientation(VirtualFixture):
     """Roll and tilt held: the QP may keep the shaft clear by translation alone."""
 
     def rows(self, state):

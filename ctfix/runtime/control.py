@@ -51,7 +51,7 @@ import numpy as np
 from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.solver import make_solver, quadratic_cost
 from ctfix.runtime.tool import ToolModel
-from ctfix.runtime.virtual_fixtures.base import Rows, TickState, mark_i_rotation_lock
+from ctfix.runtime.virtual_fixtures.base import Rows, TickState, VirtualFixture, mark_i_rotation_lock
 from ctfix.runtime.virtual_fixtures.limits import JointLimits, tool_speed_rows
 
 FREE, FIXTURE = "free", "fixture"
@@ -340,7 +340,10 @@ class FixtureController:
         self.switches: list[Switch] = []
         self.fixture_switches: list[FixtureSwitch] = []
         self.ticks = 0
-        self.fixture_names = [n for f in self.fixtures for n in getattr(f, "names", [type(f).__name__])]
+        for f in self.fixtures:
+            if not isinstance(f, VirtualFixture):
+                raise TypeError(f"{type(f).__name__} is not a VirtualFixture (ctfix.runtime.virtual_fixtures.base)")
+        self.fixture_names = [n for f in self.fixtures for n in f.names]
         self._engaged = np.zeros(len(self.fixture_names), bool)
         # The last tick's tip and shaft end (robot frame) and how far each could move (mm).
         self._last_points: np.ndarray | None = None
@@ -467,9 +470,7 @@ class FixtureController:
             if speed > cap:
                 dq = dq * (cap / speed)  # exact for every row dq = 0 satisfies (module notes)
         for fixture in self.fixtures:
-            refine = getattr(fixture, "refine", None)
-            if refine is not None:
-                dq = refine(self.robot, q, dq)
+            dq = fixture.refine(self.robot, q, dq)
         elapsed = time.perf_counter() - t0
         return TickResult(
             dq,
@@ -529,7 +530,7 @@ class FixtureController:
         # A fixture without shaft rows (a plane, an axis) holds only the tip: inf for each of its regions.
         out = []
         for f, p in zip(self.fixtures, parts):
-            n = len(getattr(f, "names", (None,)))
+            n = len(f.names)
             out.extend(p.shaft_clearances if p.shaft_clearances is not None else [np.inf] * n)
         return np.asarray(out, float)
 
