@@ -38,6 +38,7 @@ def serve(
     import numpy as np
     import zmq
 
+    from ctfix.runtime.robot.table import given_robot_keys
     from ctfix.service.igtl import SlicerLink
     from ctfix.service.server import RobotEndpoint, TickService, is_loopback_address, is_loopback_host
     from ctfix.service.source import controller_from_source, load_registration
@@ -52,17 +53,20 @@ def serve(
 
     with user_errors():
         T_mesh_from_robot = np.eye(4) if c.registration is None else load_registration(c.registration)
-        controller, _, trees = controller_from_source(source, T_mesh_from_robot, c.tool_radius_mm, c.rate_hz)
+        robot_keys = given_robot_keys(c)
+        controller, _, trees = controller_from_source(
+            source, T_mesh_from_robot, c.tool_radius_mm, c.rate_hz, robot_keys=robot_keys
+        )
 
         def rebuild(T):
-            return controller_from_source(source, T, c.tool_radius_mm, c.rate_hz, trees=trees)[0]
+            return controller_from_source(source, T, c.tool_radius_mm, c.rate_hz, trees=trees, robot_keys=robot_keys)[0]
 
         service = TickService(controller, T_mesh_from_robot, rebuild)
         service.warm_up()
         try:
-            endpoint = RobotEndpoint(service, c.robot)
+            endpoint = RobotEndpoint(service, c.robot_address)
         except zmq.ZMQError as exc:
-            raise ValueError(f"{c.robot}: cannot bind ({exc})") from None
+            raise ValueError(f"{c.robot_address}: cannot bind ({exc})") from None
         try:
             link = SlicerLink(service, {n: t.mesh for n, t in trees.items()}, c.igtl_host, c.igtl_port, c.igtl_rate_hz)
         except OSError as exc:
@@ -77,6 +81,8 @@ def serve(
         out_console.print(text, markup=False, highlight=False, soft_wrap=True)
 
     say(f"guarding {faces} with a {controller.config.tool_radius_mm:g} mm burr at {c.rate_hz:g} Hz")
+    versions = "2, and 1 (5 joints)" if service.n_joints == 5 else "2"
+    say(f"robot model: {service.robot.name}, {service.n_joints} joints (protocol version {versions})")
     if c.registration is None:
         say("registration: identity (no --registration: the mesh frame is the robot base frame)")
     else:

@@ -88,7 +88,7 @@ class Server:
 
     def __init__(self, *args):
         exe = Path(sys.executable).with_name("ctfix")
-        command = [str(exe), "serve", *map(str, args), "--robot", "tcp://127.0.0.1:*", "--igtl-port", "0"]
+        command = [str(exe), "serve", *map(str, args), "--robot-address", "tcp://127.0.0.1:*", "--igtl-port", "0"]
         env = {**os.environ, "COLUMNS": "200", "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         self.stdout: list[str] = []
@@ -310,7 +310,7 @@ def test_bad_requests_get_status_4_and_the_next_good_one_is_served(server, conte
         "truncated": (good[:60], 0),
         "empty": (b"", 0),
         "too long": (good + b"\0" * 8, 0),
-        "wrong version": (request(5, q, w, version=2), 0),
+        "wrong version": (request(5, q, w, version=3), 0),
         "wrong kind": (request(6, q, w, kind=9), 6),
         "NaN q": (request(7, nan_q, w), 7),
         "infinite wrench": (request(8, q, [np.inf, 0, 0, 0, 0, 0]), 8),
@@ -556,12 +556,14 @@ def test_startup_problems_are_one_line_errors(tmp_path, sphere_path, registratio
         busy.bind(("127.0.0.1", 0))
         busy.listen(1)
         address = f"tcp://127.0.0.1:{busy.getsockname()[1]}"
-        cases.append(((sphere_path, "--robot", address, "--igtl-port", "0"), f"{address}: cannot bind"))
+        cases.append(((sphere_path, "--robot-address", address, "--igtl-port", "0"), f"{address}: cannot bind"))
         cases += [  # refused by ServeConfig before anything is loaded
             ((sphere_path, "--duration", "1e300"), "--duration-s = 1e+300 is outside 0.0..1000000.0"),
             ((sphere_path, "--tool-radius", "25"), "--tool-radius-mm = 25.0 is outside 0.0..20.0"),
-            ((sphere_path, "--robot", "udp://127.0.0.1:5555"), "not a ZeroMQ address"),
-            ((sphere_path, "--robot", "tcp://127.0.0.1:70000"), "port '70000' is not 1..65535"),
+            ((sphere_path, "--robot-address", "udp://127.0.0.1:5555"), "not a ZeroMQ address"),
+            ((sphere_path, "--robot-address", "tcp://127.0.0.1:70000"), "port '70000' is not 1..65535"),
+            ((sphere_path, "--robot", "tcp://127.0.0.1:5555"), "is a ZeroMQ address: give it as robot_address"),
+            ((sphere_path, "--robot", "nosuch"), "nosuch: not a robot name (markI, panda, ur5) nor a .urdf file"),
             ((sphere_path, "--igtl-port", "70000"), "--igtl-port = 70000 is outside"),
             ((sphere_path, "--max-ticks", "0"), "--max-ticks = 0 is outside"),
         ]
@@ -584,7 +586,7 @@ def test_print_config_gives_the_serve_table_its_options_and_a_file_read_the_same
     table = tomllib.loads(proc.stdout)["serve"]
     config = from_table(ServeConfig, table)
     assert config == ServeConfig(tool_radius_mm=1.5, rate_hz=500.0, duration_s=60.0)
-    assert config.robot == "tcp://127.0.0.1:5555" and config.igtl_port == 18944
+    assert config.robot_address == "tcp://127.0.0.1:5555" and config.igtl_port == 18944 and config.robot is None
     with pytest.raises(InputError, match="serve.duration_s = 1e\\+300 is outside"):
         from_table(ServeConfig, {"duration_s": 1e300}, tmp_path / "serve.toml", "serve")
     with pytest.raises(InputError, match="unknown key serve.tool_radius"):
@@ -686,6 +688,15 @@ int main(int argc, char **argv) {
     const unsigned char *b = (const unsigned char *)&rq;
     for (size_t i = 0; i < sizeof rq; i++) printf("%02x", b[i]);
     printf("\n");
+    ctfix_request7_t r7;
+    memcpy(r7.h.magic, "CTFX", 4);
+    r7.h.version = 2; r7.h.kind = 1; r7.h.seq = 8; r7.h.n_joints = 7; r7.h.reserved = 0; r7.dt_s = 0.001;
+    for (int i = 0; i < 7; i++) r7.q[i] = i + 1;
+    for (int i = 0; i < 6; i++) r7.wrench[i] = 10 + i;
+    b = (const unsigned char *)&r7;
+    for (size_t i = 0; i < sizeof r7; i++) printf("%02x", b[i]);
+    printf("\n%zu %zu %zu\n", offsetof(ctfix_request7_t, q), offsetof(ctfix_reply7_t, dq),
+           offsetof(ctfix_reply7_t, tail));
     return 0;
 }
 """
@@ -712,6 +723,9 @@ def test_the_documented_c_structs_match_the_protocol(tmp_path, compiler, std):
     assert [int(v) for v in lines[7:15]] == [76, 6, 8, 12, 52, 60, 64, 68]
     assert lines[15:24] == ["CTFX", "1", "1", "99", "-0.125", "0.5", "2", "31", "17.25"]
     assert bytes.fromhex(lines[24]) == encode_request(7, 0.001, [1, 2, 3, 4, 5], [10, 11, 12, 13, 14, 15])
+    # Version 2, the Panda's 7 joints: the documented structs are encode_request's bytes.
+    assert bytes.fromhex(lines[25]) == encode_request(8, 0.001, np.arange(1.0, 8.0), [10, 11, 12, 13, 14, 15])
+    assert [int(v) for v in lines[26:29]] == [28, 20, 76]
 
 
 # -- an independent reading of OpenIGTLink (the spec's layout, not pyigtl's code) ----------
@@ -791,3 +805,90 @@ def test_a_fixture_set_is_served_with_its_margins_and_fixture_indices(tmp_path, 
     for q, w, reply in log:
         res = controller.tick(q, controller.desired_from_wrench(w))
         assert np.abs(dq_of(reply) - res.dq).max() <= 1e-12 and reply[10] == res.nearest_fixture
+
+
+# -- protocol version 2: any robot's N joints --------------------------------------------------
+@pytest.fixture(scope="module")
+def panda_setup(sphere_path):
+    """The Panda with the sphere START_CLEARANCE_MM below its home tip: ``(robot,
+    T_mesh_from_robot, make)``, ``make()`` a fresh controller for it."""
+    from ctfix.runtime.robot.examples import make_robot
+
+    panda = make_robot("panda")
+    T_robot_from_mesh = np.eye(4)
+    T_robot_from_mesh[:3, 3] = panda.tip(panda.home()) - [0.0, 0.0, SPHERE_RADIUS_MM + TOOL_RADIUS_MM + 4.0]
+    T_mesh_from_robot = np.linalg.inv(T_robot_from_mesh)
+    tree = CovarianceTree.build(load_mesh(sphere_path))
+    config = ControlConfig(rate_hz=1.0 / DT_S, tool_radius_mm=TOOL_RADIUS_MM)
+    return panda, T_mesh_from_robot, lambda: make_controller(panda, [MeshFixture(tree, T_mesh_from_robot)], config)
+
+
+def test_version_2_serves_the_panda_bit_for_bit_as_the_in_process_controller(panda_setup, context):
+    from ctfix.service.client import Client
+    from ctfix.service.protocol import encode_request, request_size
+    from ctfix.service.server import RobotEndpoint, TickService
+
+    panda, T_mesh_from_robot, make = panda_setup
+    service, reference = TickService(make(), T_mesh_from_robot), make()
+    assert len(service.request_buffer) == request_size(7) == 132
+    centre = np.linalg.inv(T_mesh_from_robot)[:3, 3]
+    endpoint = RobotEndpoint(service, "tcp://127.0.0.1:*")
+    stop = threading.Event()
+    thread = threading.Thread(target=endpoint.run, args=(stop,), daemon=True)
+    thread.start()
+    q, statuses, tips = panda.home(), [], []
+    try:
+        with Client(endpoint.address, timeout_s=5.0, context=context) as client:
+            for seq in range(1, 601):
+                d = centre - panda.tip(q)
+                wrench = np.concatenate([8.0 * d / np.linalg.norm(d), np.zeros(3)])
+                reply = client.tick(seq, DT_S, q, wrench)
+                expected = reference.tick(q, reference.desired_from_wrench(wrench))
+                assert reply.version == 2 and len(reply.dq) == 7
+                assert (reply.dq == expected.dq).all(), seq  # bit for bit
+                assert reply.active_rows == expected.rows and reply.clearance_mm == expected.clearance_mm
+                statuses.append(int(reply.status))
+                q = q + reply.dq
+                tips.append(panda.tip(q))
+            # The header says how many joints follow: another count, or version 1 for a
+            # 7-joint robot, is refused (status 4, dq = 0) in the request's own layout.
+            for payload, version in (
+                (encode_request(900, DT_S, q[:5], wrench, version=2), 2),
+                (request(901, q[:5], wrench), 1),
+            ):
+                bad = client.request(payload)
+                assert bad.status == 4 and bad.version == version and (bad.dq == 0).all()
+            assert client.tick(902, DT_S, q, np.zeros(6)).status in (0, 1, 2)  # and the server goes on
+    finally:
+        stop.set()
+        thread.join(5.0)
+        endpoint.close()
+    assert 1 in statuses and 3 not in statuses  # the push reaches the sphere and is held there
+    assert service.counts.bad_requests == 2 and service.counts.ticks == 601
+    assert (q >= panda.q_min).all() and (q <= panda.q_max).all()
+    sd = np.linalg.norm((np.array(tips) - centre), axis=1) - SPHERE_RADIUS_MM - TOOL_RADIUS_MM
+    assert sd.min() >= -TOLERANCE_MM and sd.min() <= 0.5
+
+
+def test_the_wrong_joint_count_is_refused_in_one_log_line_and_status_names_the_robot(panda_setup, caplog):
+    from ctfix.service.igtl import SlicerLink
+    from ctfix.service.protocol import decode_reply, encode_request
+    from ctfix.service.server import TickService
+
+    panda, T_mesh_from_robot, make = panda_setup
+    service = TickService(make(), T_mesh_from_robot)
+    with caplog.at_level("WARNING", logger="ctfix.service"):
+        reply = decode_reply(service.handle(encode_request(5, DT_S, np.zeros(6), np.zeros(6))))
+        v1 = decode_reply(service.handle(encode_request(6, DT_S, np.zeros(5), np.zeros(6))))
+    assert (reply.status, reply.seq, reply.version, len(reply.dq)) == (4, 5, 2, 7)
+    assert (v1.status, v1.seq, v1.version, len(v1.dq)) == (4, 6, 1, 5)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2 and "6 joints" in lines[0] and "panda has 7 (send version 2)" in lines[1], lines
+    good = decode_reply(service.handle(encode_request(7, DT_S, panda.home(), np.zeros(6))))
+    assert good.status == 0 and good.seq == 7 and len(good.dq) == 7
+    link = SlicerLink(service, {}, "127.0.0.1", 0, 30.0)
+    try:
+        status = link._status(service.snapshot)
+    finally:
+        link.stop()
+    assert (status["robot"], status["joints"], status["seq"]) == ("panda", 7, 7)

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from urllib.parse import urlsplit
 
 from ctfix.config import Config, option
+from ctfix.runtime.robot.examples import ROBOT_NAMES
+from ctfix.runtime.robot.table import checked_offset, robot_option
 from ctfix.runtime.tool import tool_option
 from ctfix.service.protocol import DEFAULT_IGTL_PORT, DEFAULT_ROBOT_ADDRESS
 
@@ -26,13 +28,23 @@ class ServeConfig(Config):
     ValueError
         A value of the wrong type or out of range (:class:`~ctfix.config.Config`), a robot
         address that is not ``tcp://host:port`` (port ``*``: any free one), ``ipc://path``
-        or ``inproc://name``, or an empty OpenIGTLink host; the message names the option.
+        or ``inproc://name``, a ZeroMQ address given as the robot, or an empty OpenIGTLink
+        host; the message names the option.
     """
 
     registration: str | None = option(
         None, "T_mesh_from_robot JSON (default: identity, the mesh frame is the robot base).", path=True
     )
-    robot: str = option(DEFAULT_ROBOT_ADDRESS, "ZeroMQ address the robot's REQ socket connects to ('*' port: any).")
+    robot_address: str = option(
+        DEFAULT_ROBOT_ADDRESS, "ZeroMQ address the robot's REQ socket connects to ('*' port: any)."
+    )
+    robot: str | None = robot_option(
+        "robot",
+        doc="The robot: " + ", ".join(ROBOT_NAMES) + ", or a URDF file (default: a fixture set's [robot], else markI).",
+    )
+    tool_frame: str | None = robot_option("tool_frame")
+    base_frame: str | None = robot_option("base_frame")
+    tool_offset_mm: tuple[float, float, float] | None = robot_option("tool_offset_mm")
     igtl_port: int = option(DEFAULT_IGTL_PORT, "OpenIGTLink port (0: any free).", ge=0, le=65535)
     igtl_host: str = option("127.0.0.1", "Interface 3D Slicer connects to.")
     igtl_rate_hz: float = option(30.0, "Slicer stream rate, Hz.", ge=1.0, le=1000.0)
@@ -51,9 +63,15 @@ class ServeConfig(Config):
 
     def __post_init__(self):
         super().__post_init__()
-        problem = robot_address_problem(self.robot)
+        object.__setattr__(self, "tool_offset_mm", checked_offset(self.tool_offset_mm))
+        if self.robot is not None and "://" in self.robot:
+            raise ValueError(
+                f"robot = {self.robot!r} is a ZeroMQ address: give it as robot_address (--robot-address); "
+                "robot names the robot (" + ", ".join(ROBOT_NAMES) + " or a URDF file)"
+            )
+        problem = robot_address_problem(self.robot_address)
         if problem:
-            raise ValueError(f"robot = {self.robot!r}: {problem}")
+            raise ValueError(f"robot_address = {self.robot_address!r}: {problem}")
         if not self.igtl_host.strip() or any(c.isspace() for c in self.igtl_host):
             raise ValueError(f"igtl_host = {self.igtl_host!r} is not a host name or address")
 

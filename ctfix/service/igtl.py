@@ -5,8 +5,8 @@ Messages (pyigtl packs and unpacks them):
 - on connect: TRANSFORM ``MeshToRobot`` (the registration) and one POLYDATA per
   structure, named after it (its mesh, in the mesh frame);
 - at ``rate_hz``: TRANSFORM ``ToolTipToMesh`` (the tool frame at the tip, in the mesh
-  frame) and STRING ``FixtureStatus`` (JSON: mode, nearest structure, clearance, engaged
-  structures, counters);
+  frame) and STRING ``FixtureStatus`` (JSON: the robot and its joint count, mode, nearest
+  structure, clearance, engaged structures, counters);
 - from Slicer: TRANSFORM ``MeshToRobot`` replaces the registration while no fixture is
   engaged (:meth:`~ctfix.service.server.TickService.replace_registration`); the answer is
   a STRING ``RegistrationStatus`` (``registration taken``, ``registration unchanged`` or
@@ -283,6 +283,8 @@ class SlicerLink:
         names = self.service.fixture_names
         counts = self.service.counts
         return {
+            "robot": self.service.robot.name,
+            "joints": self.service.n_joints,
             "seq": snap.seq,
             "status": snap.status.name.lower(),
             "mode": snap.mode,

@@ -1,10 +1,38 @@
 """The robot endpoint's wire format: one fixed little-endian binary layout per message.
 
-A request (108 bytes) carries one control tick's inputs, a reply (76 bytes) its command.
-Both are packed with :mod:`struct` in the layout below; nothing in a message is ever
-executed or unpickled, and a message of any other size is refused before it is read.
+A request carries one control tick's inputs, a reply its command. Both are packed with
+:mod:`struct` in the layouts below; nothing in a message is ever executed or unpickled,
+and a message of any other size than its layout's is refused before it is read.
 
-Request (``REQUEST``, 108 bytes)::
+Version 2 carries any robot's N joints (the header says how many follow); version 1 is
+the original layout for 5 joints (the Mark I's), still served to a 5-joint robot.
+
+Version 2 request (:func:`request_size`: 76 + 8 N bytes)::
+
+    offset  type        field
+    0       char[4]     magic  b"CTFX"
+    4       uint16      version (2)
+    6       uint16      kind (1 = tick)
+    8       uint32      sequence number (echoed in the reply)
+    12      uint32      n_joints: N, the joint count of the served robot
+    16      uint32      reserved, 0
+    20      float64     dt, s
+    28      float64[N]  q: joint positions (mm for prismatic joints, rad for revolute ones)
+    28+8N   float64[6]  wrench: force (N) then torque (N mm), robot base frame
+
+Version 2 reply (:func:`reply_size`: 44 + 8 N bytes)::
+
+    0       char[4]     magic  b"CTFX"
+    4       uint16      version (2)
+    6       uint16      status (:class:`Status`)
+    8       uint32      the request's sequence number (0 when it could not be read)
+    12      uint32      n_joints: N of the served robot
+    16      uint32      reserved, 0
+    20      float64[N]  dq: joint increment to command (zeros unless status < 3)
+    20+8N   float64     clearance_mm, then int32 nearest_fixture, int32 active_rows,
+                        float64 solve_us, as in version 1
+
+Version 1 request (``REQUEST``, 108 bytes)::
 
     offset  type        field
     0       char[4]     magic  b"CTFX"
@@ -15,7 +43,7 @@ Request (``REQUEST``, 108 bytes)::
     20      float64[5]  q: joint positions (mm for q1..q3, rad for roll and tilt)
     60      float64[6]  wrench: force (N) then torque (N mm), robot base frame
 
-Reply (``REPLY``, 76 bytes)::
+Version 1 reply (``REPLY``, 76 bytes)::
 
     0       char[4]     magic  b"CTFX"
     4       uint16      version (1)
@@ -27,7 +55,7 @@ Reply (``REPLY``, 76 bytes)::
     64      int32       active_rows: constraint rows solved
     68      float64     solve_us: the controller's compute time for this tick, us
 
-docs/service.md gives the same layout as C structs.
+docs/service.md gives the same layouts as C structs.
 """
 
 from __future__ import annotations
@@ -42,9 +70,12 @@ import numpy as np
 DEFAULT_ROBOT_ADDRESS = "tcp://127.0.0.1:5555"  # loopback: other hosts only when told
 DEFAULT_IGTL_PORT = 18944  # OpenIGTLink's customary port, Slicer's OpenIGTLinkIF default
 MAGIC = b"CTFX"
-VERSION = 1
+VERSION = 2  # the current layout: any joint count
+VERSION_1 = 1  # the original layout: 5 joints
+VERSIONS = (VERSION_1, VERSION)
 KIND_TICK = 1
-N_JOINTS = 5
+N_JOINTS = 5  # version 1's joint count
+MAX_JOINTS = 64  # beyond this a header's joint count is garbage, not a robot
 
 REQUEST = struct.Struct("<4sHHId5d6d")
 REPLY = struct.Struct("<4sHHI5ddiid")
@@ -61,6 +92,37 @@ VALUES_OFFSET = HEADER.size
 REPLY_TAIL = struct.Struct("<diid")
 TAIL_OFFSET = VALUES_OFFSET + 8 * N_JOINTS
 assert HEADER.size + REQUEST_VALUES.size == REQUEST_SIZE and TAIL_OFFSET + REPLY_TAIL.size == REPLY_SIZE
+# Version 2's header: version 1's, then the joint count and a reserved word, so that its
+# float64 fields start at 20 = 12 + 8: aligned in the same buffer as version 1's.
+HEADER_2 = struct.Struct("<4sHHIII")
+VALUES_OFFSET_2 = HEADER_2.size
+assert (VALUES_OFFSET_2 - VALUES_OFFSET) % 8 == 0
+
+
+def request_size(n_joints: int, version: int = VERSION) -> int:
+    """Bytes of a tick request for ``n_joints`` in ``version``'s layout."""
+    return REQUEST_SIZE if version == VERSION_1 else VALUES_OFFSET_2 + 8 * (1 + n_joints + 6)
+
+
+def reply_size(n_joints: int, version: int = VERSION) -> int:
+    """Bytes of a reply for ``n_joints`` in ``version``'s layout."""
+    return REPLY_SIZE if version == VERSION_1 else VALUES_OFFSET_2 + 8 * n_joints + REPLY_TAIL.size
+
+
+def reply_tail_offset(n_joints: int, version: int = VERSION) -> int:
+    """Where a reply's fields after ``dq`` start."""
+    return TAIL_OFFSET if version == VERSION_1 else VALUES_OFFSET_2 + 8 * n_joints
+
+
+def values_offset(version: int) -> int:
+    """Where a message's float64 fields (a request's dt, a reply's dq) start."""
+    return VALUES_OFFSET if version == VERSION_1 else VALUES_OFFSET_2
+
+
+def default_version(n_joints: int) -> int:
+    """The layout a message for ``n_joints`` is written in when none is asked for: version
+    1 for 5 joints (what every version-1 peer reads), version 2 otherwise."""
+    return VERSION_1 if n_joints == N_JOINTS else VERSION
 
 
 class Status(IntEnum):
@@ -83,7 +145,7 @@ class Request(NamedTuple):
 
 
 class Reply(NamedTuple):
-    """A decoded reply; ``dq`` is (5,) mm and rad, ``clearance_mm`` is ``inf`` when no
+    """A decoded reply; ``dq`` is (N,) mm and rad, ``clearance_mm`` is ``inf`` when no
     fixture is near and ``nan`` on a bad request."""
 
     status: Status
@@ -93,12 +155,12 @@ class Reply(NamedTuple):
     nearest_fixture: int
     active_rows: int
     solve_us: float
-    version: int = VERSION
+    version: int = VERSION_1
 
 
 class BadRequest(ValueError):
     """A request that cannot be served; ``seq`` is its sequence number, or 0 when the
-    message is not known to be a version-1 ctfix request."""
+    message is not known to be a ctfix request of a known version."""
 
     def __init__(self, reason: str, seq: int = 0):
         super().__init__(reason)
@@ -106,7 +168,9 @@ class BadRequest(ValueError):
         self.seq = seq
 
 
-def encode_request(seq: int, dt_s: float, q, wrench, version: int = VERSION, kind: int = KIND_TICK) -> bytes:
+def encode_request(
+    seq: int, dt_s: float, q, wrench, version: int | None = None, kind: int = KIND_TICK, n_joints: int | None = None
+) -> bytes:
     """Pack a tick request.
 
     Parameters
@@ -116,15 +180,22 @@ def encode_request(seq: int, dt_s: float, q, wrench, version: int = VERSION, kin
     dt_s : float
         Tick period, s.
     q : array_like
-        (5,) joint positions, mm and rad.
+        (N,) joint positions, mm and rad (5 in version 1).
     wrench : array_like
         (6,) handle force N then torque N mm, robot base frame.
-    version, kind : int
-        Header fields; other values than the defaults only make sense in tests.
+    version : int, optional
+        1 or 2 (default: :func:`default_version` of N). Any other value is packed in
+        version 1's layout (for tests).
+    kind, n_joints : int
+        Header fields; other values than the defaults (1, N) only make sense in tests.
     """
-    q = np.asarray(q, float).reshape(N_JOINTS)
+    q = np.asarray(q, float).ravel()
     w = np.asarray(wrench, float).reshape(6)
-    return REQUEST.pack(MAGIC, version, kind, seq, dt_s, *q, *w)
+    version = default_version(len(q)) if version is None else version
+    if version != VERSION:
+        return REQUEST.pack(MAGIC, version, kind, seq, dt_s, *q.reshape(N_JOINTS), *w)
+    n = len(q) if n_joints is None else n_joints
+    return HEADER_2.pack(MAGIC, version, kind, seq, n, 0) + struct.pack(f"<{1 + len(q) + 6}d", dt_s, *q, *w)
 
 
 def decode_request(data: bytes) -> Request:
@@ -133,22 +204,32 @@ def decode_request(data: bytes) -> Request:
     Raises
     ------
     BadRequest
-        With ``seq`` 0 when size, magic or version are wrong (the layout is then
-        unknown), with the request's ``seq`` otherwise.
+        With ``seq`` 0 when size, magic, version or joint count are wrong (the layout is
+        then unknown), with the request's ``seq`` otherwise.
     """
-    if len(data) != REQUEST_SIZE:
-        raise BadRequest(f"request is {len(data)} bytes, not {REQUEST_SIZE}")
+    if len(data) < HEADER.size:
+        raise BadRequest(f"request is {len(data)} bytes, shorter than a header ({HEADER.size})")
     magic, version, kind, seq = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise BadRequest(f"magic {magic!r} is not {MAGIC!r}")
-    if version != VERSION:
-        raise BadRequest(f"version {version} is not {VERSION}")
+    if version not in VERSIONS:
+        raise BadRequest(f"version {version} is not {' or '.join(map(str, VERSIONS))}")
+    n = N_JOINTS
+    if version == VERSION:
+        if len(data) < HEADER_2.size:
+            raise BadRequest(f"version-2 request is {len(data)} bytes, shorter than its header ({HEADER_2.size})")
+        n, reserved = HEADER_2.unpack_from(data)[4:]
+        if not 1 <= n <= MAX_JOINTS or reserved:
+            raise BadRequest(f"header says {n} joints (reserved {reserved}): not 1..{MAX_JOINTS} and 0")
+    size = request_size(n, version)
+    if len(data) != size:
+        raise BadRequest(f"version-{version} request for {n} joints is {len(data)} bytes, not {size}")
     if kind != KIND_TICK:
         raise BadRequest(f"kind {kind} is not {KIND_TICK} (tick)", seq)
-    values = REQUEST.unpack(data)[4:]
+    values = struct.unpack_from(f"<{1 + n + 6}d", data, values_offset(version))
     if not all(map(math.isfinite, values)):
         raise BadRequest("dt, q or wrench is not finite", seq)
-    return Request(seq, values[0], np.array(values[1 : 1 + N_JOINTS]), np.array(values[1 + N_JOINTS :]))
+    return Request(seq, values[0], np.array(values[1 : 1 + n]), np.array(values[1 + n :]))
 
 
 def encode_reply(
@@ -159,21 +240,26 @@ def encode_reply(
     nearest_fixture: int = -1,
     active_rows: int = 0,
     solve_us: float = 0.0,
+    version: int | None = None,
 ) -> bytes:
-    """Pack a reply (see the module notes for the fields)."""
-    dq = np.asarray(dq, float).reshape(N_JOINTS)
-    return REPLY.pack(MAGIC, VERSION, int(status), seq, *dq, clearance_mm, nearest_fixture, active_rows, solve_us)
+    """Pack a reply (see the module notes for the fields); ``version`` as :func:`encode_request`'s."""
+    dq = np.asarray(dq, float).ravel()
+    version = default_version(len(dq)) if version is None else version
+    tail = REPLY_TAIL.pack(clearance_mm, nearest_fixture, active_rows, solve_us)
+    if version == VERSION_1:
+        return HEADER.pack(MAGIC, version, int(status), seq) + struct.pack("<5d", *dq.reshape(N_JOINTS)) + tail
+    return HEADER_2.pack(MAGIC, version, int(status), seq, len(dq), 0) + struct.pack(f"<{len(dq)}d", *dq) + tail
 
 
-def bad_request_reply(seq: int = 0) -> bytes:
+def bad_request_reply(seq: int = 0, n_joints: int = N_JOINTS, version: int | None = None) -> bytes:
     """The reply to a refused request: status 4, ``dq = 0``, clearance ``nan``."""
-    return encode_reply(Status.BAD_REQUEST, seq, np.zeros(N_JOINTS), math.nan)
+    return encode_reply(Status.BAD_REQUEST, seq, np.zeros(n_joints), math.nan, version=version)
 
 
 def message_buffer(size: int) -> np.ndarray:
     """A zeroed ``size``-byte message buffer (uint8) whose float64 fields are aligned.
 
-    Both messages put their float64 fields at offsets 12 + 8k; this buffer starts 4 bytes
+    Every message puts its float64 fields at offsets 12 + 8k (version 2: from 20); this buffer starts 4 bytes
     past an 8-byte boundary, so ``buffer[12:12 + 8 * n].view(numpy.float64)`` is an
     aligned, contiguous float64 array: the type a compiled kernel is specialised for, and
     the same for every buffer. ZeroMQ receives into it and sends from it
@@ -192,11 +278,14 @@ def decode_reply(data: bytes) -> Reply:
     ValueError
         Wrong size, magic, version or an unknown status.
     """
-    if len(data) != REPLY_SIZE:
-        raise ValueError(f"reply is {len(data)} bytes, not {REPLY_SIZE}")
-    magic, version, status, seq, *rest = REPLY.unpack(data)
-    if magic != MAGIC or version != VERSION:
-        raise ValueError(f"reply header {magic!r} version {version} is not {MAGIC!r} version {VERSION}")
-    dq = np.array(rest[:N_JOINTS])
-    clearance, nearest, rows, solve_us = rest[N_JOINTS:]
+    if len(data) < HEADER_2.size:
+        raise ValueError(f"reply is {len(data)} bytes, shorter than a header")
+    magic, version, status, seq = HEADER.unpack_from(data)
+    if magic != MAGIC or version not in VERSIONS:
+        raise ValueError(f"reply header {magic!r} version {version} is not {MAGIC!r} version 1 or 2")
+    n = N_JOINTS if version == VERSION_1 else HEADER_2.unpack_from(data)[4]
+    if len(data) != reply_size(n, version):
+        raise ValueError(f"version-{version} reply is {len(data)} bytes, not {reply_size(n, version)}")
+    dq = np.array(struct.unpack_from(f"<{n}d", data, values_offset(version)))
+    clearance, nearest, rows, solve_us = REPLY_TAIL.unpack_from(data, reply_tail_offset(n, version))
     return Reply(Status(status), seq, dq, clearance, nearest, rows, solve_us, version)

@@ -7,7 +7,8 @@ to a reply; it also swaps the registration when asked (:meth:`TickService.replac
 it receives, bounded in count and time.
 
 The request path (receive, unpack, one tick, pack, send) works in place: ZeroMQ receives
-into the service's preallocated request buffer, whose ``q`` and wrench are aligned float64
+into the service's preallocated request buffer (sized for the robot's N joints in protocol
+version 2; version 1 is served to a 5-joint robot), whose ``q`` and wrench are aligned float64
 views the controller reads directly; the admittance is computed into a preallocated
 array; the reply is packed into a preallocated buffer that ZeroMQ sends from. Per request
 the service builds no numpy array, message or record of its own and formats no log line
@@ -24,7 +25,9 @@ Choices (docs/service.md explains them to a robot programmer):
   recovery step to the period the robot really runs at. The change is counted.
 - **pause**: when no tick was served for ``gap_s`` (100 ms), the next one starts from a
   fresh controller (free mode, no warm start), the pause is logged and counted.
-- **bad request**: status 4, ``dq = 0``; the controller does not see it.
+- **bad request**: status 4, ``dq = 0``; the controller does not see it. A request for
+  another joint count than the robot's is one: its reply (in the layout of the request's
+  version, for the robot's N) and one log line say so.
 """
 
 from __future__ import annotations
@@ -32,11 +35,12 @@ from __future__ import annotations
 import ipaddress
 import logging
 import math
+import struct
 import sys
 import threading
 import time
 from dataclasses import dataclass, replace
-from typing import Callable
+from typing import Callable, NamedTuple
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -47,20 +51,22 @@ from ctfix.runtime.tick import make_controller
 from ctfix.service.protocol import (
     DEFAULT_ROBOT_ADDRESS,
     HEADER,
+    HEADER_2,
     KIND_TICK,
     MAGIC,
     N_JOINTS,
-    REPLY_SIZE,
     REPLY_TAIL,
-    REQUEST_SIZE,
-    REQUEST_VALUES,
-    TAIL_OFFSET,
-    VALUES_OFFSET,
     VERSION,
+    VERSION_1,
     BadRequest,
     Status,
     decode_request,
+    default_version,
     message_buffer,
+    reply_size,
+    reply_tail_offset,
+    request_size,
+    values_offset,
 )
 from ctfix.service.source import registration_problem, rigid
 
@@ -68,10 +74,12 @@ logger = logging.getLogger("ctfix.service")
 
 GAP_RESET_S = 0.1
 DT_MAX_S = 0.1
-# How far past its joint limits a reported position may be (mm, mm, mm, rad, rad): after
-# a calibration jump the robot may sit slightly outside, and the joint-limit rows only
-# let it move back; farther out, the numbers are not a pose of this robot.
+# How far past its joint limits a reported position may be (the Mark I's mm, mm, mm, rad,
+# rad; an arm's 1 mm per prismatic and 0.02 rad per revolute joint): after a calibration
+# jump the robot may sit slightly outside, and the joint-limit rows only let it move back;
+# farther out, the numbers are not a pose of this robot.
 Q_TOLERANCE = np.array([1.0, 1.0, 1.0, 0.02, 0.02])
+PRISMATIC_TOLERANCE_MM, REVOLUTE_TOLERANCE_RAD = 1.0, 0.02
 # A handle force/torque sensor reads a few hundred newtons at most (an ATI Mini45 saturates
 # at 580 N); beyond these the wrench is a unit error or garbage, not a push.
 MAX_FORCE_N = 1000.0
@@ -113,7 +121,7 @@ class Snapshot:
     time_s : float
         When it was served (the service's clock).
     q : numpy.ndarray or None
-        (5,) joint positions it was served at; None before the first tick.
+        (N,) joint positions it was served at; None before the first tick.
     status : Status
     mode : str
         ``"free"`` or ``"fixture"``.
@@ -157,20 +165,22 @@ class LatestTick:
     ----------
     n_fixtures : int
         Fixtures whose engagement is recorded.
+    n_joints : int
+        The robot's joint count.
     """
 
     # numbers[]: seq, time_s, status, fixture mode (1) or free (0), clearance_mm, nearest, ticks_since_reset
-    def __init__(self, n_fixtures: int):
+    def __init__(self, n_fixtures: int, n_joints: int = N_JOINTS):
         self.version = 0
         self.numbers = np.zeros(7)
         self.numbers[4], self.numbers[5] = math.inf, -1.0
-        self.q = np.zeros(N_JOINTS)
+        self.q = np.zeros(n_joints)
         self.engaged = np.zeros(n_fixtures, bool)
         self.reason = "no tick yet"
         self.served = False
 
     def write(self, seq, time_s, q, status, result, ticks_since_reset) -> None:
-        """Publish a tick: ``q`` (5,) array, ``result`` its
+        """Publish a tick: ``q`` (N,) array, ``result`` its
         :class:`~ctfix.runtime.control.TickResult`."""
         self.version += 1
         n = self.numbers
@@ -232,12 +242,14 @@ class TickService:
 
     Attributes
     ----------
+    n_joints : int
+        The robot's joint count N.
     request_buffer : numpy.ndarray
-        The request message buffer (uint8, :data:`~ctfix.service.protocol.REQUEST_SIZE`)
-        that :meth:`handle_into` reads; receive into it.
+        The request message buffer (uint8, the larger of a version-1 and a version-2
+        request for N joints) that :meth:`handle_into` reads; receive into it.
     reply_buffer : numpy.ndarray
-        The reply message buffer (uint8, :data:`~ctfix.service.protocol.REPLY_SIZE`)
-        that :meth:`handle_into` and :meth:`refuse` write; send it.
+        The last reply written (uint8, a version-1 or version-2 reply for N joints; one
+        preallocated buffer per version): what :meth:`handle_into` returns; send it.
     latest : LatestTick
         The newest served tick, for other threads (:attr:`snapshot` reads it).
     """
@@ -252,8 +264,11 @@ class TickService:
     ):
         self.robot = controller.robot
         self.config = controller.config
+        n = self.n_joints = self.robot.n_joints
+        self._q_tolerance = q_tolerance(self.robot)
         # Bounds of a request's numbers (dt, q, wrench), inclusive; NaN fails every one.
-        q_lo, q_hi = (self.robot.q_min - Q_TOLERANCE).tolist(), (self.robot.q_max + Q_TOLERANCE).tolist()
+        q_lo = (self.robot.q_min - self._q_tolerance).tolist()
+        q_hi = (self.robot.q_max + self._q_tolerance).tolist()
         wrench_max = [MAX_FORCE_N] * 3 + [MAX_TORQUE_NMM] * 3
         self._lo = (_SMALLEST_DT_S, *q_lo, *(-v for v in wrench_max))
         self._hi = (DT_MAX_S, *q_hi, *wrench_max)
@@ -267,15 +282,35 @@ class TickService:
         self._fixtures = list(controller.fixtures)
         self._dt_s = self.config.dt
         self._last_tick_s: float | None = None
-        self.request_buffer = message_buffer(REQUEST_SIZE)
-        values = self.request_buffer[VALUES_OFFSET:].view(np.float64)
-        self._q, self._wrench = values[1 : 1 + N_JOINTS], values[1 + N_JOINTS :]
-        self.reply_buffer = message_buffer(REPLY_SIZE)
-        self._reply_dq = self.reply_buffer[VALUES_OFFSET:TAIL_OFFSET].view(np.float64)
+        # Version 1 is served to a 5-joint robot; version 2 to any. Per version: the
+        # request size, its numbers' struct, q and wrench views into the one request
+        # buffer, and its own reply buffer with its dq view and tail offset.
+        versions = (VERSION_1, VERSION) if n == N_JOINTS else (VERSION,)
+        self.request_buffer = message_buffer(max(request_size(n, v) for v in versions))
+        self._layouts = {}
+        for v in versions:
+            start = values_offset(v)
+            values = self.request_buffer[start : start + 8 * (1 + n + 6)].view(np.float64)
+            reply, tail = message_buffer(reply_size(n, v)), reply_tail_offset(n, v)
+            self._layouts[v] = _Layout(
+                request_size(n, v),
+                struct.Struct(f"<{1 + n + 6}d"),
+                start,
+                values[1 : 1 + n],
+                values[1 + n :],
+                reply,
+                reply[start:tail].view(np.float64),
+                tail,
+            )
+        # Refusals of what is not a request of a served version are answered in the
+        # robot's own layout (version 1 for 5 joints, as before version 2).
+        self._refusal_version = default_version(n)
+        self._bad_v1 = message_buffer(reply_size(N_JOINTS, VERSION_1))
+        self.reply_buffer = self._layouts[self._refusal_version].reply
         self._dx = np.zeros(6)
         self._gains = np.zeros(6)
         self.controller = self._fresh_controller()
-        self.latest = LatestTick(len(self.fixture_names))
+        self.latest = LatestTick(len(self.fixture_names), n)
         self._T_mesh_from_robot = np.array(T_mesh_from_robot, float)
 
     @property
@@ -291,65 +326,97 @@ class TickService:
         return time.perf_counter() - t0
 
     # -- requests --------------------------------------------------------------------------
-    def handle_into(self, nbytes: int) -> None:
+    def handle_into(self, nbytes: int) -> np.ndarray:
         """Answer the request in :attr:`request_buffer` (a message of ``nbytes`` bytes,
-        more than the buffer holds when it was truncated) with a reply in
-        :attr:`reply_buffer` (never raises on bad input)."""
-        if nbytes != REQUEST_SIZE:
-            return self.refuse(f"request is {nbytes} bytes, not {REQUEST_SIZE}")
-        magic, version, kind, seq = HEADER.unpack_from(self.request_buffer)
-        if magic != MAGIC or version != VERSION or kind != KIND_TICK:
-            return self._refuse_request()
-        for value, lo, hi in zip(REQUEST_VALUES.unpack_from(self.request_buffer, VALUES_OFFSET), self._lo, self._hi):
+        more than the buffer holds when it was truncated) with a reply in its version's
+        preallocated reply buffer, which is returned and becomes :attr:`reply_buffer`
+        (never raises on bad input)."""
+        buffer = self.request_buffer
+        if nbytes < HEADER_2.size:
+            return self.refuse(f"request is {nbytes} bytes, shorter than a header")
+        magic, version, kind, seq = HEADER.unpack_from(buffer)
+        layout = self._layouts.get(version)
+        if magic != MAGIC or layout is None or nbytes != layout.size or kind != KIND_TICK:
+            return self._refuse_request(nbytes)
+        if version == VERSION:
+            _, _, _, _, n, reserved = HEADER_2.unpack_from(buffer)
+            if n != self.n_joints or reserved:
+                return self._refuse_request(nbytes)
+        for value, lo, hi in zip(layout.values.unpack_from(buffer, layout.start), self._lo, self._hi):
             if not lo <= value <= hi:
-                return self._refuse_request()
+                return self._refuse_request(nbytes)
         with self._lock:
-            self._serve(seq)
+            self._serve(seq, version, layout)
+        return layout.reply
 
     def handle(self, data: bytes) -> bytes:
         """Answer one request message with one reply message (never raises on bad input):
         :meth:`handle_into` on a copy of ``data``."""
-        size = min(len(data), REQUEST_SIZE)
+        size = min(len(data), len(self.request_buffer))
         self.request_buffer[:size] = np.frombuffer(data, np.uint8, size)
-        self.handle_into(len(data))
-        return self.reply_buffer.tobytes()
+        return self.handle_into(len(data)).tobytes()
 
-    def refuse(self, reason: str, seq: int = 0) -> None:
+    def refuse(self, reason: str, seq: int = 0, version: int | None = None) -> np.ndarray:
         """Count and log a bad request; write its reply (status 4, ``dq = 0``, clearance
-        ``nan``) into :attr:`reply_buffer`."""
+        ``nan``) in ``version``'s layout (default: the robot's own) and return it (it
+        becomes :attr:`reply_buffer`)."""
         self.counts.bad_requests += 1
-        n = self.counts.bad_requests
-        if n <= _LOGGED or n % 1000 == 0:
-            more = " (from now on every 1000th is logged)" if n == _LOGGED else ""
-            logger.warning("bad request %d (seq %d): %s%s", n, seq, reason, more)
-        HEADER.pack_into(self.reply_buffer, 0, MAGIC, VERSION, Status.BAD_REQUEST, seq)
-        self._reply_dq.fill(0.0)
-        REPLY_TAIL.pack_into(self.reply_buffer, TAIL_OFFSET, math.nan, -1, 0, 0.0)
+        count = self.counts.bad_requests
+        if count <= _LOGGED or count % 1000 == 0:
+            more = " (from now on every 1000th is logged)" if count == _LOGGED else ""
+            logger.warning("bad request %d (seq %d): %s%s", count, seq, reason, more)
+        version = self._refusal_version if version is None else version
+        if version == VERSION_1 and VERSION_1 not in self._layouts:
+            # A version-1 request to a robot of other than 5 joints: answered in its layout.
+            reply, dq_at, tail = self._bad_v1, values_offset(VERSION_1), reply_tail_offset(N_JOINTS, VERSION_1)
+            HEADER.pack_into(reply, 0, MAGIC, VERSION_1, Status.BAD_REQUEST, seq)
+        else:
+            layout = self._layouts[version]
+            reply, dq_at, tail = layout.reply, layout.start, layout.tail
+            if version == VERSION:
+                HEADER_2.pack_into(reply, 0, MAGIC, VERSION, Status.BAD_REQUEST, seq, self.n_joints, 0)
+            else:
+                HEADER.pack_into(reply, 0, MAGIC, VERSION_1, Status.BAD_REQUEST, seq)
+        reply[dq_at:tail] = 0
+        REPLY_TAIL.pack_into(reply, tail, math.nan, -1, 0, 0.0)
+        self.reply_buffer = reply
+        return reply
 
-    def _refuse_request(self) -> None:
+    def _refuse_request(self, nbytes: int) -> np.ndarray:
         """Refuse the request in the buffer, saying why (off the hot path: it may allocate)."""
+        data = self.request_buffer[: min(nbytes, len(self.request_buffer))].tobytes()
+        if nbytes > len(data):
+            data += b"\0" * (nbytes - len(data))  # truncated by the receive: only its size matters
+        version = HEADER.unpack_from(data)[1] if len(data) >= HEADER.size else None
+        answer = version if version in (VERSION_1, VERSION) else None
         try:
-            request = decode_request(self.request_buffer.tobytes())
+            request = decode_request(data)
         except BadRequest as exc:
-            return self.refuse(exc.reason, exc.seq)
+            return self.refuse(exc.reason, exc.seq, answer)
+        if len(request.q) != self.n_joints:
+            why = (
+                f"version-{version} request carries {len(request.q)} joints; {self.robot.name} has "
+                f"{self.n_joints}" + (" (send version 2)" if version == VERSION_1 else "")
+            )
+            return self.refuse(why, request.seq, answer)
         values = (request.dt_s, *request.q.tolist(), *request.wrench.tolist())
         j = next(i for i, (v, lo, hi) in enumerate(zip(values, self._lo, self._hi)) if not lo <= v <= hi)
         if j == 0:
             why = f"dt {request.dt_s:g} s is outside (0, {DT_MAX_S:g}]"
-        elif j <= N_JOINTS:
+        elif j <= self.n_joints:
             k = j - 1
             why = (
                 f"q[{k}] = {values[j]:g} is outside the joint limits [{self.robot.q_min[k]:g}, "
-                f"{self.robot.q_max[k]:g}] by more than {Q_TOLERANCE[k]:g}"
+                f"{self.robot.q_max[k]:g}] by more than {self._q_tolerance[k]:g}"
             )
         else:
-            wrench = [round(v, 3) for v in values[1 + N_JOINTS :]]
+            wrench = [round(v, 3) for v in values[1 + self.n_joints :]]
             why = f"wrench {wrench} exceeds {MAX_FORCE_N:g} N or {MAX_TORQUE_NMM:g} N mm"
-        self.refuse(why, request.seq)
+        return self.refuse(why, request.seq, answer)
 
-    def _serve(self, seq: int) -> None:
+    def _serve(self, seq: int, version: int, layout: "_Layout") -> None:
         now = self.clock()
-        dt_s = REQUEST_VALUES.unpack_from(self.request_buffer, VALUES_OFFSET)[0]
+        dt_s = layout.values.unpack_from(self.request_buffer, layout.start)[0]
         if self._last_tick_s is not None and now - self._last_tick_s > self.gap_s:
             self.counts.gaps += 1
             logger.info(
@@ -366,9 +433,10 @@ class TickService:
             self.controller = self._fresh_controller()
         # The controller's admittance (FixtureController.desired_from_wrench), computed in
         # place in the same order of operations: dt * (gain * wrench), bit for bit.
-        np.multiply(self._wrench, self._gains, out=self._dx)
+        np.multiply(layout.wrench, self._gains, out=self._dx)
         np.multiply(self._dx, self._tick_dt_s, out=self._dx)
-        result = self.controller.tick(self._q, self._dx)
+        q = layout.q
+        result = self.controller.tick(q, self._dx)
         if result.fail_safe:
             status = Status.FAIL_SAFE
             self.counts.fail_safe_stops += 1
@@ -387,17 +455,22 @@ class TickService:
         if done - now > dt_s:
             self.counts.deadline_misses += 1
         self._last_tick_s = done
-        HEADER.pack_into(self.reply_buffer, 0, MAGIC, VERSION, status, seq)
-        np.copyto(self._reply_dq, result.dq)
+        reply = layout.reply
+        if version == VERSION:
+            HEADER_2.pack_into(reply, 0, MAGIC, VERSION, status, seq, self.n_joints, 0)
+        else:
+            HEADER.pack_into(reply, 0, MAGIC, VERSION_1, status, seq)
+        np.copyto(layout.reply_dq, result.dq)
         REPLY_TAIL.pack_into(
-            self.reply_buffer,
-            TAIL_OFFSET,
+            reply,
+            layout.tail,
             result.clearance_mm,
             result.nearest_fixture,
             result.rows,
             result.elapsed_s * 1e6,
         )
-        self.latest.write(seq, done, self._q, status, result, self._since_reset)
+        self.reply_buffer = reply
+        self.latest.write(seq, done, q, status, result, self._since_reset)
 
     def _fresh_controller(self) -> FixtureController:
         """A controller with no history, for the current fixtures and dt."""
@@ -473,6 +546,27 @@ class TickService:
         return False, f"registration refused: {why}"
 
 
+class _Layout(NamedTuple):
+    """One protocol version's request and reply, preallocated for the robot's N joints."""
+
+    size: int  # request bytes
+    values: struct.Struct  # the request's dt, q, wrench
+    start: int  # offset of the float64 fields (request and reply alike)
+    q: np.ndarray  # view into the request buffer
+    wrench: np.ndarray  # view into the request buffer
+    reply: np.ndarray  # the reply buffer
+    reply_dq: np.ndarray  # view into it
+    tail: int  # offset of the reply's fields after dq
+
+
+def q_tolerance(robot) -> np.ndarray:
+    """How far past each joint limit a reported position may be (see :data:`Q_TOLERANCE`)."""
+    kinds = getattr(robot, "joint_types", None)
+    if kinds is None:
+        return Q_TOLERANCE.copy()
+    return np.array([PRISMATIC_TOLERANCE_MM if k == "prismatic" else REVOLUTE_TOLERANCE_RAD for k in kinds])
+
+
 def is_loopback_host(host: str) -> bool:
     """Whether ``host`` (a name or an IP address) only reaches this machine."""
     if host in ("localhost", "ip6-localhost"):
@@ -508,7 +602,7 @@ class RobotEndpoint:
     """
 
     # Larger messages make ZeroMQ drop the sender's connection instead of handing Python
-    # an arbitrary buffer: a request is 108 bytes.
+    # an arbitrary buffer: a request is 108 bytes (version 1), 76 + 8 N (version 2).
     MAX_MESSAGE_BYTES = 4096
 
     def __init__(self, service: TickService, address: str = DEFAULT_ROBOT_ADDRESS):
@@ -544,7 +638,7 @@ class RobotEndpoint:
         limit = math.inf if max_requests is None else max_requests
         answered = 0
         sock, service = self._socket, self.service
-        request, reply = service.request_buffer, service.reply_buffer
+        request = service.request_buffer
         sock.rcvtimeo = poll_ms  # a receive timeout costs less per request than a poll before it
         interval = sys.getswitchinterval()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -559,9 +653,9 @@ class RobotEndpoint:
                     while sock.get(zmq.RCVMORE):
                         sock.recv()
                         parts += 1
-                    service.refuse(f"{parts}-part message, not one {REQUEST_SIZE}-byte frame")
+                    reply = service.refuse(f"{parts}-part message, not one frame")
                 else:
-                    service.handle_into(nbytes)
+                    reply = service.handle_into(nbytes)
                 sock.send(reply)
                 answered += 1
         finally:

@@ -15,7 +15,8 @@ from ctfix.errors import InputError
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
 from ctfix.runtime.control import ControlConfig, FixtureController
-from ctfix.runtime.robot.markI import MarkI
+from ctfix.runtime.robot.base import Robot
+from ctfix.runtime.robot.table import RobotTable
 from ctfix.runtime.tick import make_controller
 from ctfix.runtime.tool import ToolModel
 from ctfix.runtime.virtual_fixtures.mesh import MeshFixture, fixture_refusal
@@ -28,6 +29,7 @@ def controller_from_source(
     tool_radius_mm: float = 0.0,
     rate_hz: float = 1000.0,
     trees: dict[str, CovarianceTree] | None = None,
+    robot_keys: dict | None = None,
 ) -> tuple[FixtureController, list[str], dict[str, CovarianceTree]]:
     """Build the controller that guards ``source`` for a robot registered by ``T_mesh_from_robot``.
 
@@ -51,6 +53,9 @@ def controller_from_source(
     trees : dict, optional
         Trees by fixture name from an earlier call for the same source: a new
         registration reuses them instead of loading and building them again.
+    robot_keys : dict, optional
+        ``[robot]`` keys (:mod:`ctfix.runtime.robot.table`) overriding a fixture set's
+        ``[robot]`` (default: that table, else the Mark I).
 
     Returns
     -------
@@ -63,22 +68,31 @@ def controller_from_source(
     Raises
     ------
     InputError
-        Unknown or unreadable source, or a mesh a fixture cannot guard (not watertight,
-        inside out).
+        Unknown or unreadable source, a mesh a fixture cannot guard (not watertight,
+        inside out), or a robot :func:`~ctfix.runtime.robot.examples.make_robot` refuses.
     """
     path = Path(source)
     if path.suffix.lower() == ".toml":
         fixture_set = _fixture_set(str(path.resolve()), tool_radius_mm or None)
+        robot = _robot((fixture_set.robot or RobotTable()).overridden(**(robot_keys or {})))
         fixtures = [fixture_set.mesh_fixtures(np.asarray(T_mesh_from_robot, float))]
-        controller = make_controller(MarkI(), fixtures, fixture_set.control_config(ControlConfig(rate_hz=rate_hz)))
+        controller = make_controller(robot, fixtures, fixture_set.control_config(ControlConfig(rate_hz=rate_hz)))
         return controller, list(controller.fixture_names), dict(zip(fixture_set.names, fixture_set.trees))
+    robot = _robot(RobotTable().overridden(**(robot_keys or {})))
     name = path.name.split(".")[0]
     if trees is None or name not in trees:
         trees = {name: _load_tree(path)}
     fixtures = [MeshFixture(trees[name], np.asarray(T_mesh_from_robot, float), name=name)]
     config = ControlConfig(rate_hz=rate_hz).with_tool(ToolModel(burr_radius_mm=tool_radius_mm))
-    controller = make_controller(MarkI(), fixtures, config)
+    controller = make_controller(robot, fixtures, config)
     return controller, list(controller.fixture_names), trees
+
+
+@functools.lru_cache(maxsize=4)
+def _robot(table: RobotTable) -> Robot:
+    """The robot of a ``[robot]`` table, made once per process (a registration from Slicer
+    rebuilds the fixtures, not the robot's model)."""
+    return table.make()
 
 
 @functools.lru_cache(maxsize=4)
