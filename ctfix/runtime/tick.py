@@ -394,6 +394,23 @@ def tick_kernel(q, dx, tip_measured, use_measured, kin, robot, p, mesh, mem, ws)
     return OK, rows, engaged, recovering, clearance, cap, -1, status
 
 
+# The compiled tick's entry points by argument layout (_layout): one per robot kind and tool.
+_ENTRIES: dict = {}
+
+
+def _layout(value):
+    """What numba's type of ``value`` depends on, cheaply: the structure of named tuples,
+    each array's dtype, dimensions, contiguity and flags, and other values' types."""
+    if isinstance(value, np.ndarray):
+        f = value.flags
+        return (value.dtype.str, value.ndim, f.c_contiguous, f.f_contiguous, f.writeable, f.aligned)
+    if isinstance(value, tuple):
+        return (type(value), *(_layout(v) for v in value))
+    if isinstance(value, qp.QPWorkspace):
+        return tick_kernel.typeof_pyval(value)
+    return type(value)
+
+
 def compilable(robot, fixtures: list, config: ControlConfig) -> bool:
     """Whether :class:`CompiledController` can run this controller: one
     :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures` (any number of trees) and no
@@ -551,12 +568,21 @@ class CompiledController(FixtureController):
         # Numba's dispatcher types every argument on every call, and for named tuples of
         # arrays that costs tens of microseconds: the compiled entry point for the bundles'
         # types (fixed: tick() makes q, dx and the tip C-contiguous float64) is looked up
-        # once and called directly; it still unboxes them.
+        # once and called directly; it still unboxes them. Controllers built later with the
+        # same layout (serve rebuilds one per pause or registration) find it by the
+        # arguments' layout, a fraction of the dispatcher's typing.
         if self._entry is not None:
             return self._entry(*args)
-        result = tick_kernel(*args)
-        self._entry = tick_kernel.overloads[tuple(tick_kernel.typeof_pyval(a) for a in args)].entry_point
-        return result
+        key = _layout(args)
+        entry = _ENTRIES.get(key)
+        if entry is None:
+            result = tick_kernel(*args)
+            _ENTRIES[key] = self._entry = tick_kernel.overloads[
+                tuple(tick_kernel.typeof_pyval(a) for a in args)
+            ].entry_point
+            return result
+        self._entry = entry
+        return entry(*args)
 
     def _reason(self, code: int, stop: int, status: int, clearances: np.ndarray, rows: int) -> str:
         """The same one-line reasons as the reference controller's."""
