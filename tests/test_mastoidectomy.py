@@ -135,3 +135,40 @@ def test_a_pipeline_inflates_the_set_for_its_own_registration(registered_run):
         np.testing.assert_allclose(true_plain, traj["clearance_true_mm"][:, k], atol=2e-3)
         assert metrics["fixtures"][k]["min_clearance_true_mm"] == pytest.approx(true_plain.min(), abs=2e-3)
     assert metrics["registration_error"]["trials"] == 1
+
+
+def test_the_report_shows_margin_and_inflation_per_structure(registered_run, tmp_path):
+    """The report's table lists per structure margin + inflation; the 3D view colours each
+    guarded structure by k sigma_n at its displayed vertices (checked against sampled
+    registration errors), one colour bar in mm; the page renders in headless Chromium."""
+    from test_report import _chromium, open_in_chromium
+
+    from ctfix.pipeline.view3d import SIGMA, build_figure, vertex_normals
+
+    out, _ = registered_run
+    page = (out / "report.html").read_text()
+    reg = json.loads((out / "evaluate" / "metrics.json").read_text())["registration"]
+    assert "<h3>registration: structures</h3>" in page
+    for s in reg["structures"]:
+        assert f"<td>{s['name']}</td><td>{s['margin_mm']:.4g}</td><td>{s['least_mm']:.4g}</td>" in page
+    figure, layers = build_figure(out)
+    coloured = {t["name"]: t for t in figure["data"] if "intensity" in t}
+    assert set(coloured) == {s["name"] for s in reg["structures"]}
+    assert sum(t["showscale"] for t in coloured.values()) == 1 and all("color" not in t for t in coloured.values())
+    S, about = np.array(reg["covariance"]["matrix"]), np.array(reg["covariance"]["about_mm"])
+    wv = np.random.default_rng(0).multivariate_normal(np.zeros(6), S, size=20_000)  # (w, v) samples
+    for s in reg["structures"]:
+        t = coloured[s["name"]]
+        v = np.column_stack([t["x"], t["y"], t["z"]]).astype(float)
+        f = np.column_stack([t["i"], t["j"], t["k"]])
+        rows = np.random.default_rng(1).choice(len(v), 40, replace=False)
+        n = vertex_normals(v, f)[rows]
+        # The displacement w x (x - c) + v along n, per sample: its spread is sigma_n.
+        along = np.einsum("sj,nj->sn", wv[:, :3], np.cross(v[rows] - about, n)) + wv[:, 3:] @ n.T
+        np.testing.assert_allclose(t["intensity"][rows], reg["k"] * along.std(axis=0), rtol=0.03)
+        assert t["intensity"].max() <= s["largest_row_mm"] + 1e-6  # the rows' bound covers every direction
+    assert any(name.startswith(f"facial_nerve margin + burr + {SIGMA}") for name in layers)
+    if _chromium() is None:
+        pytest.skip("Debian's chromium is not installed")
+    seen = open_in_chromium((out / "report.html").resolve(), tmp_path / "profile", tmp_path / "view3d.png")
+    assert not seen["console"] and seen["webgl"] and seen["layers"] == layers, seen["console"]

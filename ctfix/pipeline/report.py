@@ -82,22 +82,32 @@ def render_mesh_png(mesh_path: Path, png_path: Path, max_faces: int = 20000) -> 
     plt.close(fig)
 
 
+def _is_records(value) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
+
+
+def _records_table(title: str, records: list[dict]) -> str:
+    """A list of records (e.g. one per fixture) as a table with a row per record."""
+    columns = list(dict.fromkeys(k for v in records for k, x in v.items() if not isinstance(x, (dict, list))))
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
+    rows = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(_fmt(v.get(c, '')))}</td>" for c in columns) + "</tr>" for v in records
+    )
+    return f"<h3>{html.escape(title)}</h3><table><tr>{head}</tr>{rows}</table>"
+
+
 def _metrics_tables(metrics: dict) -> str:
     """Top-level figures in one table, each group of figures (a dict) in its own, and each
-    list of records (e.g. one per fixture) as a table with a row per record."""
+    list of records, at the top or in a group (a fixture set's registration: margin and
+    inflation per structure), as a table with a row per record."""
     scalars = {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}
     parts = [_table(scalars)] if scalars else []
     for key, value in metrics.items():
         if isinstance(value, dict) and value:
             parts.append(f"<h3>{html.escape(str(key))}</h3>" + _table(value))
-        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
-            columns = list(dict.fromkeys(k for v in value for k, x in v.items() if not isinstance(x, (dict, list))))
-            head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
-            rows = "".join(
-                "<tr>" + "".join(f"<td>{html.escape(_fmt(v.get(c, '')))}</td>" for c in columns) + "</tr>"
-                for v in value
-            )
-            parts.append(f"<h3>{html.escape(str(key))}</h3><table><tr>{head}</tr>{rows}</table>")
+            parts.extend(_records_table(f"{key}: {k}", v) for k, v in value.items() if _is_records(v))
+        elif _is_records(value):
+            parts.append(_records_table(str(key), value))
     return "".join(parts)
 
 

@@ -8,7 +8,10 @@ legend entry:
 - each critical structure in its colour, and beside it its margin as a translucent
   surface offset along the vertex normals by margin + burr radius (display only: the
   runtime's margin is the exact Minkowski sum, never an offset mesh), which is the surface
-  the burr centre must stay outside (inside for a keep-in region);
+  the burr centre must stay outside (inside for a keep-in region); when the fixture set
+  carries a ``[registration]``, each guarded structure is coloured instead by its local
+  margin inflation ``k sigma_n`` at each displayed vertex (one colour bar in mm, shared by
+  all structures) and its margin surface is offset by margin + burr + ``k sigma_n``;
 - the registered digitizer points coloured by their signed residual;
 - the simulated tip path coloured by its clearance (with a fixture set, the smallest over
   the fixtures), and the closest approach marked.
@@ -27,6 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from ctfix.mesh import load_mesh
+from ctfix.register.transform import covariance_refusal
+from ctfix.register.uncertainty import normal_sigma_mm
 
 # Faces kept in the page over every mesh layer: WebGL stays responsive and the page small.
 MAX_BONE_FACES = 150_000
@@ -41,6 +46,8 @@ STRUCTURE_COLOURS = {
     "mastoid_cavity": "#3cb371",
     "cochlea": "#c070e0",
 }
+# The margin inflation's name in the view: the coverage factor times sigma along the normal.
+SIGMA = "k\u00b7\u03c3\u2099"
 CYCLE = ("#e377c2", "#17becf", "#bcbd22", "#ff7f0e", "#9467bd", "#8c564b")
 # JavaScript strings may write "/" as "\/": the page then holds no literal URL (plotly.js
 # carries namespace URIs and map-tile defaults this view never requests).
@@ -81,8 +88,10 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.where(length > 0, length, 1.0)
 
 
-def _mesh_trace(v, f, name, colour, opacity=1.0, group=None, hover=None):
-    return {
+def _mesh_trace(v, f, name, colour, opacity=1.0, group=None, hover=None, intensity=None):
+    """A mesh3d layer in one ``colour``, or coloured per vertex by ``intensity`` (a dict
+    of plotly's ``intensity``, ``colorscale``, ``cmin``, ``cmax``, ``showscale``, ``colorbar``)."""
+    trace = {
         "type": "mesh3d",
         "name": name,
         "legendgroup": group or name,
@@ -100,6 +109,10 @@ def _mesh_trace(v, f, name, colour, opacity=1.0, group=None, hover=None):
         "hoverinfo": "name" if hover is None else "text",
         "hovertext": hover,
     }
+    if intensity is not None:
+        del trace["color"]
+        trace.update(intensity)
+    return trace
 
 
 def _manifest(folder: Path) -> dict:
@@ -112,6 +125,16 @@ def _fixtures(outdir: Path) -> tuple[dict, float]:
     metrics = _manifest(outdir / "evaluate").get("metrics", {})
     fixtures = {f["name"]: f for f in metrics.get("fixtures", []) if isinstance(f, dict) and "name" in f}
     return fixtures, float(metrics.get("tool_radius_mm") or 0.0)
+
+
+def _registration(outdir: Path) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The fixture set's registration covariance, its centre and ``k`` as the evaluate
+    stage recorded them, or None (no ``[registration]``, or no usable covariance record)."""
+    reg = _manifest(outdir / "evaluate").get("metrics", {}).get("registration")
+    if not isinstance(reg, dict) or covariance_refusal(reg.get("covariance")) is not None:
+        return None
+    record = reg["covariance"]
+    return np.asarray(record["matrix"], float), np.asarray(record["about_mm"], float), float(reg["k"])
 
 
 def _residuals(markups_path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -150,20 +173,46 @@ def build_figure(outdir: str | Path) -> tuple[dict | None, list[str]]:
     records_path = outdir / "structures" / "structures.json"
     records = json.loads(records_path.read_text())["structures"] if records_path.is_file() else []
     total_faces = sum(int(r.get("faces", 0)) for r in records) or 1
+    registration = _registration(outdir)
+    shown = []
     for k, rec in enumerate(records):
         name = rec["name"]
-        colour = STRUCTURE_COLOURS.get(name, CYCLE[k % len(CYCLE)])
         mesh = load_mesh(outdir / "structures" / rec["ply"])
         budget = max(500, int(MAX_STRUCTURE_FACES * mesh.n_faces / total_faces))
         v, f = decimate(mesh.vertices, mesh.faces, budget)
-        traces.append(_mesh_trace(v, f, name, colour, 1.0, name))
+        normals = vertex_normals(v, f)
+        local = None  # k sigma_n at each displayed vertex, mm
+        if registration is not None and name in fixtures:
+            S, about, coverage = registration
+            local = coverage * normal_sigma_mm(S, about, v, normals)
+        shown.append((name, STRUCTURE_COLOURS.get(name, CYCLE[k % len(CYCLE)]), v, f, normals, local))
+    inflated = [s[-1] for s in shown if s[-1] is not None]
+    scale = None if not inflated else (min(x.min() for x in inflated), max(x.max() for x in inflated))
+    for name, colour, v, f, normals, local in shown:
+        if local is None:
+            traces.append(_mesh_trace(v, f, name, colour, 1.0, name))
+        else:
+            intensity = {
+                "intensity": local.astype(np.float32),
+                "colorscale": "Viridis",
+                "cmin": scale[0],
+                "cmax": max(scale[1], scale[0] + 1e-6),
+                # One colour bar for all: they share the scale.
+                "showscale": local is inflated[0],
+                "colorbar": {"title": {"text": f"{SIGMA} mm", "side": "right"}, "x": 1.0, "len": 0.6, "y": 0.5},
+            }
+            hover = [f"{name}: {SIGMA} {x:.3f} mm" for x in local]
+            traces.append(_mesh_trace(v, f, name, colour, 1.0, name, hover, intensity))
         fixture = fixtures.get(name)
         if fixture is not None:
             offset = float(fixture.get("margin_mm", 0.0)) + burr_mm
             inward = fixture.get("role") == "keep_in"
-            if offset > 0:
-                shell = v + (-offset if inward else offset) * vertex_normals(v, f)
-                label = f"{name} margin + burr ({offset:g} mm, {'inside' if inward else 'outside'})"
+            grow = offset if local is None else offset + local
+            if np.max(grow) > 0:
+                shell = v + (-1.0 if inward else 1.0) * np.reshape(grow, (-1, 1)) * normals
+                side = "inside" if inward else "outside"
+                grown = "" if local is None else f" + {local.min():.2f}..{local.max():.2f}"
+                label = f"{name} margin + burr{'' if local is None else ' + ' + SIGMA} ({offset:g}{grown} mm, {side})"
                 traces.append(_mesh_trace(shell, f, label, colour, 0.2, name + "_margin"))
     reg = outdir / "register" / "registered_points.mrk.json"
     ply = outdir / "register" / "registered_points.ply"
