@@ -522,7 +522,8 @@ class CompiledController(FixtureController):
         kin = None
         if not self._mark_i:
             try:
-                kin = Kinematics(*self.robot.kinematics(q))
+                # C-contiguous float64, the layout the cached entry point was compiled for.
+                kin = Kinematics(*(np.ascontiguousarray(a, dtype=np.float64) for a in self.robot.kinematics(q)))
             except (ValueError, np.linalg.LinAlgError) as exc:
                 return self._stop(t0, f"kinematics failed: {exc}", 0)
         mem = self._memory
