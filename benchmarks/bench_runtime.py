@@ -17,11 +17,14 @@ in one run (``--against COMMIT``, a temporary git worktree of it runs
 the same driver, alternating with this tree, best median of each kept), and the
 temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``) with a
 1 mm burr on a 60 mm shaft beside the same set without the shaft and the tip-only tick on
-the phantom head's segmented skull (``--temporal-bone``).
+the phantom head's segmented skull (``--temporal-bone``). ``--robots`` times the whole
+tool on the 1.3M-face mesh driven by the Mark I, the UR5 and the Panda in one run, the
+same pushes for each (target: Panda p99 <= 1.3x the Mark I's).
 
     .venv/bin/python benchmarks/bench_runtime.py [--quick] [--shaft-only]
     .venv/bin/python benchmarks/bench_runtime.py --against 66c77e2 [--mesh BONE.ply]
     .venv/bin/python benchmarks/bench_runtime.py --temporal-bone [--duration 10]
+    .venv/bin/python benchmarks/bench_runtime.py --robots [--duration 5]
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from bench_covtree import bumpy_sphere  # noqa: E402
 
 from ctfix.covtree import CovarianceTree  # noqa: E402
 from ctfix.runtime.control import ControlConfig, FixtureController  # noqa: E402
-from ctfix.runtime.robot import MarkI  # noqa: E402
+from ctfix.runtime.robot import MarkI, make_robot  # noqa: E402
 from ctfix.runtime.virtual_fixtures import MultiPlane  # noqa: E402
 from ctfix.sim.run import SimConfig, simulate  # noqa: E402
 from ctfix.sim.scenarios import make_scenario  # noqa: E402
@@ -81,6 +84,29 @@ def shaft_rows(subdivisions, duration, shaft_length_mm=60.0):
     for label, control in (("tip only", ControlConfig(tool_radius_mm=1.0)), ("burr + shaft", shaft)):
         m = simulate(tree, SimConfig(duration_s=duration, seed=1), control, scenario=scenario).metrics
         out[label] = (m["tick_us"]["median"], m["tick_us"]["p99"], m["max_active_rows"], m.get("shaft"))
+    return tree.topology.n_faces, out
+
+
+ROBOTS = ("markI", "ur5", "panda")
+
+
+def robot_rows(subdivisions, duration, robots=ROBOTS):
+    """Burr + 60 mm shaft ticks on one mesh for each robot, the same pushes for all.
+
+    The random scenario is built once in the mesh's frame; each robot's home tip is placed
+    at its start (as ``ctfix simulate --robot`` places it). Each robot first runs 0.1 s on
+    a small mesh, so no run pays for loading its kernels.
+    """
+    tree = CovarianceTree.build(bumpy_sphere(subdivisions))
+    small = CovarianceTree.build(bumpy_sphere(3))
+    control = ControlConfig(tool_radius_mm=1.0, shaft_radius_mm=1.5, shaft_length_mm=60.0)
+    scenario = make_scenario("random", tree, duration, np.random.default_rng(1), tool=control.tool)
+    out = {}
+    for name in robots:
+        robot = None if name == "markI" else make_robot(name)
+        simulate(small, SimConfig(duration_s=0.1, seed=1), control, robot=robot)
+        m = simulate(tree, SimConfig(duration_s=duration, seed=1), control, scenario=scenario, robot=robot).metrics
+        out[name] = m
     return tree.topology.n_faces, out
 
 
@@ -210,8 +236,27 @@ def main() -> None:
     parser.add_argument("--against", metavar="COMMIT", help="Only: this tree's tick beside COMMIT's, same mesh.")
     parser.add_argument("--mesh", type=Path, help="Mesh for --against (default: the phantom's segmented bone).")
     parser.add_argument("--temporal-bone", action="store_true", help="Only: the temporal-bone fixture set.")
-    parser.add_argument("--duration", type=float, default=5.0, help="Simulated seconds per run (--against, set).")
+    parser.add_argument("--robots", action="store_true", help="Only: the whole tool driven by each robot.")
+    parser.add_argument(
+        "--duration", type=float, default=5.0, help="Simulated seconds per run (--against, set, robots)."
+    )
     args = parser.parse_args()
+    if args.robots:
+        faces, runs = robot_rows(8, args.duration)
+        print(f"burr + 60 mm shaft, {faces} faces, random scenario, {args.duration:g} s at 1 kHz, compiled tick")
+        print(
+            f"{'robot':>6s} {'joints':>6s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s} "
+            f"{'max pen mm':>11s}"
+        )
+        for name, m in runs.items():
+            print(
+                f"{name:>6s} {m.get('joints', 5):6d} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} "
+                f"{m['deadline_misses']:7d} {m['fail_safe_stops']:6d} {m['penetration_mm']['max']:11.5f}"
+            )
+        p99 = {k: m["tick_us"]["p99"] for k, m in runs.items()}
+        print(f"  Panda / Mark I p99 ratio {p99['panda'] / p99['markI']:.2f} (target <= 1.3)")
+        print(f"  UR5 / Mark I p99 ratio {p99['ur5'] / p99['markI']:.2f}")
+        return
     if args.against:
         mesh = args.mesh
         if mesh is None:
