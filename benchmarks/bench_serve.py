@@ -88,7 +88,8 @@ def connected(address: str) -> tuple[zmq.Context, zmq.Socket]:
 def serve_run(sphere: Path, reg: Path, T_mesh_from_robot, n: int, viewer: bool, robot: MarkI):
     exe = Path(sys.executable).with_name("ctfix")
     command = [str(exe), "serve", str(sphere), "--registration", str(reg), "--tool-radius", str(TOOL_RADIUS_MM)]
-    command += ["--robot-address", "tcp://127.0.0.1:*", "--igtl-port", "0", "--max-ticks", str(n + 10), "--duration", "600"]
+    command += ["--robot-address", "tcp://127.0.0.1:*", "--igtl-port", "0"]
+    command += ["--max-ticks", str(n + 10), "--duration", "600"]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     lines = []
     deadline = time.monotonic() + 120
