@@ -178,3 +178,26 @@ def test_bad_shaft_sizes_are_one_line_errors(tmp_path, args, needle):
     assert proc.returncode != 0 and needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_the_lever_scenario_lays_the_shaft_against_a_set_and_it_holds(tmp_path):
+    """A fixture set's lever: the hand levers the handle toward each structure in turn; by
+    Open3D the burr and every point of the shaft stay clear of every keep-out margin."""
+    from test_fixture_set import build_scene, open3d_clearance
+
+    fs, meshes = build_scene(tmp_path)
+    res = simulate_set(fs, SimConfig(scenario="lever", duration_s=3.0, seed=2))
+    assert res.metrics["scenario"] == "lever" and res.metrics["fail_safe_stops"] == 0
+    assert open3d_clearance(fs, meshes, res.tip_mm).min() >= -TOLERANCE_MM
+    shaft_r = fs.tool.shaft_radius_mm
+    nearest = np.inf
+    for spec, sign in zip(fs.fixtures, fs.signs):
+        if sign < 0:
+            continue  # keep-in regions do not hold the shaft
+        mesh = meshes[{"stapes": "ball"}.get(spec.name, spec.name)]
+        clearance = open3d_shaft_clearance(
+            mesh.vertices, mesh.faces, res.tip_mm, res.shaft_end_mm, shaft_r + spec.margin_mm
+        )
+        assert clearance.min() >= -TOLERANCE_MM, (spec.name, clearance.min())
+        nearest = min(nearest, clearance.min())
+    assert nearest <= 1.0  # the lever does bring the shaft to a structure

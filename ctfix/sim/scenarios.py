@@ -378,6 +378,7 @@ def make_set_scenario(
     reach_mm: float = 60.0,
     tool: ToolModel | None = None,
     forbidden: tuple[int, float] | None = None,
+    lever: bool = False,
 ) -> Scenario:
     """The ``random`` scenario for a fixture set: push toward every fixture in turn.
 
@@ -389,6 +390,11 @@ def make_set_scenario(
     each keep-in wall is pushed at), a random face, edge or vertex of it within
     ``reach_mm`` of the start, and pulls toward 3 mm beyond it on the forbidden side at
     5 mm/s to ``max_speed_mm_s`` for 0.3-1 s.
+
+    With ``lever`` it is the ``lever`` scenario for a set: each segment pulls slowly (5 mm/s)
+    toward its feature while the hand levers the handle toward it (the single-mesh lever's
+    force and torque, horizontal toward the feature), so the shaft is laid against the
+    structures rather than the burr pushed into them.
 
     Parameters
     ----------
@@ -406,7 +412,7 @@ def make_set_scenario(
     Returns
     -------
     Scenario
-        Named ``random``, in the structures' frame.
+        Named ``random`` (or ``lever``), in the structures' frame.
     """
     tool = ToolModel() if tool is None else tool
     deeper = None
@@ -429,8 +435,24 @@ def make_set_scenario(
             if np.linalg.norm(p - start) < reach_mm:
                 break
         t = min(t + float(rng.uniform(0.3, 1.0)), duration_s)
-        segments.append(Segment(t, p - 3.0 * signs[k] * nn, float(rng.uniform(5.0, max_speed_mm_s))))
-    if tool.has_shaft:
+        if lever:
+            e = p - start
+            e[2] = 0.0
+            e /= max(float(np.linalg.norm(e)), 1e-12)
+            z = np.array([0.0, 0.0, 1.0])
+            # The torque about z x e tilts the shaft's far end toward e (as the single-mesh lever).
+            segments.append(
+                Segment(
+                    t,
+                    p - 3.0 * signs[k] * nn,
+                    5.0,
+                    force_n=LEVER_FORCE_N * e,
+                    torque_nmm=LEVER_TORQUE_NMM * np.cross(z, e),
+                )
+            )
+        else:
+            segments.append(Segment(t, p - 3.0 * signs[k] * nn, float(rng.uniform(5.0, max_speed_mm_s))))
+    if tool.has_shaft and not lever:
         _lateral_pushes(segments, rng)
     if deeper is not None:
         return _starting_deeper("forbidden", start, deeper, Scenario("random", start, start, segments), duration_s)
@@ -438,4 +460,4 @@ def make_set_scenario(
     nearest = int(np.argmin(g))
     c = trees[nearest].closest_point(start)
     normal = signs[nearest] * c.normal
-    return Scenario("random", start, normal, segments)
+    return Scenario("lever" if lever else "random", start, normal, segments)

@@ -92,8 +92,8 @@ def simulate_set(
     control = fixture_set.control_config(control)
     rng = np.random.default_rng(config.seed)
     if scenario is None:
-        if config.scenario not in ("random", "forbidden"):
-            raise ValueError(f"a fixture set runs the random or forbidden scenario, not {config.scenario!r}")
+        if config.scenario not in ("random", "forbidden", "lever"):
+            raise ValueError(f"a fixture set runs the random, lever or forbidden scenario, not {config.scenario!r}")
         forbidden = None
         if config.scenario == "forbidden":
             name = config.start_fixture or fixture_set.names[0]
@@ -101,7 +101,13 @@ def simulate_set(
                 raise ValueError(f"start fixture {name!r} is not in the set ({', '.join(fixture_set.names)})")
             forbidden = (fixture_set.names.index(name), config.start_depth_mm)
         scenario = make_set_scenario(
-            fixture_set, config.duration_s, rng, config.max_speed_mm_s, tool=control.tool, forbidden=forbidden
+            fixture_set,
+            config.duration_s,
+            rng,
+            config.max_speed_mm_s,
+            tool=control.tool,
+            forbidden=forbidden,
+            lever=config.scenario == "lever",
         )
     fixture_set.check_start(scenario.start)
     place = Placement.at_start(scenario, config, geometry, robot)
