@@ -218,9 +218,10 @@ def temporal_bone(duration: float) -> dict:
         faces = {f.name: t.topology.n_faces for f, t in zip(fs.fixtures, fs.trees)}
         out = {"faces": faces}
         burr_only = replace(fs, tool=Tool(burr_radius_mm=fs.tool.burr_radius_mm))
-        for label, set_ in (("burr + shaft", fs), ("burr only", burr_only)):
-            config = SimConfig(scenario="random", duration_s=duration, seed=1)
-            out[label] = simulate_set(set_, config, set_.control_config(ControlConfig())).metrics
+        for scenario in ("random", "lever"):
+            for label, set_ in (("burr + shaft", fs), ("burr only", burr_only)):
+                config = SimConfig(scenario=scenario, duration_s=duration, seed=1)
+                out[f"{label}, {scenario}"] = simulate_set(set_, config, set_.control_config(ControlConfig())).metrics
         skull = head_skull(Path(tmp))
         tree = CovarianceTree.build(load_mesh(skull))
         out["skull faces"] = tree.topology.n_faces
@@ -279,20 +280,25 @@ def main() -> None:
         return
     if args.temporal_bone:
         tb = temporal_bone(args.duration)
-        print(f"temporal-bone set, random pushes, {args.duration:g} s at 1 kHz; faces {tb['faces']}")
-        print(f"{'tool':>13s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s} {'min clearance mm':>17s}")
-        for label in ("burr + shaft", "burr only", "tip only, skull"):
+        print(f"temporal-bone set, {args.duration:g} s at 1 kHz per run; faces {tb['faces']}")
+        labels = [f"{t}, {s}" for s in ("random", "lever") for t in ("burr + shaft", "burr only")]
+        print(
+            f"{'tool, pushes':>21s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s} {'min clearance mm':>17s}"
+        )
+        for label in [*labels, "tip only, skull"]:
             m = tb[label]
             print(
-                f"{label:>13s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
+                f"{label:>21s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
                 f"{m['fail_safe_stops']:6d} {m.get('min_clearance_mm', float('nan')):17.4f}"
             )
-        p99 = {k: tb[k]["tick_us"]["p99"] for k in ("burr + shaft", "burr only", "tip only, skull")}
-        print(f"  shaft / no-shaft p99 ratio {p99['burr + shaft'] / p99['burr only']:.2f} (target <= 1.3)")
-        print(
-            f"  set with shaft / tip-only skull ({tb['skull faces']} faces) p99 ratio "
-            f"{p99['burr + shaft'] / p99['tip only, skull']:.2f} (target <= 2)"
-        )
+        tip_only = tb["tip only, skull"]["tick_us"]["p99"]
+        for s in ("random", "lever"):
+            shaft, burr = (tb[f"{t}, {s}"]["tick_us"]["p99"] for t in ("burr + shaft", "burr only"))
+            print(f"  {s}: shaft / no-shaft p99 ratio {shaft / burr:.2f} (target <= 1.3)")
+            print(
+                f"  {s}: set with shaft / tip-only skull ({tb['skull faces']} faces) p99 ratio "
+                f"{shaft / tip_only:.2f} (target <= 2)"
+            )
         return
     subs = (5, 6) if args.quick else (5, 6, 7, 8)
     CovarianceTree.build(bumpy_sphere(2))
