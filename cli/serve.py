@@ -59,7 +59,10 @@ def serve(
         )
 
         def rebuild(T):
-            return controller_from_source(source, T, c.tool_radius_mm, c.rate_hz, trees=trees, robot_keys=robot_keys)[0]
+            # A registration from Slicer carries no covariance: the set's fallback_tre_mm stands in.
+            return controller_from_source(
+                source, T, c.tool_radius_mm, c.rate_hz, trees=trees, robot_keys=robot_keys, without_covariance=True
+            )[0]
 
         service = TickService(controller, T_mesh_from_robot, rebuild)
         service.warm_up()

@@ -321,3 +321,45 @@ def test_simulate_prints_the_registration_and_the_true_clearance(tmp_path):
     ]  # fmt: skip
     assert "1 trial)" in lines[head + 2] and "error.json" in lines[head + 2]
     assert lines[head + 3].strip() == f"ball: {m['fixtures'][0]['min_clearance_true_mm']:.3f} mm"
+
+
+def test_serve_takes_the_fallback_for_a_registration_from_slicer(tmp_path):
+    """A set's margins carry its registration's covariance; a registration sent over
+    OpenIGTLink carries none, so the set's fallback_tre_mm stands in and FixtureStatus says
+    which; a set without a fallback refuses such a registration and goes on serving."""
+    from ctfix.runtime.robot import MarkI
+    from ctfix.service.server import TickService
+    from ctfix.service.source import controller_from_source
+
+    write_registration(tmp_path / "reg.json", translation_covariance(0.1))
+    table = '[registration]\nfile = "reg.json"\nconfidence = 0.99\nfallback_tre_mm = 0.9\n'
+    path = write_set(tmp_path, table)
+    robot = MarkI()
+    T = np.eye(4)
+    T[:3, 3] = -robot.tip(robot.home()) + np.array([0.0, 0.0, 30.0])  # the tip 30 mm above the ball's centre
+    controller, _, trees = controller_from_source(path, T, 0.0)
+    service = TickService(
+        controller, T, lambda T2: controller_from_source(path, T2, 0.0, trees=trees, without_covariance=True)[0]
+    )
+    assert service.registration_uncertainty.startswith("covariance (test), confidence 0.99")
+    before = service.controller.fixtures[0].arrays.inflation.copy()
+    np.testing.assert_allclose(before, 0.1 * np.sqrt(chi2.ppf(0.99, 3)), rtol=1e-12)
+    T2 = T.copy()
+    T2[0, 3] += 0.5
+    taken, why = service.replace_registration(T2)
+    assert taken, why
+    assert service.registration_uncertainty.startswith("fallback_tre_mm 0.9 mm, confidence 0.99")
+    after = service.controller.fixtures[0].arrays.inflation
+    np.testing.assert_allclose(after, np.sqrt(chi2.ppf(0.99, 3)) * 0.9 / np.sqrt(3), rtol=1e-12)
+
+    no_fallback = tmp_path / "strict"
+    no_fallback.mkdir()
+    write_registration(no_fallback / "reg.json", translation_covariance(0.1))
+    strict = write_set(no_fallback, '[registration]\nfile = "reg.json"\n')
+    controller, _, trees = controller_from_source(strict, T, 0.0)
+    service = TickService(
+        controller, T, lambda T2: controller_from_source(strict, T2, 0.0, trees=trees, without_covariance=True)[0]
+    )
+    taken, why = service.replace_registration(T2)
+    assert not taken and "gives no fallback_tre_mm" in why
+    assert service.registration_uncertainty.startswith("covariance (test)")

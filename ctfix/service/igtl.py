@@ -285,6 +285,7 @@ class SlicerLink:
         return {
             "robot": self.service.robot.name,
             "joints": self.service.n_joints,
+            "registration_uncertainty": self.service.registration_uncertainty,
             "seq": snap.seq,
             "status": snap.status.name.lower(),
             "mode": snap.mode,

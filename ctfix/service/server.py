@@ -46,8 +46,10 @@ from urllib.parse import urlsplit
 import numpy as np
 import zmq
 
+from ctfix.errors import InputError
 from ctfix.runtime.control import FIXTURE, FREE, FixtureController
 from ctfix.runtime.tick import make_controller
+from ctfix.runtime.virtual_fixtures.mesh import MeshFixtures
 from ctfix.service.protocol import (
     DEFAULT_ROBOT_ADDRESS,
     HEADER,
@@ -314,6 +316,12 @@ class TickService:
         self._T_mesh_from_robot = np.array(T_mesh_from_robot, float)
 
     @property
+    def registration_uncertainty(self) -> str | None:
+        """What the margins are inflated for (a fixture set with ``[registration]``: its
+        covariance, or after a registration from Slicer its ``fallback_tre_mm``), or None."""
+        return next((f.uncertainty for f in self._fixtures if isinstance(f, MeshFixtures) and f.uncertainty), None)
+
+    @property
     def snapshot(self) -> Snapshot:
         """The latest served tick (a consistent copy; safe from any thread)."""
         return self.latest.read(self._T_mesh_from_robot)
@@ -510,7 +518,10 @@ class TickService:
             # A viewer echoing the transform it was sent back to us (float32 and all) must
             # not start a ping-pong of broadcasts.
             return False, "registration unchanged"
-        fixtures = list(self._rebuild(T).fixtures)
+        try:
+            fixtures = list(self._rebuild(T).fixtures)
+        except InputError as exc:  # e.g. a set that cannot guard a registration without a covariance
+            return self._registration_refused(exc.message)
         with self._lock:
             snap = self.snapshot
             if snap.mode == FIXTURE or snap.status == Status.RECOVERING:

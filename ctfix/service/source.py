@@ -30,6 +30,7 @@ def controller_from_source(
     rate_hz: float = 1000.0,
     trees: dict[str, CovarianceTree] | None = None,
     robot_keys: dict | None = None,
+    without_covariance: bool = False,
 ) -> tuple[FixtureController, list[str], dict[str, CovarianceTree]]:
     """Build the controller that guards ``source`` for a robot registered by ``T_mesh_from_robot``.
 
@@ -56,6 +57,11 @@ def controller_from_source(
     robot_keys : dict, optional
         ``[robot]`` keys (:mod:`ctfix.runtime.robot.table`) overriding a fixture set's
         ``[robot]`` (default: that table, else the Mark I).
+    without_covariance : bool
+        ``T_mesh_from_robot`` came without a covariance (from OpenIGTLink): a set whose
+        margins carry a registration's uncertainty is inflated for its
+        ``[registration] fallback_tre_mm`` instead
+        (:meth:`~ctfix.runtime.virtual_fixtures.set.FixtureSet.with_fallback_registration`).
 
     Returns
     -------
@@ -73,7 +79,7 @@ def controller_from_source(
     """
     path = Path(source)
     if path.suffix.lower() == ".toml":
-        fixture_set = _fixture_set(str(path.resolve()), tool_radius_mm or None)
+        fixture_set = _fixture_set(str(path.resolve()), tool_radius_mm or None, without_covariance)
         robot = _robot((fixture_set.robot or RobotTable()).overridden(**(robot_keys or {})))
         fixtures = [fixture_set.mesh_fixtures(np.asarray(T_mesh_from_robot, float))]
         controller = make_controller(robot, fixtures, fixture_set.control_config(ControlConfig(rate_hz=rate_hz)))
@@ -96,7 +102,9 @@ def _robot(table: RobotTable) -> Robot:
 
 
 @functools.lru_cache(maxsize=4)
-def _fixture_set(path: str, burr_radius_mm: float | None) -> FixtureSet:
+def _fixture_set(path: str, burr_radius_mm: float | None, without_covariance: bool = False) -> FixtureSet:
+    if without_covariance:
+        return _fixture_set(path, burr_radius_mm).with_fallback_registration()
     return load_fixture_set(path, burr_radius_mm=burr_radius_mm)
 
 
