@@ -139,10 +139,14 @@ def plane_sweep(counts, ticks):
 
 
 # The driver both trees run: the random scenario on one mesh, tip only, default settings;
-# it prints the tick median and p99 (us). Only APIs both trees have.
+# it prints the tick median and p99 (us). Only APIs both trees have (the controller moved
+# into ctfix.runtime after 66c77e2).
 DRIVER = """
 import json, sys
-from ctfix.runtime.control import ControlConfig
+try:
+    from ctfix.runtime.control import ControlConfig
+except ImportError:
+    from ctfix.control import ControlConfig
 from ctfix.covtree import CovarianceTree
 from ctfix.mesh import load_mesh
 from ctfix.sim.run import SimConfig, simulate
@@ -282,9 +286,8 @@ def main() -> None:
         tb = temporal_bone(args.duration)
         print(f"temporal-bone set, {args.duration:g} s at 1 kHz per run; faces {tb['faces']}")
         labels = [f"{t}, {s}" for s in ("random", "lever") for t in ("burr + shaft", "burr only")]
-        print(
-            f"{'tool, pushes':>21s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s} {'min clearance mm':>17s}"
-        )
+        head = f"{'tool, pushes':>21s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s}"
+        print(f"{head} {'min clearance mm':>17s}")
         for label in [*labels, "tip only, skull"]:
             m = tb[label]
             print(
