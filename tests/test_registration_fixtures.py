@@ -19,6 +19,8 @@ from ctfix.runtime.virtual_fixtures.inflation import coverage_factor, error_rank
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 
 RNG_COVARIANCE = np.random.default_rng(23)
+# The chi-square bound, asked for by name (the default is per point).
+SIMULTANEOUS_TABLE = '[registration]\nfile = "reg.json"\nstatistic = "simultaneous"\n'
 
 
 def random_covariance(rng, rotation_rad=2e-3, translation_mm=0.3) -> np.ndarray:
@@ -113,7 +115,7 @@ def translation_covariance(sigma_mm: float) -> np.ndarray:
 
 def test_registration_inflates_each_margin(tmp_path):
     write_registration(tmp_path / "reg.json", translation_covariance(0.1))
-    fs = load_fixture_set(write_set(tmp_path, '[registration]\nfile = "reg.json"\nconfidence = 0.99\n'))
+    fs = load_fixture_set(write_set(tmp_path, SIMULTANEOUS_TABLE + "confidence = 0.99\n"))
     k = np.sqrt(chi2.ppf(0.99, 3))  # a translation-only covariance has rank 3
     assert fs.registration.k == pytest.approx(k)
     assert not fs.registration.fallback_used
@@ -129,7 +131,7 @@ def test_registration_inflates_each_margin(tmp_path):
 
 def test_fallback_tre_when_the_registration_has_no_covariance(tmp_path):
     write_registration(tmp_path / "reg.json")
-    table = '[registration]\nfile = "reg.json"\nconfidence = 0.95\nfallback_tre_mm = 0.6\n'
+    table = SIMULTANEOUS_TABLE + "confidence = 0.95\nfallback_tre_mm = 0.6\n"
     fs = load_fixture_set(write_set(tmp_path, table))
     k = np.sqrt(chi2.ppf(0.95, 3))
     assert fs.registration.fallback_used and fs.registration.method == "fallback_tre_mm"
@@ -159,7 +161,7 @@ def test_registration_refusals(tmp_path, table, reg, message):
 
 
 def test_registration_of_the_same_mesh_loads(tmp_path):
-    path = write_set(tmp_path, '[registration]\nfile = "reg.json"\nmesh = "ball.stl"\n')
+    path = write_set(tmp_path, SIMULTANEOUS_TABLE + 'mesh = "ball.stl"\n')
     from ctfix.mesh import load_mesh
 
     write_registration(
@@ -174,14 +176,14 @@ def test_covariance_not_positive_semidefinite_is_refused(tmp_path):
     record = {"covariance": covariance_record(S, np.zeros(3), "test")}
     save_json(np.eye(4), tmp_path / "reg.json", extra=record)
     with pytest.raises(InputError, match="reg.json.*not positive semidefinite"):
-        load_fixture_set(write_set(tmp_path, '[registration]\nfile = "reg.json"\n'))
+        load_fixture_set(write_set(tmp_path, SIMULTANEOUS_TABLE))
 
 
 def test_keep_in_region_the_inflation_leaves_no_room(tmp_path):
     """A 2 mm ball holds a 0.5 mm burr with 1 mm of margin (1.5 < 2), not once a 0.3 mm
     translation error at 99 % (k 0.3 = 1.03 mm) is added."""
     write_registration(tmp_path / "reg.json", translation_covariance(0.3))
-    table = '[registration]\nfile = "reg.json"\n'
+    table = SIMULTANEOUS_TABLE
     load_fixture_set(write_set(tmp_path, "", role="keep_in", radius=2.0, margin=1.0))
     with pytest.raises(InputError, match="fixture ball: .*registration inflation up to 1.0.*too thin for the tool"):
         load_fixture_set(write_set(tmp_path, table, role="keep_in", radius=2.0, margin=1.0))
@@ -192,7 +194,7 @@ def test_keep_in_region_the_inflation_leaves_no_room(tmp_path):
 
 def ball_set(folder, S, about=(0.0, 0.0, 0.0), margin=0.5, burr=0.5):
     write_registration(folder / "reg.json", S, about)
-    return load_fixture_set(write_set(folder, '[registration]\nfile = "reg.json"\n', margin=margin, burr=burr))
+    return load_fixture_set(write_set(folder, SIMULTANEOUS_TABLE, margin=margin, burr=burr))
 
 
 def open3d_distance(mesh: Mesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -250,7 +252,7 @@ def test_registration_error_file_shifts_the_true_clearance(tmp_path):
     against the plain margin; metrics and trajectory.npz carry it."""
     from ctfix.sim.stage import EvaluateConfig, run_stage
 
-    fs_path = write_set(tmp_path, '[registration]\nfile = "reg.json"\n')
+    fs_path = write_set(tmp_path, SIMULTANEOUS_TABLE)
     write_registration(tmp_path / "reg.json", translation_covariance(0.1))
     shift = np.eye(4)
     shift[:3, 3] = [0.4, 0.0, 0.0]
@@ -279,7 +281,7 @@ def test_registration_error_file_shifts_the_true_clearance(tmp_path):
 def test_registration_error_refusals(tmp_path):
     from ctfix.sim.stage import EvaluateConfig, run_stage
 
-    fs_path = write_set(tmp_path, '[registration]\nfile = "reg.json"\n')
+    fs_path = write_set(tmp_path, SIMULTANEOUS_TABLE)
     write_registration(tmp_path / "reg.json", translation_covariance(0.1))
     save_json(np.eye(4), tmp_path / "error.json")
     several = EvaluateConfig(fixtures=str(fs_path), registration_error=str(tmp_path / "error.json"), trials=3)
@@ -303,7 +305,7 @@ def test_simulate_prints_the_registration_and_the_true_clearance(tmp_path):
     the figures of metrics.json."""
     from conftest import run_cli
 
-    fs_path = write_set(tmp_path, '[registration]\nfile = "reg.json"\nfallback_tre_mm = 0.2\n')
+    fs_path = write_set(tmp_path, SIMULTANEOUS_TABLE + "fallback_tre_mm = 0.2\n")
     write_registration(tmp_path / "reg.json")  # no covariance: the fallback stands in
     shift = np.eye(4)
     shift[:3, 3] = [0.3, 0.0, 0.0]
@@ -332,7 +334,7 @@ def test_serve_takes_the_fallback_for_a_registration_from_slicer(tmp_path):
     from ctfix.service.source import controller_from_source
 
     write_registration(tmp_path / "reg.json", translation_covariance(0.1))
-    table = '[registration]\nfile = "reg.json"\nconfidence = 0.99\nfallback_tre_mm = 0.9\n'
+    table = SIMULTANEOUS_TABLE + "confidence = 0.99\nfallback_tre_mm = 0.9\n"
     path = write_set(tmp_path, table)
     robot = MarkI()
     T = np.eye(4)
@@ -355,7 +357,7 @@ def test_serve_takes_the_fallback_for_a_registration_from_slicer(tmp_path):
     no_fallback = tmp_path / "strict"
     no_fallback.mkdir()
     write_registration(no_fallback / "reg.json", translation_covariance(0.1))
-    strict = write_set(no_fallback, '[registration]\nfile = "reg.json"\n')
+    strict = write_set(no_fallback, SIMULTANEOUS_TABLE)
     controller, _, trees = controller_from_source(strict, T, 0.0)
     service = TickService(
         controller, T, lambda T2: controller_from_source(strict, T2, 0.0, trees=trees, without_covariance=True)[0]
@@ -363,3 +365,16 @@ def test_serve_takes_the_fallback_for_a_registration_from_slicer(tmp_path):
     taken, why = service.replace_registration(T2)
     assert not taken and "gives no fallback_tre_mm" in why
     assert service.registration_uncertainty.startswith("covariance (test)")
+
+
+def test_the_default_statistic_is_per_point(tmp_path):
+    """Per point (k = Phi^-1(confidence)) by default: measured on 200 trials it kept the
+    nerve clear in 99.5 % at 0.99 with the inflation 0.92x the oracle's
+    (docs/method.md section 9); simultaneous is asked for by name."""
+    from scipy.stats import norm
+
+    write_registration(tmp_path / "reg.json", translation_covariance(0.1))
+    fs = load_fixture_set(write_set(tmp_path, '[registration]\nfile = "reg.json"\nconfidence = 0.99\n'))
+    assert fs.registration.statistic == "per_point"
+    assert fs.registration.k == pytest.approx(norm.ppf(0.99))
+    np.testing.assert_allclose(fs.inflations_mm[0], 0.1 * norm.ppf(0.99), rtol=1e-12)
