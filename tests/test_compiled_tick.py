@@ -80,6 +80,8 @@ def lockstep(make_fixtures, scenario, control, ticks, jumps=(), calibration_erro
         assert np.abs(a.dq - b.dq).max() <= AGREE, (i, np.abs(a.dq - b.dq).max(), a.rows, b.rows)
         np.testing.assert_allclose(a.clearances_mm, b.clearances_mm, rtol=0, atol=1e-12)
         assert a.speed_cap_mm_s == b.speed_cap_mm_s and a.nearest_fixture == b.nearest_fixture
+        if not a.fail_safe:
+            assert b.manipulability == pytest.approx(a.manipulability, rel=1e-12)
         worst = max(worst, float(np.abs(a.dq - b.dq).max()))
         seen.add("stop" if a.fail_safe else "recovering" if a.recovering else a.mode)
         q = np.clip(q + a.dq, place.real.q_min, place.real.q_max)

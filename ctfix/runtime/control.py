@@ -47,6 +47,7 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numba import njit
 
 from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.solver import make_solver, quadratic_cost
@@ -235,7 +236,7 @@ class TickResult:
     manipulability : float
         ``sqrt(det(J_p J_p'))`` of the tip's linear Jacobian at the tick (mm^3 per joint
         unit^3): near 0 the robot is near a singularity; nan where not computed (a stop
-        before the kinematics, the compiled tick).
+        before the kinematics).
     """
 
     dq: np.ndarray
@@ -254,6 +255,7 @@ class TickResult:
     manipulability: float = math.nan
 
 
+@njit(cache=True)
 def manipulability(Jp: np.ndarray) -> float:
     """``sqrt(det(J_p J_p'))`` of a (3, N) linear Jacobian (Yoshikawa's measure), 0 at a singularity."""
     M = Jp @ Jp.T

@@ -35,6 +35,7 @@ from ctfix.runtime.control import (
     Switch,
     TickResult,
     jump_reason,
+    manipulability,
 )
 from ctfix.runtime.robot.markI import MarkI, _jacobian_kernel, _orientation_kernel, _tip_kernel
 from ctfix.runtime.solver import quadratic_cost
@@ -123,7 +124,7 @@ class TickMemory(NamedTuple):
     A_qp: np.ndarray  # (max_rows, N)
     lower_qp: np.ndarray
     upper_qp: np.ndarray
-    info: np.ndarray  # (4,) float: a jump's distance, the reach it exceeded and which point
+    info: np.ndarray  # (4,) float: a jump's distance, the reach it exceeded, which point; the manipulability
 
 
 @njit(cache=True)
@@ -199,6 +200,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, kin, robot, p, mesh, mem, ws)
     if use_measured:
         tip = tip_measured.copy()
     Jp = J[:3]
+    mem.info[3] = manipulability(Jp)
     dt, eta = p.dt, p.eta
     # The joint limits' reach bounds the jump rule; the tool speed limit's, when smaller, the rows.
     joint_reach = _reach(Jp, robot.qdot_max, dt)
@@ -563,6 +565,7 @@ class CompiledController(FixtureController):
             engaged_each,
             cap,
             shaft,
+            float(mem.info[3]),
         )
 
     def _call(self, args: tuple):
