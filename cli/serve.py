@@ -55,8 +55,9 @@ def serve(
         T_mesh_from_robot = np.eye(4) if c.registration is None else load_registration(c.registration)
         robot_keys = given_robot_keys(c)
         controller, _, trees = controller_from_source(
-            source, T_mesh_from_robot, c.tool_radius_mm, c.rate_hz, robot_keys=robot_keys
-        )
+            source, T_mesh_from_robot, c.tool_radius_mm, c.rate_hz, robot_keys=robot_keys,
+            registration_file=c.registration,
+        )  # fmt: skip
 
         def rebuild(T):
             # A registration from Slicer carries no covariance: the set's fallback_tre_mm stands in.

@@ -378,3 +378,17 @@ def test_the_default_statistic_is_per_point(tmp_path):
     assert fs.registration.statistic == "per_point"
     assert fs.registration.k == pytest.approx(norm.ppf(0.99))
     np.testing.assert_allclose(fs.inflations_mm[0], 0.1 * norm.ppf(0.99), rtol=1e-12)
+
+
+def test_serve_takes_the_covariance_of_the_registration_it_uses(tmp_path):
+    """``serve --registration FILE``: the margins carry FILE's covariance, not the set's own file's."""
+    from ctfix.service.source import controller_from_source
+
+    write_registration(tmp_path / "reg.json", translation_covariance(0.1))
+    write_registration(tmp_path / "robot.json", translation_covariance(0.3))
+    path = write_set(tmp_path, SIMULTANEOUS_TABLE)
+    k = np.sqrt(chi2.ppf(0.99, 3))
+    own = controller_from_source(path, np.eye(4), 0.0)[0].fixtures[0].arrays.inflation
+    used = controller_from_source(path, np.eye(4), 0.0, registration_file=tmp_path / "robot.json")[0]
+    np.testing.assert_allclose(own, 0.1 * k, rtol=1e-12)
+    np.testing.assert_allclose(used.fixtures[0].arrays.inflation, 0.3 * k, rtol=1e-12)

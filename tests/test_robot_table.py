@@ -78,6 +78,9 @@ def test_a_pipelines_robot_table_reaches_the_evaluate_stage(tmp_path):
     given = parse_pipeline({"robot": {"robot": "panda"}, "evaluate": {"robot": "ur5"}}, tmp_path / "p.toml")
     assert given.evaluate.robot == "ur5"
     assert parse_pipeline({}, tmp_path / "p.toml").evaluate.robot is None
+    # Keys the pipeline does not name stay unset, so a fixture set's own apply later.
+    only = parse_pipeline({"robot": {"robot": "panda"}}, tmp_path / "p.toml").evaluate
+    assert only.robot == "panda" and only.tool_offset_mm is None and only.tool_frame is None
     with pytest.raises(InputError, match="unknown key robot.frame"):
         parse_pipeline({"robot": {"frame": "x"}}, tmp_path / "p.toml")
 

@@ -75,9 +75,13 @@ def parse_pipeline(data: dict, path=None) -> Pipeline:
     configs = {s: from_table(STAGES[s].config, data.get(s, {}), path, s) for s in STAGES}
     if "robot" in data:
         robot = read_robot_table(data["robot"], path)
+        named = [k for k in ROBOT_KEYS if k in data["robot"]]
         for s, config in configs.items():
             if all(hasattr(config, k) for k in ROBOT_KEYS):
-                configs[s] = with_values(config, asdict(resolve_robot(config, robot)), path, s)
+                # Only the keys the pipeline names: a default (no tool offset) written here
+                # would read later as given and replace the fixture set's own.
+                resolved = asdict(resolve_robot(config, robot))
+                configs[s] = with_values(config, {k: resolved[k] for k in named}, path, s)
     return Pipeline(name=name, stages=tuple(stages), configs=configs)
 
 

@@ -143,6 +143,11 @@ class ControlConfig:
     def __post_init__(self):
         # The tool's sizes are checked as a ToolModel's: a one-line ValueError naming the field.
         _ = self.tool
+        if not (0.0 < self.eta <= 1.0):
+            raise ValueError(f"eta must be in (0, 1], not {self.eta}")
+        # The compiled tick writes the joint and tool-speed rows before it checks capacity.
+        if self.max_rows < MAX_JOINTS + 7:
+            raise ValueError(f"max_rows must be at least {MAX_JOINTS + 7}, not {self.max_rows}")
         # A recovery push moves the tool at up to v_max: the speed limit must leave room for it.
         if not (math.isfinite(self.max_tool_speed_mm_s) and self.max_tool_speed_mm_s >= self.v_max_mm_s):
             raise ValueError(

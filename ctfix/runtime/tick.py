@@ -206,7 +206,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, kin, robot, p, mesh, mem, ws)
     joint_reach = _reach(Jp, robot.qdot_max, dt)
     speed_reach = SQRT3 * p.tool_step
     reach = min(joint_reach, speed_reach)
-    half = max(p.travel_box, 1.5 * reach)
+    half = max(p.travel_box, 1.5 * reach, reach / eta)  # as MeshFixtures.rows
     near = LAZY_REACH_FACTOR * (math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2]) + p.v_max * dt) / eta
     pm = _to_mesh(mesh.T_mesh_from_robot, tip)
     has_shaft = p.shaft_length > 0.0

@@ -31,6 +31,7 @@ def controller_from_source(
     trees: dict[str, CovarianceTree] | None = None,
     robot_keys: dict | None = None,
     without_covariance: bool = False,
+    registration_file: str | os.PathLike | None = None,
 ) -> tuple[FixtureController, list[str], dict[str, CovarianceTree]]:
     """Build the controller that guards ``source`` for a robot registered by ``T_mesh_from_robot``.
 
@@ -62,6 +63,11 @@ def controller_from_source(
         margins carry a registration's uncertainty is inflated for its
         ``[registration] fallback_tre_mm`` instead
         (:meth:`~ctfix.runtime.virtual_fixtures.set.FixtureSet.with_fallback_registration`).
+    registration_file : path, optional
+        The transform JSON ``T_mesh_from_robot`` was read from (``serve --registration``):
+        a set with ``[registration]`` takes its covariance instead of the table's file's
+        (or, when it carries none, the table's ``fallback_tre_mm``), so the margins carry
+        the uncertainty of the registration in use.
 
     Returns
     -------
@@ -79,7 +85,8 @@ def controller_from_source(
     """
     path = Path(source)
     if path.suffix.lower() == ".toml":
-        fixture_set = _fixture_set(str(path.resolve()), tool_radius_mm or None, without_covariance)
+        registration = None if registration_file is None else str(Path(registration_file).resolve())
+        fixture_set = _fixture_set(str(path.resolve()), tool_radius_mm or None, without_covariance, registration)
         robot = _robot((fixture_set.robot or RobotTable()).overridden(**(robot_keys or {})))
         fixtures = [fixture_set.mesh_fixtures(np.asarray(T_mesh_from_robot, float))]
         controller = make_controller(robot, fixtures, fixture_set.control_config(ControlConfig(rate_hz=rate_hz)))
@@ -102,10 +109,12 @@ def _robot(table: RobotTable) -> Robot:
 
 
 @functools.lru_cache(maxsize=4)
-def _fixture_set(path: str, burr_radius_mm: float | None, without_covariance: bool = False) -> FixtureSet:
+def _fixture_set(
+    path: str, burr_radius_mm: float | None, without_covariance: bool = False, registration: str | None = None
+) -> FixtureSet:
     if without_covariance:
-        return _fixture_set(path, burr_radius_mm).with_fallback_registration()
-    return load_fixture_set(path, burr_radius_mm=burr_radius_mm)
+        return _fixture_set(path, burr_radius_mm, False, registration).with_fallback_registration()
+    return load_fixture_set(path, burr_radius_mm=burr_radius_mm, registration_file=registration)
 
 
 def _load_tree(path: Path) -> CovarianceTree:

@@ -27,6 +27,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -268,6 +269,9 @@ class UrdfRobot:
             pin.Frame(TIP_FRAME, tool.parentJoint, tool_id, tool.placement * tip_in_tool, pin.FrameType.OP_FRAME)
         )
         self._model, self._data = model, model.createData()
+        # One Data for every call: a second thread (serve's Slicer link posing the tool)
+        # must not run a forward pass between two calls of another's.
+        self._lock = threading.Lock()
 
         continuous = np.array([k == "continuous" for k in kinds])
         # Pinocchio holds a continuous joint's angle as (cos, sin): q maps to it per call.
@@ -316,8 +320,10 @@ class UrdfRobot:
         return out
 
     def _tip_placement(self, q):
-        self._fk(self._model, self._data, self._q_pinocchio(q))
-        return self._frame_placement(self._model, self._data, self._tip_id)
+        q = self._q_pinocchio(q)
+        with self._lock:
+            self._fk(self._model, self._data, q)
+            return self._frame_placement(self._model, self._data, self._tip_id)
 
     def home(self) -> np.ndarray:
         """(N,) start configuration, a copy."""
@@ -341,7 +347,9 @@ class UrdfRobot:
         Pinocchio's frame Jacobian of the tip in ``LOCAL_WORLD_ALIGNED`` (the tip's velocity
         in the base frame's axes; the model is in mm, see :func:`_model_in_mm`).
         """
-        return self._frame_jacobian(self._model, self._data, self._q_pinocchio(q), self._tip_id, self._lwa)
+        q = self._q_pinocchio(q)
+        with self._lock:
+            return self._frame_jacobian(self._model, self._data, q, self._tip_id, self._lwa)
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(tip, tool_axis, jacobian)`` from one forward pass (the frame Jacobian's).
@@ -355,8 +363,10 @@ class UrdfRobot:
         J : numpy.ndarray
             (6, N) as :meth:`jacobian`.
         """
-        J = self._frame_jacobian(self._model, self._data, self._q_pinocchio(q), self._tip_id, self._lwa)
-        T = self._frame_placement(self._model, self._data, self._tip_id).homogeneous
+        q = self._q_pinocchio(q)
+        with self._lock:
+            J = self._frame_jacobian(self._model, self._data, q, self._tip_id, self._lwa)
+            T = self._frame_placement(self._model, self._data, self._tip_id).homogeneous
         return T[:3, 3].copy(), T[:3, 2].copy(), J
 
     def point_jacobian(self, q: np.ndarray, offset_mm: float) -> np.ndarray:
