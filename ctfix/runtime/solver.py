@@ -5,7 +5,7 @@ Each control tick solves
     minimize   || W (J dq - dx) ||^2 + dq' E dq
     subject to lower <= A dq <= upper      (lower == upper: an equality row)
 
-with ``dq`` the joint increment (5,). ``solve`` never raises on a bad problem: an
+with ``dq`` the joint increment (N,). ``solve`` never raises on a bad problem: an
 infeasible, failed or non-finite solve returns ``dq = 0`` with the reason, which is the
 fail-safe the controller commands.
 """
@@ -214,7 +214,7 @@ SOLVERS = {"daqp": ActiveSetSolver, "osqp": OSQPSolver, "numba": NumbaSolver}
 
 
 def make_solver(name: str, n: int, max_rows: int = 64):
-    """A solver by name: ``"daqp"`` (default, exact active set), ``"osqp"`` or ``"numba"`` (:mod:`ctfix.runtime.qp`)."""
+    """A solver by name: ``"numba"`` (the default, :mod:`ctfix.runtime.qp`), ``"daqp"`` or ``"osqp"``."""
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r} (known: {', '.join(SOLVERS)})")
     return SOLVERS[name](n, max_rows)

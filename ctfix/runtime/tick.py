@@ -1,17 +1,18 @@
-"""The compiled tick: one numba call per control tick for the Mark I and a mesh fixture set.
+"""The compiled tick: one numba call per control tick for any robot and a mesh fixture set.
 
 :class:`~ctfix.runtime.control.FixtureController` is the readable reference: it asks each
 fixture for its rows in Python, stacks them and calls a QP back end. For the common case,
 one :class:`~ctfix.runtime.virtual_fixtures.mesh.MeshFixtures` (a single mesh or a whole fixture set) on
-the Mark I, :class:`CompiledController` runs the same tick in one compiled call
+the Mark I or an arm, :class:`CompiledController` runs the same tick in one compiled call
 (:func:`tick_kernel`): the tool points from the joints, every tree's query, the tip and
 shaft rows, the side, start and jump rules, the joint limits, the QP (:mod:`ctfix.runtime.qp`,
 exact dual active set), the lazy rows, the slow-zone cap and the recovery decisions.
 Only the switch logs (which change rarely) and the result record are Python. The
 controller gives the same ``dq`` as the reference to 1e-9 (tests/test_compiled_tick.py).
 
-The kernel takes its arrays in a few bundles (named tuples): the robot, the cost, the
-fixture set's packed trees and buffers, the side and jump memory, and the QP workspace.
+The kernel takes its arrays in a few bundles (named tuples): the robot, an arm's
+kinematics, the cost, the fixture set's packed trees and buffers, the side and jump
+memory, and the QP workspace.
 """
 
 from __future__ import annotations

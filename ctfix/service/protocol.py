@@ -251,11 +251,6 @@ def encode_reply(
     return HEADER_2.pack(MAGIC, version, int(status), seq, len(dq), 0) + struct.pack(f"<{len(dq)}d", *dq) + tail
 
 
-def bad_request_reply(seq: int = 0, n_joints: int = N_JOINTS, version: int | None = None) -> bytes:
-    """The reply to a refused request: status 4, ``dq = 0``, clearance ``nan``."""
-    return encode_reply(Status.BAD_REQUEST, seq, np.zeros(n_joints), math.nan, version=version)
-
-
 def message_buffer(size: int) -> np.ndarray:
     """A zeroed ``size``-byte message buffer (uint8) whose float64 fields are aligned.
 
