@@ -831,6 +831,7 @@ def test_version_2_serves_the_panda_bit_for_bit_as_the_in_process_controller(pan
     panda, T_mesh_from_robot, make = panda_setup
     service, reference = TickService(make(), T_mesh_from_robot), make()
     assert len(service.request_buffer) == request_size(7) == 132
+    service.warm_up()  # as ctfix serve does: a cold kernel compiles before the first request
     centre = np.linalg.inv(T_mesh_from_robot)[:3, 3]
     endpoint = RobotEndpoint(service, "tcp://127.0.0.1:*")
     stop = threading.Event()
