@@ -98,14 +98,15 @@ def test_simulate_takes_the_sets_robot_unless_the_option_names_another(small_set
     assert not (tmp_path / "bad").exists()
 
 
-def test_the_panda_keeps_burr_and_shaft_clear_in_the_mastoidectomy_set(mastoid_run):
+@pytest.mark.parametrize("scenario", ["random", "lever"])
+def test_the_panda_keeps_burr_and_shaft_clear_in_the_mastoidectomy_set(mastoid_run, scenario):
     out, _ = mastoid_run
     path = MASTOIDECTOMY.parent / "fixture_sets" / "mastoidectomy.toml"
     fixture_set = load_fixture_set(path, structures_dir=out / "structures")
     robot = RobotTable("panda").make()
     tool = ToolModel(burr_radius_mm=fixture_set.tool.burr_radius_mm, shaft_radius_mm=0.5, shaft_length_mm=60.0)
     control = fixture_set.control_config(ControlConfig().with_tool(tool))
-    res = simulate_set(fixture_set, SimConfig(duration_s=1.5, seed=0), control, robot=robot)
+    res = simulate_set(fixture_set, SimConfig(scenario=scenario, duration_s=1.5, seed=0), control, robot=robot)
     assert res.metrics["robot"] == "panda" and res.metrics["fail_safe_stops"] == 0
     check_joint_limits(robot, res.q)
     u = np.linspace(0.0, 1.0, 601)  # every 0.1 mm of the shaft
@@ -122,4 +123,4 @@ def test_the_panda_keeps_burr_and_shaft_clear_in_the_mastoidectomy_set(mastoid_r
             sd = open3d_signed_distance(mesh.vertices, mesh.faces, shaft.reshape(-1, 3)).reshape(shaft.shape[:2])
             along = sd.min(axis=1) - spec.margin_mm - tool.shaft_radius_mm
             assert along.min() >= -TOLERANCE_MM, (spec.name, along.min())
-    assert nearest <= 1.0  # the pushes do reach a margin
+    assert nearest <= (1.0 if scenario == "random" else 5.0)  # the pushes do work the margins
