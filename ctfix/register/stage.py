@@ -28,6 +28,7 @@ from ctfix.register.scan import ScanConfig, outer_surface, scan_from_config, wri
 from ctfix.register.transform import save_itk_tfm, save_json
 from ctfix.register.uncertainty import tre_quantiles_mm
 from ctfix.stage import Stage
+from ctfix.structures.index import STRUCTURES_INDEX, read_structures_index, structure_mesh_file
 
 # Registration time grows with the points while 200 already meet the TRE target. On the
 # phantom's bone 20,000 took 7.7 s to register (and a minute more to plot), 5,000 took
@@ -103,26 +104,22 @@ class RegisterConfig(Config):
 
 
 def read_structure_meshes(folder: str | os.PathLike) -> dict:
-    """The meshes of a ``ctfix structures`` folder by name, from its ``structures.json``.
+    """The meshes of a ``ctfix structures`` folder by name, from its ``structures.json``:
+    each the file its record names, checked as a fixture set checks it
+    (:func:`~ctfix.structures.index.structure_mesh_file`).
 
     Raises
     ------
     InputError
-        No folder, no or unreadable ``structures.json``, or a mesh it names that cannot be read.
+        No folder, no or unreadable ``structures.json``, or a mesh it names that is
+        missing, outside the folder, not the one it records (SHA-256) or unreadable.
     """
-    import json
-
     folder = Path(folder)
-    index = folder / "structures.json"
-    if not index.is_file():
-        raise InputError(folder, "not a ctfix structures folder (no structures.json; write one with ctfix structures)")
-    try:
-        records = json.loads(index.read_text(encoding="utf-8"))["structures"]
-        keys = ("ply", "stl", "mesh", "file")
-        files = {str(r["name"]): next(r[k] for k in keys if isinstance(r.get(k), str)) for r in records}
-    except (ValueError, KeyError, TypeError, StopIteration, UnicodeDecodeError) as exc:
-        raise InputError(index, f"not a structures index ({type(exc).__name__}: {exc})") from None
-    return {name: load_mesh(folder / name_file) for name, name_file in files.items()}
+    index = read_structures_index(folder, folder)
+    return {
+        name: load_mesh(structure_mesh_file(folder / STRUCTURES_INDEX, f"structure {name}", folder, index, name))
+        for name in index
+    }
 
 
 def tre_quantiles(reg: Registration, targets_mesh: np.ndarray | None, structures: dict | None) -> dict | None:
