@@ -15,7 +15,7 @@ from ctfix.errors import InputError
 from ctfix.mesh import Mesh, save_mesh
 from ctfix.register.transform import covariance_record, save_json
 from ctfix.register.uncertainty import displacement_covariance, normal_sigma_mm
-from ctfix.runtime.virtual_fixtures.inflation import coverage_factor, error_rank, feature_inflations_mm
+from ctfix.runtime.virtual_fixtures.inflation import SIMULTANEOUS, coverage_factor, error_rank, feature_inflations_mm
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 
 RNG_COVARIANCE = np.random.default_rng(23)
@@ -69,8 +69,8 @@ def test_feature_inflation_bounds_sigma_over_every_feature():
 def test_coverage_factor_is_a_simultaneous_chi_square_bound():
     """k^2 = chi-square quantile at the covariance's rank; sampled errors inside the ellipsoid
     move every point by at most k sigma along every direction at once."""
-    assert coverage_factor(0.99, 6) == pytest.approx(np.sqrt(chi2.ppf(0.99, 6)))
-    assert coverage_factor(0.99, 3) == pytest.approx(np.sqrt(chi2.ppf(0.99, 3)))
+    assert coverage_factor(0.99, 6, SIMULTANEOUS) == pytest.approx(np.sqrt(chi2.ppf(0.99, 6)))
+    assert coverage_factor(0.99, 3, SIMULTANEOUS) == pytest.approx(np.sqrt(chi2.ppf(0.99, 3)))
     assert coverage_factor(0.99, 6, "per_point") == pytest.approx(2.326, abs=1e-3)
     rng = np.random.default_rng(2)
     S, about = random_covariance(rng), np.zeros(3)
@@ -79,7 +79,7 @@ def test_coverage_factor_is_a_simultaneous_chi_square_bound():
     translation[3:, 3:] = np.eye(3)
     assert error_rank(translation) == 3
     tree = sphere_tree(subdivisions=1, centre=(50.0, 0.0, 0.0))
-    k = coverage_factor(0.99, 6)
+    k = coverage_factor(0.99, 6, SIMULTANEOUS)
     inflation = feature_inflations_mm(tree, S, about, k)[tree.topology.n_faces + tree.topology.n_edges :]
     theta = rng.multivariate_normal(np.zeros(6), S, 20_000)
     x = tree.mesh.vertices

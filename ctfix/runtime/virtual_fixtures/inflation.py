@@ -6,8 +6,10 @@ to ``x + J(x) theta``, ``theta ~ N(0, S)``. Every ``theta`` in the ellipsoid
 ``theta^T S^-1 theta <= k^2`` moves ``x`` along a unit direction ``u`` by at most
 ``k sigma_u(x)``, ``sigma_u(x) = sqrt(u^T J S J^T u)`` (Cauchy-Schwarz), for every point
 and direction at once. With ``k^2`` the chi-square quantile of the confidence at the rank
-of ``S`` (:func:`coverage_factor`), the true structure lies inside the margin inflated
-this way with that probability (docs/method.md, section 9).
+of ``S`` (:func:`coverage_factor`, ``"simultaneous"``), the true structure lies inside the
+margin inflated this way with that probability; the default ``k`` is the per-point normal
+quantile, measured to keep the true structures clear at the confidence with about half
+the inflation (docs/method.md, section 9).
 
 Per feature, conservative over the whole feature (both bounds are convex in ``x``, so
 their largest value over a face or edge is at one of its vertices):
@@ -40,7 +42,7 @@ def error_rank(covariance: np.ndarray) -> int:
     return int((lam > RANK_RTOL * max(float(lam.max()), 1e-300)).sum()) if lam.max() > 0 else 0
 
 
-def coverage_factor(confidence: float, rank: int = 6, statistic: str = SIMULTANEOUS) -> float:
+def coverage_factor(confidence: float, rank: int = 6, statistic: str = PER_POINT) -> float:
     """``k`` such that ``margin + k sigma`` holds with probability ``confidence``.
 
     Parameters
@@ -50,8 +52,8 @@ def coverage_factor(confidence: float, rank: int = 6, statistic: str = SIMULTANE
     rank : int
         The rank of the registration's covariance (:func:`error_rank`).
     statistic : str
-        ``"simultaneous"``: ``sqrt(chi2_rank quantile)``, every point and direction at
-        once; ``"per_point"``: the normal quantile, each point on its own.
+        ``"per_point"`` (the default): the normal quantile, each point on its own;
+        ``"simultaneous"``: ``sqrt(chi2_rank quantile)``, every point and direction at once.
 
     Returns
     -------
