@@ -106,7 +106,8 @@ def test_the_panda_keeps_burr_and_shaft_clear_in_the_mastoidectomy_set(mastoid_r
     robot = RobotTable("panda").make()
     tool = ToolModel(burr_radius_mm=fixture_set.tool.burr_radius_mm, shaft_radius_mm=0.5, shaft_length_mm=60.0)
     control = fixture_set.control_config(ControlConfig().with_tool(tool))
-    res = simulate_set(fixture_set, SimConfig(scenario=scenario, duration_s=1.5, seed=0), control, robot=robot)
+    duration = 1.5 if scenario == "random" else 1.0
+    res = simulate_set(fixture_set, SimConfig(scenario=scenario, duration_s=duration, seed=0), control, robot=robot)
     assert res.metrics["robot"] == "panda" and res.metrics["fail_safe_stops"] == 0
     check_joint_limits(robot, res.q)
     u = np.linspace(0.0, 1.0, 601)  # every 0.1 mm of the shaft

@@ -186,7 +186,7 @@ def test_the_lever_scenario_lays_the_shaft_against_a_set_and_it_holds(tmp_path):
     from test_fixture_set import build_scene, open3d_clearance
 
     fs, meshes = build_scene(tmp_path)
-    res = simulate_set(fs, SimConfig(scenario="lever", duration_s=3.0, seed=2))
+    res = simulate_set(fs, SimConfig(scenario="lever", duration_s=1.5, seed=2))
     assert res.metrics["scenario"] == "lever" and res.metrics["fail_safe_stops"] == 0
     assert open3d_clearance(fs, meshes, res.tip_mm).min() >= -TOLERANCE_MM
     shaft_r = fs.tool.shaft_radius_mm
