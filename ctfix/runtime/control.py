@@ -51,7 +51,7 @@ from numba import njit
 
 from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.solver import make_solver, quadratic_cost
-from ctfix.runtime.tool import ToolModel
+from ctfix.runtime.tool import ToolModel, tool_of
 from ctfix.runtime.virtual_fixtures.base import Rows, TickState, VirtualFixture, mark_i_rotation_lock
 from ctfix.runtime.virtual_fixtures.limits import JointLimits, tool_speed_rows
 
@@ -162,11 +162,7 @@ class ControlConfig:
     @property
     def tool(self) -> ToolModel:
         """The guarded tool: the burr of ``tool_radius_mm`` and the shaft."""
-        return ToolModel(
-            burr_radius_mm=self.tool_radius_mm,
-            shaft_radius_mm=self.shaft_radius_mm,
-            shaft_length_mm=self.shaft_length_mm,
-        )
+        return tool_of(self)
 
     def with_tool(self, tool: ToolModel) -> "ControlConfig":
         """This configuration guarding ``tool`` (its burr and its shaft)."""

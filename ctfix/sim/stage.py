@@ -22,7 +22,7 @@ from ctfix.runtime.robot.examples import ROBOT_NAMES
 from ctfix.runtime.robot.markI import MarkI
 from ctfix.runtime.robot.table import checked_offset, resolve_robot, robot_option
 from ctfix.runtime.solver import SOLVERS
-from ctfix.runtime.tool import ToolModel, tool_option
+from ctfix.runtime.tool import ToolModel, tool_of, tool_option
 from ctfix.runtime.virtual_fixtures.mesh import fixture_refusal, scale_refusal
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.registration_error import true_poses
@@ -98,11 +98,7 @@ class EvaluateConfig(Config):
     @property
     def tool(self) -> ToolModel:
         """The burr and shaft these options give (a fixture set's ``[tool]`` may replace them)."""
-        return ToolModel(
-            burr_radius_mm=self.tool_radius_mm,
-            shaft_radius_mm=self.shaft_radius_mm,
-            shaft_length_mm=self.shaft_length_mm,
-        )
+        return tool_of(self)
 
 
 def load_fixture_tree(path: str | os.PathLike) -> CovarianceTree:

@@ -106,15 +106,27 @@ def feature_inflations_mm(tree: CovarianceTree, covariance: np.ndarray, about_mm
     numpy.ndarray
         (n_faces + n_edges + n_vertices,) >= 0.
     """
+    return inflations_mm(tree, covariance, about_mm, k)[0]
+
+
+def inflations_mm(tree: CovarianceTree, covariance: np.ndarray, about_mm: np.ndarray, k: float) -> tuple:
+    """:func:`feature_inflations_mm` and each vertex's local ``k sigma_n`` along its
+    pseudonormal (what the summaries and the report show), from one pass over the vertices.
+
+    Returns
+    -------
+    features_mm, vertices_mm : numpy.ndarray
+        (n_faces + n_edges + n_vertices,) and (n_vertices,), mm.
+    """
     topo, faces, x = tree.topology, tree.mesh.faces, tree.mesh.vertices
-    _, sigma_max = vertex_sigmas_mm(tree, covariance, about_mm)
+    sigma_n, sigma_max = vertex_sigmas_mm(tree, covariance, about_mm)
     n = topo.face_normals
     face = np.max([normal_sigma_mm(covariance, about_mm, x[faces[:, j]], n) for j in range(3)], axis=0)
     # A zero-area face has no normal: bound it in every direction, as an edge.
     degenerate = np.linalg.norm(n, axis=1) == 0.0
     face[degenerate] = sigma_max[faces[degenerate]].max(axis=1)
     edge = sigma_max[topo.edges].max(axis=1)
-    return k * np.concatenate([face, edge, sigma_max])
+    return k * np.concatenate([face, edge, sigma_max]), k * sigma_n
 
 
 def inflation_summary(tree: CovarianceTree, inflation_mm: np.ndarray, local_mm: np.ndarray) -> dict:
@@ -138,5 +150,6 @@ __all__ = [
     "fallback_covariance",
     "feature_inflations_mm",
     "inflation_summary",
+    "inflations_mm",
     "vertex_sigmas_mm",
 ]
