@@ -139,10 +139,11 @@ def plane_sweep(counts, ticks):
 
 
 # The driver both trees run: the random scenario on one mesh, tip only, default settings;
-# it prints the tick median and p99 (us). Only APIs both trees have (the controller moved
-# into ctfix.runtime after 66c77e2).
+# it prints the tick median and p99 (us) per loop. Only APIs both trees have (the controller
+# moved into ctfix.runtime after 66c77e2); a tree with the compiled simulation loop runs it
+# and the Python loop, whose tick time counts each call's Python as the old tree's does.
 DRIVER = """
-import json, sys
+import dataclasses, json, sys
 try:
     from ctfix.runtime.control import ControlConfig
 except ImportError:
@@ -151,23 +152,28 @@ from ctfix.covtree import CovarianceTree
 from ctfix.mesh import load_mesh
 from ctfix.sim.run import SimConfig, simulate
 tree = CovarianceTree.build(load_mesh(sys.argv[1]))
-simulate(tree, SimConfig(scenario="random", duration_s=0.2, seed=1), ControlConfig())
-out = []
-for _ in range(int(sys.argv[3])):
-    m = simulate(tree, SimConfig(scenario="random", duration_s=float(sys.argv[2]), seed=1), ControlConfig()).metrics
-    out.append((m["tick_us"]["median"], m["tick_us"]["p99"], m["penetration_mm"]["max"]))
+loops = {"Python loop": {}}
+if "python_loop" in {f.name for f in dataclasses.fields(SimConfig)}:
+    loops = {"Python loop": {"python_loop": True}, "compiled loop": {"python_loop": False}}
+out = {}
+for label, kw in loops.items():
+    simulate(tree, SimConfig(scenario="random", duration_s=0.2, seed=1, **kw), ControlConfig())
+    config = SimConfig(scenario="random", duration_s=float(sys.argv[2]), seed=1, **kw)
+    m = simulate(tree, config, ControlConfig()).metrics
+    out[label] = (m["tick_us"]["median"], m["tick_us"]["p99"], m["penetration_mm"]["max"])
 print(json.dumps(out))
 """
 
 
 def against_commit(commit: str, mesh: Path, duration: float, rounds: int = 3) -> dict:
-    """This tree's and ``commit``'s tick on ``mesh``, in alternating subprocesses; best medians."""
+    """This tree's and ``commit``'s tick on ``mesh``, in alternating subprocesses: per tree
+    and loop, each round's (median, p99, max penetration)."""
     import json
     import subprocess
     import tempfile
 
     root = Path(__file__).resolve().parents[1]
-    results: dict = {"this tree": [], commit: []}
+    results: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         old = Path(tmp) / "old"
         subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(old), commit], check=True,
@@ -176,14 +182,15 @@ def against_commit(commit: str, mesh: Path, duration: float, rounds: int = 3) ->
             for _ in range(rounds):
                 for label, tree_root in (("this tree", root), (commit, old)):
                     proc = subprocess.run(
-                        [sys.executable, "-c", DRIVER, str(mesh), str(duration), "1"],
+                        [sys.executable, "-c", DRIVER, str(mesh), str(duration)],
                         cwd=tree_root,
                         env={**__import__("os").environ, "PYTHONPATH": str(tree_root)},
                         capture_output=True,
                         text=True,
                         check=True,
                     )
-                    results[label].extend(json.loads(proc.stdout.strip().splitlines()[-1]))
+                    for loop, row in json.loads(proc.stdout.strip().splitlines()[-1]).items():
+                        results.setdefault(f"{label}, {loop}", []).append(row)
         finally:
             subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(old)], capture_output=True)
     return results
@@ -272,15 +279,17 @@ def main() -> None:
 
         res = against_commit(args.against, mesh, args.duration)
         print(f"tip-only tick, random scenario at 1 kHz, {len(load_mesh(mesh).faces)} faces ({mesh.name})")
-        print(f"{'tree':>12s} {'best median us':>15s} {'medians us':>28s} {'p99 us':>22s} {'max pen mm':>11s}")
+        print(f"{'tree, loop':>26s} {'best median us':>15s} {'medians us':>22s} {'p99 us':>16s} {'max pen mm':>11s}")
         for label, runs in res.items():
             meds = ", ".join(f"{r[0]:.1f}" for r in runs)
             p99s = ", ".join(f"{r[1]:.0f}" for r in runs)
             print(
-                f"{label:>12s} {min(r[0] for r in runs):15.1f} {meds:>28s} {p99s:>22s} {max(r[2] for r in runs):11.5f}"
+                f"{label:>26s} {min(r[0] for r in runs):15.1f} {meds:>22s} {p99s:>16s} {max(r[2] for r in runs):11.5f}"
             )
-        new, old = (min(r[0] for r in res[k]) for k in ("this tree", args.against))
-        print(f"  median ratio this tree / {args.against}: {new / old:.2f} (target <= 0.5)")
+        old = min(r[0] for r in res[f"{args.against}, Python loop"])
+        for loop in ("Python loop", "compiled loop"):
+            new = min(r[0] for r in res[f"this tree, {loop}"])
+            print(f"  median ratio this tree ({loop}) / {args.against}: {new / old:.2f} (target <= 0.5)")
         return
     if args.temporal_bone:
         tb = temporal_bone(args.duration)

@@ -455,6 +455,7 @@ class Twin:
 
     def __init__(self, reference: FixtureController, other: FixtureController):
         self.reference, self.other, self.config = reference, other, reference.config
+        self.fixture_names = reference.fixture_names
         self.worst, self.ticks, self.max_rows, self.stops = 0.0, 0, 0, 0
 
     def desired_from_wrench(self, wrench):
@@ -508,7 +509,7 @@ def test_controller_gives_daqps_dq_along_a_trajectory(mesh, scenario, seed, cont
     reference.solver = ActiveSetSolver(5, primal_tol=1e-10)  # see test_daqp_at_its_default_tolerance_can_miss_...
     twin = Twin(reference, controller("numba"))
     assert twin.other.solver.name == "numba"
-    drive(twin, place, plan, config, lambda i, tip, res: None)
+    drive(twin, place, plan, config)
     assert twin.ticks == int(round(duration * control.rate_hz)) and twin.stops == 0
     assert twin.max_rows > 5  # fixture rows beside the 5 joint-limit rows
     assert twin.worst <= TOL, twin.worst

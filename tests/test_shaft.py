@@ -121,7 +121,7 @@ def test_with_the_orientation_locked_translation_keeps_the_shaft_clear():
     scenario.segments[0].force_n = 4.0 * scenario.segments[0].force_n
     place = Placement.at_start(scenario, config, MarkI().geometry)
     fixtures = [MeshFixture(tree, place.T_mesh_from_robot, 1.0), LockedOrientation()]
-    trace = drive(FixtureController(place.model, fixtures, control), place, scenario, config, lambda *a: None)
+    trace = drive(FixtureController(place.model, fixtures, control), place, scenario, config)
     np.testing.assert_allclose(trace.q[:, 3:], 0.0, atol=1e-9)
     clearance = open3d_shaft_clearance(tree.mesh.vertices, tree.mesh.faces, trace.tip_mm, trace.shaft_end_mm, 1.5)
     assert clearance.min() >= -TOLERANCE_MM

@@ -513,6 +513,38 @@ class CompiledController(FixtureController):
             np.zeros(len(f.buffers.upper_out), np.int64),
         )
 
+    def bundles(self) -> tuple:
+        """``(robot, params, mesh, memory, workspace)``: :func:`tick_kernel`'s arguments
+        after the tick's own, for a compiled caller (:mod:`ctfix.sim.loop`)."""
+        return self._robot, self._params, self._mesh, self._memory, self._qp
+
+    def grow_buffers(self, rows: int) -> None:
+        """Room for twice ``rows`` fixture rows (a compiled caller's tick asked for ``rows``)."""
+        self.fixtures[0]._grow(2 * rows)
+        self._bind()
+        self._entry = None
+
+    def replay(self, fixture_mode: np.ndarray, engaged: np.ndarray, counted: np.ndarray) -> None:
+        """Bring the switch logs and tick count up to date over ticks a compiled caller ran.
+
+        Parameters
+        ----------
+        fixture_mode : numpy.ndarray
+            (ticks,) true where the tick was in fixture mode.
+        engaged : numpy.ndarray
+            (ticks, F) bool, per fixture.
+        counted : numpy.ndarray
+            (ticks,) bool: false where the model's kinematics failed (:meth:`tick` counts
+            no such tick).
+        """
+        for i in np.flatnonzero(counted):
+            mode = FIXTURE if fixture_mode[i] else FREE
+            if mode != self.mode:
+                self.switches.append(Switch(self.ticks, self.ticks * self.config.dt, self.mode, mode))
+                self.mode = mode
+            self._log_fixture_switches(engaged[i])
+            self.ticks += 1
+
     def tick(self, q: np.ndarray, dx_desired: np.ndarray, tip_measured: np.ndarray | None = None) -> TickResult:
         t0 = time.perf_counter()
         q = np.ascontiguousarray(q, dtype=np.float64)
@@ -535,9 +567,7 @@ class CompiledController(FixtureController):
             code, rows, engaged, recovering, clearance, cap, stop, status = self._call(args)
             if code >= 0:
                 break
-            self.fixtures[0]._grow(-2 * code)
-            self._bind()
-            self._entry = None
+            self.grow_buffers(-code)
         if code == KINEMATICS_FAILED:
             return self._stop(t0, "kinematics failed: delta stage configuration outside the workspace", 0)
         mode = FIXTURE if engaged else FREE

@@ -3,19 +3,19 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from ctfix.covtree import CovarianceTree
 from ctfix.mesh import apply_transform
-from ctfix.runtime.control import FIXTURE, ControlConfig, FixtureController, TickResult
+from ctfix.runtime.control import FIXTURE, ControlConfig, FixtureController
 from ctfix.runtime.robot.base import Robot
 from ctfix.runtime.robot.markI import MarkI, MarkIGeometry
 from ctfix.runtime.tick import make_controller
 from ctfix.runtime.virtual_fixtures import InsertionAxis, MeshFixture, Plane
 from ctfix.runtime.virtual_fixtures.mesh import segment_clearance_mm
+from ctfix.sim import loop
 from ctfix.sim.scenarios import Scenario, make_scenario
 
 
@@ -44,6 +44,9 @@ class SimConfig:
         starts on (default: the first).
     start_depth_mm : float
         ``forbidden``: how far past the margin the tool starts.
+    python_loop : bool
+        Run the loop in Python, one ``controller.tick`` call per tick, where it would run
+        compiled (:mod:`ctfix.sim.loop`); ``tick_us`` then also counts each call's Python.
     """
 
     scenario: str = "random"
@@ -55,6 +58,7 @@ class SimConfig:
     travel_box_mm: float = 1.0
     start_fixture: str | None = None
     start_depth_mm: float = 1.0
+    python_loop: bool = False
 
 
 @dataclass
@@ -129,6 +133,7 @@ class Trace:
     fail: np.ndarray
     lateral: np.ndarray
     shaft_end_mm: np.ndarray
+    engaged: np.ndarray  # (ticks, fixtures) bool
 
 
 @dataclass
@@ -186,10 +191,13 @@ def drive(
     place: Placement,
     scenario: Scenario,
     config: SimConfig,
-    measure: Callable[[int, np.ndarray, TickResult], None],
     axis: InsertionAxis | None = None,
 ) -> Trace:
     """The simulation loop: the hand pulls the tip along the scenario, the controller answers.
+
+    A compiled controller on the Mark I runs the whole loop compiled
+    (:mod:`ctfix.sim.loop`) unless ``config.python_loop``; any other runs it here, one
+    ``controller.tick`` per tick.
 
     Parameters
     ----------
@@ -197,9 +205,6 @@ def drive(
     place : Placement
     scenario : Scenario
     config : SimConfig
-    measure : callable
-        ``measure(i, tip_mesh, result)`` after tick ``i`` moved the real tip to
-        ``tip_mesh`` (mesh frame): records the distances the caller reports.
     axis : InsertionAxis, optional
         Records the tip's lateral error from it.
 
@@ -210,20 +215,28 @@ def drive(
     control = controller.config
     dt = control.dt
     n = int(round(config.duration_s / dt))
-    out = {k: np.zeros(n) for k in ("t", "mode", "rows", "tick_us", "fail", "lateral")}
+    t = np.arange(n) * dt + dt
+    if not config.python_loop and axis is None and loop.applies(controller, place):
+        log = loop.run(controller, place, scenario, n, config.tracked)
+        return Trace(
+            t, log.q, log.tip, log.mode.astype(float), log.rows.astype(float), log.tick_ns / 1e3,
+            log.fail.astype(float), np.zeros(n), log.shaft_end, log.engaged,
+        )  # fmt: skip
+    out = {k: np.zeros(n) for k in ("mode", "rows", "tick_us", "fail", "lateral")}
     q_log, tip_log, shaft_log = np.zeros((n, len(place.q0))), np.zeros((n, 3)), np.zeros((n, 3))
+    engaged = np.zeros((n, len(controller.fixture_names)), bool)
     shaft_mm = control.shaft_length_mm
     real, q = place.real, place.q0
     seg, seg_start = 0, 0.0
     for i in range(n):
-        t = i * dt
-        while seg < len(scenario.segments) - 1 and t >= scenario.segments[seg].t_end:
+        t_i = i * dt
+        while seg < len(scenario.segments) - 1 and t_i >= scenario.segments[seg].t_end:
             seg_start = scenario.segments[seg].t_end
             seg += 1
         segment = scenario.segments[seg]
         tip_true = real.tip(q)
         tip_mesh = place.to_mesh(tip_true)
-        pull = segment.target_at(t, seg_start) - tip_mesh
+        pull = segment.target_at(t_i, seg_start) - tip_mesh
         dist = np.linalg.norm(pull)
         speed = segment.speed * min(1.0, dist / 2.0)  # the hand eases off near its goal
         force = np.zeros(6)
@@ -238,19 +251,18 @@ def drive(
         )
         q = np.clip(q + res.dq, real.q_min, real.q_max)
         tip_true = real.tip(q)
-        tip_mesh = place.to_mesh(tip_true)
-        out["t"][i] = t + dt
-        measure(i, tip_mesh, res)
         out["mode"][i] = 1 if res.mode == FIXTURE else 0
         out["rows"][i] = res.rows
         out["tick_us"][i] = res.elapsed_s * 1e6
         out["fail"][i] = res.fail_safe
+        if res.engaged is not None:
+            engaged[i] = res.engaged
         if axis is not None:
             out["lateral"][i] = np.linalg.norm(axis.lateral_error(tip_true))
-        q_log[i], tip_log[i] = q, tip_mesh
-        shaft_log[i] = place.to_mesh(tip_true - shaft_mm * real.tool_axis(q)) if shaft_mm > 0.0 else tip_mesh
+        q_log[i], tip_log[i] = q, place.to_mesh(tip_true)
+        shaft_log[i] = place.to_mesh(tip_true - shaft_mm * real.tool_axis(q)) if shaft_mm > 0.0 else tip_log[i]
     return Trace(
-        out["t"], q_log, tip_log, out["mode"], out["rows"], out["tick_us"], out["fail"], out["lateral"], shaft_log
+        t, q_log, tip_log, out["mode"], out["rows"], out["tick_us"], out["fail"], out["lateral"], shaft_log, engaged
     )
 
 
@@ -350,15 +362,12 @@ def simulate(
         )
     controller = make_controller(model, fixtures, control)
     n = int(round(config.duration_s / control.dt))
-    sd, sd_true = np.zeros(n), np.zeros(n)
     E = np.eye(4) if T_true_from_registered is None else np.asarray(T_true_from_registered, float)
-
-    def measure(i: int, tip_mesh: np.ndarray, res: TickResult) -> None:
-        sd[i] = tree.closest_point(tip_mesh).signed_distance
-        if T_true_from_registered is not None:
-            sd_true[i] = tree.closest_point(apply_transform(E, tip_mesh)).signed_distance
-
-    trace = drive(controller, place, scenario, config, measure, axis)
+    trace = drive(controller, place, scenario, config, axis)
+    sd = tree.closest_points(trace.tip_mm)["signed_distance"]
+    sd_true = np.zeros(n)
+    if T_true_from_registered is not None:
+        sd_true = tree.closest_points(apply_transform(E, trace.tip_mm))["signed_distance"]
     r = control.tool_radius_mm
     shaft = None
     if control.shaft_length_mm > 0.0:

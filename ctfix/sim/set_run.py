@@ -7,7 +7,7 @@ from dataclasses import asdict
 import numpy as np
 
 from ctfix.mesh import apply_transform
-from ctfix.runtime.control import ControlConfig, TickResult
+from ctfix.runtime.control import ControlConfig
 from ctfix.runtime.robot.base import Robot
 from ctfix.runtime.robot.markI import MarkIGeometry
 from ctfix.runtime.tick import make_controller
@@ -115,15 +115,8 @@ def simulate_set(
         place.model, [fixture_set.mesh_fixtures(place.T_mesh_from_robot, config.travel_box_mm)], control
     )
     n = int(round(config.duration_s / control.dt))
-    clearance = np.zeros((n, len(fixture_set)))
-    engaged = np.zeros((n, len(fixture_set)), bool)
-
-    def measure(i: int, tip_mesh: np.ndarray, res: TickResult) -> None:
-        clearance[i] = fixture_set.clearances_mm(tip_mesh)
-        if res.engaged is not None:
-            engaged[i] = res.engaged
-
-    trace = drive(controller, place, scenario, config, measure)
+    trace = drive(controller, place, scenario, config)
+    clearance, engaged = fixture_set.clearances_mm(trace.tip_mm).reshape(n, len(fixture_set)), trace.engaged
     start_tip = place.to_mesh(place.real.tip(place.q0))
     speed = np.linalg.norm(np.diff(np.vstack([start_tip, trace.tip_mm]), axis=0), axis=1) / control.dt
     # The controller caps a tick's speed by the clearance it sees at the tick's start.
