@@ -179,3 +179,41 @@ def test_an_arm_ticks_the_same(ball_tree, name, scenario):
     assert isinstance(make_controller(robot, [MeshFixture(ball_tree, np.eye(4))], control), CompiledController)
     worst, seen = lockstep(lambda T: MeshFixture(ball_tree, T), sc, control, 2000, robot=robot)
     assert worst <= AGREE and "fixture" in seen
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_tick_into_writes_what_tick_returns_into_the_same_arrays(scene_set, compiled):
+    """serve's request path (tick_into): every field of tick()'s result, stops included,
+    written into one result buffer whose arrays are never replaced."""
+    fs = scene_set
+    control = fs.control_config(ControlConfig())
+    sc = make_set_scenario(fs, 2.0, np.random.default_rng(5), tool=control.tool)
+    place = Placement.at_start(sc, SimConfig(), MarkIGeometry())
+    kind = CompiledController if compiled else FixtureController
+    cfg = control if compiled else replace(control, solver="numba")
+    a, b = (kind(place.model, [fs.mesh_fixtures(place.T_mesh_from_robot)], cfg) for _ in range(2))
+    out = b.result_buffer()
+    arrays = [id(x) for x in (out.dq, out.clearances_mm, out.engaged, out.shaft_clearances_mm)]
+    q, seen = place.q0.copy(), set()
+    for i in range(700):
+        if i in (150, 420):
+            q = q + np.array([3.0, -2.0, 1.0, 0.0, 0.0])  # a jump: a stop
+        dx = a.desired_from_wrench(hand_force(sc, place, control, q, i))
+        ra, rb = a.tick(q, dx), b.tick_into(q, dx, out)
+        assert rb is out
+        for name in ("mode", "rows", "status", "fail_safe", "recovering", "clearance_mm", "nearest_fixture"):
+            assert getattr(ra, name) == getattr(rb, name), (i, name)
+        assert ra.speed_cap_mm_s == rb.speed_cap_mm_s
+        np.testing.assert_array_equal(ra.dq, rb.dq)
+        np.testing.assert_array_equal(ra.clearances_mm, rb.clearances_mm)
+        np.testing.assert_array_equal(ra.engaged, rb.engaged)
+        if ra.shaft_clearances_mm is None:
+            assert np.isinf(rb.shaft_clearances_mm).all()
+        else:
+            np.testing.assert_array_equal(ra.shaft_clearances_mm, rb.shaft_clearances_mm)
+        assert ra.manipulability == rb.manipulability or (np.isnan(ra.manipulability) and np.isnan(rb.manipulability))
+        seen.add("stop" if ra.fail_safe else ra.mode)
+        q = np.clip(q + ra.dq, place.real.q_min, place.real.q_max)
+    assert seen >= {"stop", "fixture"}
+    assert arrays == [id(x) for x in (out.dq, out.clearances_mm, out.engaged, out.shaft_clearances_mm)]
+    assert a.switches == b.switches and a.fixture_switches == b.fixture_switches

@@ -256,6 +256,14 @@ class TickResult:
     manipulability: float = math.nan
 
 
+def _copy_or_fill(out: np.ndarray | None, value: np.ndarray | None, fill) -> None:
+    if out is not None:
+        if value is None:
+            out.fill(fill)
+        else:
+            np.copyto(out, value)
+
+
 @njit(cache=True)
 def manipulability(Jp: np.ndarray) -> float:
     """``sqrt(det(J_p J_p'))`` of a (3, N) linear Jacobian (Yoshikawa's measure), 0 at a singularity."""
@@ -351,6 +359,49 @@ class FixtureController:
         # The last tick's tip and shaft end (robot frame) and how far each could move (mm).
         self._last_points: np.ndarray | None = None
         self._last_reach = np.zeros(2)
+
+    def result_buffer(self) -> TickResult:
+        """A :class:`TickResult` whose arrays :meth:`tick_into` overwrites each tick."""
+        F = len(self.fixture_names)
+        return TickResult(
+            np.zeros(self.n_joints),
+            self.mode,
+            0,
+            "no tick yet",
+            True,
+            0.0,
+            clearances_mm=np.full(F, np.inf),
+            engaged=np.zeros(F, bool),
+            shaft_clearances_mm=np.full(F, np.inf) if self.config.shaft_length_mm > 0.0 else None,
+        )
+
+    def tick_into(self, q: np.ndarray, dx_desired: np.ndarray, out: TickResult) -> TickResult:
+        """:meth:`tick` (no tracked tip), its result written into ``out``.
+
+        ``out`` comes from :meth:`result_buffer`: its arrays are overwritten, never
+        replaced. Where :meth:`tick` gives no clearances or engagement (a stop before the
+        fixtures ran), ``out`` holds ``inf`` and False. Here the result is computed by
+        :meth:`tick` and copied; :class:`~ctfix.runtime.tick.CompiledController` writes it
+        in place, allocating no array.
+
+        Returns
+        -------
+        TickResult
+            ``out``.
+        """
+        res = self.tick(q, dx_desired)
+        np.copyto(out.dq, res.dq)
+        _copy_or_fill(out.clearances_mm, res.clearances_mm, np.inf)
+        _copy_or_fill(out.engaged, res.engaged, False)
+        _copy_or_fill(out.shaft_clearances_mm, res.shaft_clearances_mm, np.inf)
+        out.mode, out.rows, out.status, out.fail_safe = res.mode, res.rows, res.status, res.fail_safe
+        out.elapsed_s, out.recovering, out.clearance_mm = res.elapsed_s, res.recovering, res.clearance_mm
+        out.nearest_fixture, out.speed_cap_mm_s, out.manipulability = (
+            res.nearest_fixture,
+            res.speed_cap_mm_s,
+            res.manipulability,
+        )
+        return out
 
     def desired_from_wrench(self, wrench: np.ndarray) -> np.ndarray:
         """Admittance: (6,) force N and torque N mm to a (6,) tool displacement this tick."""

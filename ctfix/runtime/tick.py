@@ -545,8 +545,9 @@ class CompiledController(FixtureController):
             self._log_fixture_switches(engaged[i])
             self.ticks += 1
 
-    def tick(self, q: np.ndarray, dx_desired: np.ndarray, tip_measured: np.ndarray | None = None) -> TickResult:
-        t0 = time.perf_counter()
+    def _step(self, q, dx_desired, tip_measured) -> tuple:
+        """The compiled tick and the switch logs: the kernel's outputs, and the reason for a
+        stop before the fixtures ran (else None)."""
         q = np.ascontiguousarray(q, dtype=np.float64)
         dx = np.ascontiguousarray(dx_desired, dtype=np.float64)
         N = self.n_joints
@@ -560,7 +561,7 @@ class CompiledController(FixtureController):
                 # C-contiguous float64, the layout the cached entry point was compiled for.
                 kin = Kinematics(*(np.ascontiguousarray(a, dtype=np.float64) for a in self.robot.kinematics(q)))
             except (ValueError, np.linalg.LinAlgError) as exc:
-                return self._stop(t0, f"kinematics failed: {exc}", 0)
+                return KINEMATICS_FAILED, 0, False, np.inf, np.inf, -1, 0, f"kinematics failed: {exc}"
         mem = self._memory
         while True:
             args = (q, dx, tip, measured, kin, self._robot, self._params, self._mesh, mem, self._qp)
@@ -569,22 +570,31 @@ class CompiledController(FixtureController):
                 break
             self.grow_buffers(-code)
         if code == KINEMATICS_FAILED:
-            return self._stop(t0, "kinematics failed: delta stage configuration outside the workspace", 0)
+            why = "kinematics failed: delta stage configuration outside the workspace"
+            return code, 0, False, clearance, cap, -1, status, why
         mode = FIXTURE if engaged else FREE
         if mode != self.mode:
             self.switches.append(Switch(self.ticks, self.ticks * self.config.dt, self.mode, mode))
             self.mode = mode
-        clearances, engaged_each = mem.clearances.copy(), mem.engaged.copy()
-        self._log_fixture_switches(engaged_each)
+        self._log_fixture_switches(mem.engaged)
         self.ticks += 1
+        return code, rows, recovering, clearance, cap, stop, status, None
+
+    def tick(self, q: np.ndarray, dx_desired: np.ndarray, tip_measured: np.ndarray | None = None) -> TickResult:
+        t0 = time.perf_counter()
+        code, rows, recovering, clearance, cap, stop, status, early = self._step(q, dx_desired, tip_measured)
+        if early is not None:
+            return self._stop(t0, early, 0)
+        mem = self._memory
+        clearances, engaged_each = mem.clearances.copy(), mem.engaged.copy()
         nearest = int(clearances.argmin()) if clearance < np.inf else -1
-        report = (clearance, nearest, clearances, engaged_each)
         if code != OK:
-            return self._stop(t0, self._reason(code, stop, status, clearances, rows), rows, *report)
+            reason = self._reason(code, stop, status, clearances, rows)
+            return self._stop(t0, reason, rows, clearance, nearest, clearances, engaged_each)
         shaft = mem.shaft_clearances.copy() if self.config.shaft_length_mm > 0.0 else None
         return TickResult(
             mem.dq.copy(),
-            mode,
+            self.mode,
             rows,
             qp.STATUS_TEXT.get(status, str(status)),
             False,
@@ -598,6 +608,42 @@ class CompiledController(FixtureController):
             shaft,
             float(mem.info[3]),
         )
+
+    def tick_into(self, q: np.ndarray, dx_desired: np.ndarray, out: TickResult) -> TickResult:
+        """:meth:`tick` written into ``out`` (from :meth:`result_buffer`) without allocating an array."""
+        t0 = time.perf_counter()
+        code, rows, recovering, clearance, cap, stop, status, early = self._step(q, dx_desired, None)
+        mem = self._memory
+        out.mode, out.rows, out.recovering, out.speed_cap_mm_s = self.mode, rows, recovering, np.inf
+        if early is not None:
+            out.dq.fill(0.0)
+            out.clearances_mm.fill(np.inf)
+            out.engaged.fill(False)
+            if out.shaft_clearances_mm is not None:
+                out.shaft_clearances_mm.fill(np.inf)
+            out.status, out.fail_safe, out.clearance_mm, out.nearest_fixture = early, True, np.inf, -1
+            out.recovering, out.manipulability = False, math.nan
+            out.elapsed_s = time.perf_counter() - t0
+            return out
+        np.copyto(out.clearances_mm, mem.clearances)
+        np.copyto(out.engaged, mem.engaged)
+        out.clearance_mm = clearance
+        out.nearest_fixture = int(mem.clearances.argmin()) if clearance < np.inf else -1
+        if code != OK:
+            out.dq.fill(0.0)
+            out.status = self._reason(code, stop, status, mem.clearances, rows)
+            out.fail_safe, out.recovering = True, False
+            out.manipulability = math.nan
+            if out.shaft_clearances_mm is not None:
+                out.shaft_clearances_mm.fill(np.inf)
+        else:
+            np.copyto(out.dq, mem.dq)
+            out.status, out.fail_safe, out.speed_cap_mm_s = qp.STATUS_TEXT.get(status, str(status)), False, cap
+            out.manipulability = float(mem.info[3])
+            if out.shaft_clearances_mm is not None:
+                np.copyto(out.shaft_clearances_mm, mem.shaft_clearances)
+        out.elapsed_s = time.perf_counter() - t0
+        return out
 
     def _call(self, args: tuple):
         # Numba's dispatcher types every argument on every call, and for named tuples of

@@ -444,7 +444,7 @@ class TickService:
         np.multiply(layout.wrench, self._gains, out=self._dx)
         np.multiply(self._dx, self._tick_dt_s, out=self._dx)
         q = layout.q
-        result = self.controller.tick(q, self._dx)
+        result = self.controller.tick_into(q, self._dx, self._result)
         if result.fail_safe:
             status = Status.FAIL_SAFE
             self.counts.fail_safe_stops += 1
@@ -485,6 +485,7 @@ class TickService:
         self._since_reset = 0
         config = self.config if self._dt_s == self.config.dt else replace(self.config, rate_hz=1.0 / self._dt_s)
         controller = make_controller(self.robot, self._fixtures, config)
+        self._result = controller.result_buffer()  # each tick is written into it
         self._tick_dt_s = config.dt
         self._gains[:3] = config.admittance_mm_s_per_n
         self._gains[3:] = config.admittance_rad_s_per_nmm
