@@ -95,7 +95,9 @@ def robot_rows(subdivisions, duration, robots=ROBOTS):
 
     The random scenario is built once in the mesh's frame; each robot's home tip is placed
     at its start (as ``ctfix simulate --robot`` places it). Each robot first runs 0.1 s on
-    a small mesh, so no run pays for loading its kernels.
+    a small mesh, so no run pays for loading its kernels. Every robot runs the Python
+    loop, as an arm must (its kinematics are Pinocchio's): the Mark I's compiled loop
+    would leave out the per-call Python the arms pay.
     """
     tree = CovarianceTree.build(bumpy_sphere(subdivisions))
     small = CovarianceTree.build(bumpy_sphere(3))
@@ -104,8 +106,9 @@ def robot_rows(subdivisions, duration, robots=ROBOTS):
     out = {}
     for name in robots:
         robot = None if name == "markI" else make_robot(name)
-        simulate(small, SimConfig(duration_s=0.1, seed=1), control, robot=robot)
-        m = simulate(tree, SimConfig(duration_s=duration, seed=1), control, scenario=scenario, robot=robot).metrics
+        simulate(small, SimConfig(duration_s=0.1, seed=1, python_loop=True), control, robot=robot)
+        config = SimConfig(duration_s=duration, seed=1, python_loop=True)
+        m = simulate(tree, config, control, scenario=scenario, robot=robot).metrics
         out[name] = m
     return tree.topology.n_faces, out
 
@@ -255,7 +258,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.robots:
         faces, runs = robot_rows(8, args.duration)
-        print(f"burr + 60 mm shaft, {faces} faces, random scenario, {args.duration:g} s at 1 kHz, compiled tick")
+        print(f"burr + 60 mm shaft, {faces} faces, random pushes, {args.duration:g} s at 1 kHz, Python loop")
         print(
             f"{'robot':>6s} {'joints':>6s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s} "
             f"{'max pen mm':>11s}"

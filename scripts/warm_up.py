@@ -1,4 +1,4 @@
-"""Fill numba's cache: run both bundled pipelines once on a tiny phantom CT, and one arm's tick.
+"""Fill numba's cache: run both bundled pipelines once on a tiny phantom CT, and single ticks.
 
 numba compiles a kernel the first time it is called with given argument types and keeps
 the machine code in ``__pycache__`` (``cache=True``); a first ``make demo`` spent over a
@@ -43,14 +43,15 @@ def main() -> int:
         for name, extra in (("default", {}), ("mastoidectomy", {"segmentation": segmentation})):
             pipeline = load_pipeline(ROOT / "pipelines" / f"{name}.toml", OVERRIDES)
             run_pipeline(pipeline, ct, folder / name, **extra)
-        _arm_tick()
+        _single_ticks()
     print(f"warm-up: numba kernels compiled and cached in {time.perf_counter() - t0:.0f} s")
     return 0
 
 
-def _arm_tick() -> None:
-    """The compiled tick with an arm's kinematics passed in (the Panda, 7 joints), which
-    the pipelines (Mark I) do not compile."""
+def _single_ticks() -> None:
+    """The compiled tick called from Python: with an arm's kinematics passed in (the
+    Panda, 7 joints) and on the Mark I (``serve``'s call), which the pipelines, whose
+    simulation loop is compiled whole, do not compile."""
     import numpy as np
     import trimesh
 
@@ -63,10 +64,10 @@ def _arm_tick() -> None:
 
     ball = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
     tree = CovarianceTree.build(Mesh(np.asarray(ball.vertices, float), np.asarray(ball.faces)))
-    robot = make_robot("panda")
-    for shaft in (0.0, 40.0):
-        control = ControlConfig(tool_radius_mm=1.0, shaft_length_mm=shaft, shaft_radius_mm=1.0)
-        make_controller(robot, [MeshFixture(tree, np.eye(4))], control).tick(robot.home(), np.zeros(6))
+    for robot in (make_robot("panda"), make_robot("markI")):
+        for shaft in (0.0, 40.0):
+            control = ControlConfig(tool_radius_mm=1.0, shaft_length_mm=shaft, shaft_radius_mm=1.0)
+            make_controller(robot, [MeshFixture(tree, np.eye(4))], control).tick(robot.home(), np.zeros(6))
 
 
 if __name__ == "__main__":

@@ -126,6 +126,8 @@ class TickMemory(NamedTuple):
     lower_qp: np.ndarray
     upper_qp: np.ndarray
     info: np.ndarray  # (4,) float: a jump's distance, the reach it exceeded, which point; the manipulability
+    far: np.ndarray  # (3, N): the shaft's far end's linear Jacobian
+    unbounded: np.ndarray  # (2, N): -inf and inf, the QP's variable bounds
 
 
 @njit(cache=True)
@@ -213,7 +215,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, kin, robot, p, mesh, mem, ws)
     has_shaft = p.shaft_length > 0.0
     end = tip - p.shaft_length * axis
     shaft_joint_reach = 0.0
-    far = np.empty((3, J.shape[1]))
+    far = mem.far
     if has_shaft:
         for j in range(J.shape[1]):
             wx, wy, wz = J[3, j], J[4, j], J[5, j]
@@ -353,8 +355,7 @@ def tick_kernel(q, dx, tip_measured, use_measured, kin, robot, p, mesh, mem, ws)
         PtP = P.T @ P
         target = (p.null_gain * dt) * (robot.q_home - q)
         H, f = H + 2.0 * p.null_weight * PtP, f - 2.0 * p.null_weight * (PtP @ target)
-    lo = np.full(N, -qp.INF)
-    hi = np.full(N, qp.INF)
+    lo, hi = mem.unbounded[0], mem.unbounded[1]
     status, _ = qp.solve_qp_kernel(ws, H, f, A[:rows], lower[:rows], upper[:rows], lo, hi, qp.MAX_ITER, False)
     # Each round adds the held-back rows the solution violates (at least one), until none is.
     while status == qp.OPTIMAL and n_pending > 0:
@@ -493,6 +494,8 @@ class CompiledController(FixtureController):
             np.zeros(c.max_rows),
             np.zeros(c.max_rows),
             np.zeros(4),
+            np.zeros((3, N)),
+            np.stack([np.full(N, -qp.INF), np.full(N, qp.INF)]),
         )
         self._qp = qp.make_workspace(N, c.max_rows)
         self._no_tip = np.zeros(3)
