@@ -217,3 +217,23 @@ def test_tick_into_writes_what_tick_returns_into_the_same_arrays(scene_set, comp
     assert seen >= {"stop", "fixture"}
     assert arrays == [id(x) for x in (out.dq, out.clearances_mm, out.engaged, out.shaft_clearances_mm)]
     assert a.switches == b.switches and a.fixture_switches == b.fixture_switches
+
+
+def test_a_bounded_switch_log_keeps_the_newest_switches(scene_set):
+    """serve's controllers (switch_log): the newest entries of both logs, as the unbounded log ends."""
+    fs = scene_set
+    control = fs.control_config(ControlConfig())
+    sc = make_set_scenario(fs, 2.0, np.random.default_rng(9), tool=control.tool)
+    place = Placement.at_start(sc, SimConfig(), MarkIGeometry())
+    full, bounded = (
+        make_controller(place.model, [fs.mesh_fixtures(place.T_mesh_from_robot)], control, log) for log in (None, 2)
+    )
+    q = place.q0.copy()
+    for i in range(1500):
+        dx = full.desired_from_wrench(hand_force(sc, place, control, q, i))
+        res = full.tick(q, dx)
+        bounded.tick(q, dx)
+        q = np.clip(q + res.dq, place.real.q_min, place.real.q_max)
+    assert len(full.switches) > 2 and len(full.fixture_switches) > 2
+    assert list(bounded.switches) == full.switches[-2:]
+    assert list(bounded.fixture_switches) == full.fixture_switches[-2:]

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -312,14 +313,17 @@ class FixtureController:
         counts as one fixture per region in :attr:`fixture_names`, clearances and the
         switch log.
     config : ControlConfig
+    switch_log : int, optional
+        Keep only the newest this many entries of each switch log (a long-running
+        server); default: all.
 
     Attributes
     ----------
     fixture_names : list of str
         One name per fixture region, in the order of ``TickResult.clearances_mm``.
-    switches : list of Switch
-        Changes between free motion and fixture mode.
-    fixture_switches : list of FixtureSwitch
+    switches : list or collections.deque of Switch
+        Changes between free motion and fixture mode (a deque of at most ``switch_log``).
+    fixture_switches : list or collections.deque of FixtureSwitch
         Changes of each region between free and engaged.
 
     Raises
@@ -328,7 +332,7 @@ class FixtureController:
         A robot with more than :data:`MAX_JOINTS` joints, or Mark I damping of the wrong length.
     """
 
-    def __init__(self, robot, fixtures: list, config: ControlConfig = ControlConfig()):
+    def __init__(self, robot, fixtures: list, config: ControlConfig = ControlConfig(), switch_log: int | None = None):
         n = int(robot.n_joints)
         if not 1 <= n <= MAX_JOINTS:
             raise ValueError(f"the controller drives 1 to {MAX_JOINTS} joints, not {n} ({robot.name})")
@@ -348,8 +352,8 @@ class FixtureController:
         # The posture term of a redundant arm (module notes): its home, or None.
         self._q_home = robot.home() if n > 6 and config.null_space_weight > 0.0 else None
         self.mode = FREE
-        self.switches: list[Switch] = []
-        self.fixture_switches: list[FixtureSwitch] = []
+        self.switches: list[Switch] | deque = [] if switch_log is None else deque(maxlen=switch_log)
+        self.fixture_switches: list[FixtureSwitch] | deque = [] if switch_log is None else deque(maxlen=switch_log)
         self.ticks = 0
         for f in self.fixtures:
             if not isinstance(f, VirtualFixture):

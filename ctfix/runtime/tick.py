@@ -441,10 +441,10 @@ class CompiledController(FixtureController):
         When :func:`compilable` is false.
     """
 
-    def __init__(self, robot, fixtures: list, config: ControlConfig = ControlConfig()):
+    def __init__(self, robot, fixtures: list, config: ControlConfig = ControlConfig(), switch_log: int | None = None):
         if not compilable(robot, fixtures, config):
             raise ValueError("the compiled tick runs one mesh fixture set with the numba solver")
-        super().__init__(robot, fixtures, config)
+        super().__init__(robot, fixtures, config, switch_log)
         N = self.n_joints
         self._mark_i = type(robot) is MarkI
         if self._mark_i:
@@ -680,8 +680,11 @@ class CompiledController(FixtureController):
         return f"numba qp: {qp.STATUS_TEXT.get(status, str(status))}"
 
 
-def make_controller(robot, fixtures: list, config: ControlConfig = ControlConfig()) -> FixtureController:
-    """The compiled controller where it applies (:func:`compilable`), else the reference."""
+def make_controller(
+    robot, fixtures: list, config: ControlConfig = ControlConfig(), switch_log: int | None = None
+) -> FixtureController:
+    """The compiled controller where it applies (:func:`compilable`), else the reference
+    (``switch_log``: see :class:`~ctfix.runtime.control.FixtureController`)."""
     if compilable(robot, fixtures, config):
-        return CompiledController(robot, fixtures, config)
-    return FixtureController(robot, fixtures, config)
+        return CompiledController(robot, fixtures, config, switch_log)
+    return FixtureController(robot, fixtures, config, switch_log)

@@ -90,6 +90,8 @@ MAX_TORQUE_NMM = 1.0e5
 # one come back through OpenIGTLink's float32.
 UNCHANGED_TOLERANCE = 1e-4
 _LOGGED = 20  # bad requests and fail-safe stops logged one by one; after that every 1000th
+# The controller's switch logs keep their newest entries only: a server runs for hours.
+SWITCH_LOG = 1000
 # While the endpoint serves, another thread holding the GIL (the Slicer link packing a
 # frame, a registration being rebuilt) is asked to hand it over after this long, not
 # after CPython's default 5 ms: a reply waits at most about this for any other thread.
@@ -484,7 +486,7 @@ class TickService:
         """A controller with no history, for the current fixtures and dt."""
         self._since_reset = 0
         config = self.config if self._dt_s == self.config.dt else replace(self.config, rate_hz=1.0 / self._dt_s)
-        controller = make_controller(self.robot, self._fixtures, config)
+        controller = make_controller(self.robot, self._fixtures, config, SWITCH_LOG)
         self._result = controller.result_buffer()  # each tick is written into it
         self._tick_dt_s = config.dt
         self._gains[:3] = config.admittance_mm_s_per_n
