@@ -189,6 +189,23 @@ def test_keep_in_region_the_inflation_leaves_no_room(tmp_path):
         load_fixture_set(write_set(tmp_path, table, role="keep_in", radius=2.0, margin=1.0))
 
 
+def test_a_fallback_registration_that_leaves_no_keep_in_room_is_refused(tmp_path):
+    """serve, after a registration from Slicer (no covariance): the set is inflated for
+    fallback_tre_mm instead, and a keep-in region with room under the file's small
+    covariance but none under the fallback's larger inflation is refused, naming it."""
+    write_registration(tmp_path / "reg.json", translation_covariance(0.05))
+    fs = load_fixture_set(
+        write_set(tmp_path, SIMULTANEOUS_TABLE + "fallback_tre_mm = 0.9\n", role="keep_in", radius=2.0, margin=1.0)
+    )
+    assert fs.deepest_mm[0] is not None and not fs.registration.fallback_used
+    with pytest.raises(InputError, match="fixture ball: .*registration inflation up to .*too thin for the tool"):
+        fs.with_fallback_registration()
+    roomy = load_fixture_set(write_set(tmp_path, SIMULTANEOUS_TABLE + "fallback_tre_mm = 0.1\n", role="keep_in"))
+    fallback = roomy.with_fallback_registration()
+    assert fallback.registration.fallback_used and fallback.deepest_mm[0] is not None
+    assert fallback.deepest_mm[0][1] >= 1.0 + float(fallback.inflations_mm[0].max())  # room for the inflated tool
+
+
 # --- the runtime against the inflated margin, and the true clearance -------------------------
 
 
