@@ -321,6 +321,26 @@ def test_shaft_segments_on_a_larger_mesh(sphere):
         check_segment_features(tree, mesh, p, p + 60 * u / np.linalg.norm(u), rng.uniform(0.0, 6.0))
 
 
+def test_a_shaft_along_a_fine_sheet_finds_every_triangle_at_the_radius():
+    """The ball test in front of the exact one (segment._near_slots): a 60 mm shaft lying
+    along a wavy 0.25 mm sheet meets the boxes of thousands of triangles and the balls of
+    few; at heights putting the sheet just inside and just beyond the radius, every
+    triangle within it is still reported (brute force over all of them)."""
+    x, y = np.meshgrid(np.linspace(-35.0, 35.0, 281), np.linspace(-4.0, 4.0, 33))
+    z = 0.3 * np.sin(0.7 * x) * np.cos(1.3 * y)
+    vertices = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    i = np.arange(32)[:, None] * 281 + np.arange(280)[None, :]
+    quads = np.stack([i, i + 1, i + 282, i + 281], axis=-1).reshape(-1, 4)
+    mesh = Mesh(vertices, np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]))
+    tree = CovarianceTree.build(mesh)
+    radius = 1.3
+    for lift in (radius - 0.31, radius - 0.3, radius + 0.29, radius + 0.3 - 1e-12):
+        a, b = np.array([-30.0, 0.2, lift]), np.array([30.0, -0.1, lift])
+        found = check_segment_features(tree, mesh, a, b, radius)
+        _, _, d_tri = segment_triangle_distances(a, b, mesh.vertices, mesh.faces)
+        assert (len(found) > 0) == bool((d_tri <= radius).any())
+
+
 def test_overflowing_the_buffers_returns_everything(sphere):
     mesh, tree = sphere
     fresh = CovarianceTree.build(mesh)

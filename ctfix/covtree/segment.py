@@ -9,10 +9,12 @@ segment (``a == b``) gives the features within the radius of that point.
 
 Exact in float64: every candidate pair lies on the segment and on the triangle, and the
 closest pair is always among them (:func:`_run_pairs`). Triangles are tested a run at a
-time in SIMD loops, like the point query's: each end's closest point settles most
-triangles (the squared distance along the segment is convex), and only the rest are
-searched for a pair inside the segment. Where the closest points are not unique (the
-segment parallel to a face or an edge) one pair is reported.
+time in SIMD loops, like the point query's. A ball around each triangle first drops those
+surely beyond the radius (:func:`_near_slots`: a shaft lying along a surface meets the
+boxes of thousands of triangles and the balls of far fewer); of the rest, each end's closest point settles most
+(the squared distance along the segment is convex), and only the others are searched for
+a pair inside the segment. Where the closest points are not unique (the segment parallel
+to a face or an edge) one pair is reported.
 
 Rows of ``out_f`` (see :func:`segment_outputs`), columns:
 
@@ -128,9 +130,10 @@ def segment_outputs(capacity: int) -> tuple:
 @njit(cache=True)
 def segment_workspace():
     """Scratch for :func:`segment_features_kernel` (one run of triangles at a time): rows
-    for each end's point tests, the triangles' pairs, interior pairs of a span, of one.
+    for each end's point tests, the triangles' pairs, interior pairs of a span, of one,
+    the run's triangles that pass the ball test (:func:`_near_slots`) and their slots.
     Callable from numba code too."""
-    return np.empty((5, PAIR_ROWS * RUN))
+    return np.empty((7, PAIR_ROWS * RUN))
 
 
 @njit(cache=True, inline="always")
@@ -478,6 +481,40 @@ def _box_within(nodes_f, node, ax, ay, az, bx, by, bz, radius):
     return np.sqrt((cx - x) ** 2 + (cy - y) ** 2 + (cz - z) ** 2) + np.sqrt(half2) <= radius
 
 
+# Slack of the ball test (mm): it keeps every triangle its rounding could misjudge.
+BALL_SLACK_MM = 1e-9
+
+
+@njit(cache=True, error_model="numpy")
+def _near_slots(ax, ay, az, dx, dy, dz, reach, tri, s0, n, slots, flags):
+    """The slots of ``[s0, s0 + n)`` whose triangle's ball (centred at its centroid,
+    through its farthest vertex) comes within ``reach`` of segment ``a + u d``, in
+    order, into ``slots`` (``flags``: (RUN,) scratch); returns how many (a SIMD loop for
+    the balls' gaps, then a branch-free compaction).
+
+    The ball holds the triangle, so a triangle whose ball is beyond ``reach`` is too: a
+    shaft lying along a surface meets boxes of many triangles and the balls of few.
+    """
+    dd = dx * dx + dy * dy + dz * dz
+    inv = 1.0 / dd if dd > 0.0 else 0.0
+    for k in range(n):  # vectorised: no dependence between triangles
+        s = s0 + k
+        cx = (tri[0, s] + tri[3, s] + tri[6, s]) * (1.0 / 3.0)
+        cy = (tri[1, s] + tri[4, s] + tri[7, s]) * (1.0 / 3.0)
+        cz = (tri[2, s] + tri[5, s] + tri[8, s]) * (1.0 / 3.0)
+        e0 = (tri[0, s] - cx) ** 2 + (tri[1, s] - cy) ** 2 + (tri[2, s] - cz) ** 2
+        e1 = (tri[3, s] - cx) ** 2 + (tri[4, s] - cy) ** 2 + (tri[5, s] - cz) ** 2
+        e2 = (tri[6, s] - cx) ** 2 + (tri[7, s] - cy) ** 2 + (tri[8, s] - cz) ** 2
+        u = min(max(((cx - ax) * dx + (cy - ay) * dy + (cz - az) * dz) * inv, 0.0), 1.0)
+        ex, ey, ez = cx - (ax + u * dx), cy - (ay + u * dy), cz - (az + u * dz)
+        flags[k] = np.sqrt(ex * ex + ey * ey + ez * ez) - np.sqrt(max(e0, e1, e2))
+    m = 0
+    for k in range(n):  # the compaction, branch-free
+        slots[m] = s0 + k
+        m += flags[k] <= reach
+    return m
+
+
 @njit(cache=True, error_model="numpy")
 def _scan_segment_run(ax, ay, az, bx, by, bz, limit, start, end, tri, tri_feat, seen, scratch, out_f, out_i, count):
     """Record the features of the triangles in slots ``[start, end)`` (:func:`_run_pairs`
@@ -486,17 +523,29 @@ def _scan_segment_run(ax, ay, az, bx, by, bz, limit, start, end, tri, tri_feat, 
     As the point query's ``_scan_run``: a near triangle's row (both closest points,
     parameter, squared distance; feature, slot, region) is written at ``count``, which
     advances only when its feature is new, without a branch (it could not be predicted).
-    :func:`_finish_segment_rows` completes the rows.
+    :func:`_finish_segment_rows` completes the rows. Only the triangles whose ball comes
+    within the limit (:func:`_near_slots`) are tested exactly, gathered into a run of
+    their own, in slot order (so a feature is still reported from its first triangle).
     """
     cap = out_f.shape[0] - 1
     pair = scratch[2]
+    near_tri = scratch[5, : 9 * RUN].reshape((9, RUN))
+    slots, flags = scratch[6, :RUN].view(np.int64), scratch[6, RUN : 2 * RUN]
+    reach = np.sqrt(limit) + BALL_SLACK_MM
+    dx, dy, dz = bx - ax, by - ay, bz - az
     for s0 in range(start, end, RUN):
-        s1 = min(s0 + RUN, end)
-        _run_pairs(ax, ay, az, bx, by, bz, limit, tri, s0, s1, scratch)
-        for k in range(s1 - s0):
+        n = _near_slots(ax, ay, az, dx, dy, dz, reach, tri, s0, min(s0 + RUN, end) - s0, slots, flags)
+        if n == 0:
+            continue
+        for k in range(n):
+            s = slots[k]
+            for r in range(9):
+                near_tri[r, k] = tri[r, s]
+        _run_pairs(ax, ay, az, bx, by, bz, limit, near_tri, 0, n, scratch)
+        for k in range(n):
             d2 = pair[7 * RUN + k]
             near = (pair[9 * RUN + k] != DROPPED) & (d2 <= limit)
-            s = np.uint64(s0 + k)
+            s = np.uint64(slots[k])
             region = np.uint64(pair[8 * RUN + k])
             feature = np.uint64(tri_feat[s, region])
             was = seen[feature]
