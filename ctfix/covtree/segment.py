@@ -25,6 +25,9 @@ Rows of ``out_f`` (see :func:`segment_outputs`), columns:
        ``(s - c) / |s - c|``, or the feature's pseudonormal when ``s`` touches it
 7-9    closest point ``s`` on the segment, mm
 10     its parameter ``t`` in [0, 1]: ``s = a + t (b - a)``
+11-13  the feature's pseudonormal (gathered here, where its row is completed, so that
+       a caller's loop over the rows reads no scattered memory)
+14     free for the caller (the mesh fixture keeps the feature's margin inflation there)
 ====== ==========================================================================
 
 Rows of ``out_i``: global feature id, kind (``FEATURE_FACE``, ``FEATURE_EDGE``,
@@ -52,8 +55,8 @@ from ctfix.covtree.query import ON_SURFACE_MM, SCAN_SLOTS
 from ctfix.covtree.topology import DEGENERATE_AREA2
 
 # Columns of the kernel's float output rows (see the module notes).
-SEGMENT_COLUMNS = 11
-COL_POINT, COL_DISTANCE, COL_NORMAL, COL_SEGMENT_POINT, COL_T = 0, 3, 4, 7, 10
+SEGMENT_COLUMNS = 15
+COL_POINT, COL_DISTANCE, COL_NORMAL, COL_SEGMENT_POINT, COL_T, COL_PSEUDONORMAL, COL_FREE = 0, 3, 4, 7, 10, 11, 14
 # Rows of a run's pair scratch: both closest points, segment parameter, squared
 # distance, region and (for the triangles' pairs) their state.
 PAIR_ROWS = 10
@@ -568,10 +571,13 @@ def _finish_segment_rows(count, feat_normals, offsets, perm, seen, out_f, out_i)
         seen[feature] = False
         d = np.sqrt(out_f[row, 3])
         out_f[row, 3] = d
+        out_f[row, 11] = feat_normals[feature, 0]
+        out_f[row, 12] = feat_normals[feature, 1]
+        out_f[row, 13] = feat_normals[feature, 2]
         if region == REGION_FACE or d <= ON_SURFACE_MM:
-            out_f[row, 4] = feat_normals[feature, 0]
-            out_f[row, 5] = feat_normals[feature, 1]
-            out_f[row, 6] = feat_normals[feature, 2]
+            out_f[row, 4] = out_f[row, 11]
+            out_f[row, 5] = out_f[row, 12]
+            out_f[row, 6] = out_f[row, 13]
         else:
             inv = 1.0 / d
             out_f[row, 4] = (out_f[row, 7] - out_f[row, 0]) * inv
