@@ -111,7 +111,7 @@ def _jacobian_kernel(q, rail_xy, arm, wrist, tool):
     return J, ok
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def point_jacobian_kernel(J, axis, offset_mm, out):
     """Linear Jacobian of the tool point ``offset_mm`` behind the tip, into ``out``.
 
