@@ -11,10 +11,10 @@ Exact in float64: every candidate pair lies on the segment and on the triangle, 
 closest pair is always among them (:func:`_run_pairs`). Triangles are tested a run at a
 time in SIMD loops, like the point query's. A ball around each triangle first drops those
 surely beyond the radius (:func:`_near_slots`: a shaft lying along a surface meets the
-boxes of thousands of triangles and the balls of far fewer); of the rest, each end's closest point settles most
-(the squared distance along the segment is convex), and only the others are searched for
-a pair inside the segment. Where the closest points are not unique (the segment parallel
-to a face or an edge) one pair is reported.
+boxes of thousands of triangles and the balls of far fewer); of the rest, each end's
+closest point settles most (the squared distance along the segment is convex), and only
+the others are searched for a pair inside the segment. Where the closest points are not
+unique (the segment parallel to a face or an edge) one pair is reported.
 
 Rows of ``out_f`` (see :func:`segment_outputs`), columns:
 
@@ -56,7 +56,7 @@ from ctfix.covtree.topology import DEGENERATE_AREA2
 
 # Columns of the kernel's float output rows (see the module notes).
 SEGMENT_COLUMNS = 15
-COL_POINT, COL_DISTANCE, COL_NORMAL, COL_SEGMENT_POINT, COL_T, COL_PSEUDONORMAL, COL_FREE = 0, 3, 4, 7, 10, 11, 14
+COL_POINT, COL_DISTANCE, COL_NORMAL, COL_SEGMENT_POINT, COL_T, COL_FREE = 0, 3, 4, 7, 10, 14
 # Rows of a run's pair scratch: both closest points, segment parameter, squared
 # distance, region and (for the triangles' pairs) their state.
 PAIR_ROWS = 10
