@@ -295,6 +295,27 @@ def box_overlapping_pairs(vertices, faces) -> np.ndarray:
     return np.array(out, np.int64).reshape(-1, 2)
 
 
+def _golden_pair(p0, p1, q0, d2, iterations=90):
+    """The pair at the golden-section minimum over t in [0, 1] of the distance from
+    ``q0 + t d2`` to segment p0p1, row by row."""
+
+    def dist(t):
+        Q = q0 + t[:, None] * d2
+        P, _ = _closest_on_segments(Q, p0, p1)
+        return np.linalg.norm(P - Q, axis=1)
+
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    lo, hi = np.zeros(len(q0)), np.ones(len(q0))
+    for _ in range(iterations):
+        x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+        left = dist(x1) <= dist(x2)
+        lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
+    t = 0.5 * (lo + hi)
+    Q = q0 + t[:, None] * d2
+    P, s = _closest_on_segments(Q, p0, p1)
+    return P, Q, s, t
+
+
 def closest_segment_segment(p0, p1, q0, q1):
     """Closest points between segments p0p1 and q0q1, row by row ((K, 3) each).
 
@@ -302,7 +323,11 @@ def closest_segment_segment(p0, p1, q0, q1):
     pseudo-inverse (batched SVD), kept where both parameters lie in [0, 1], against the
     four ends projected onto the other segment. The minimum of the convex distance over
     the unit square is at the unconstrained pair or on the square's boundary, and each
-    boundary side is one end against the other segment.
+    boundary side is one end against the other segment. For nearly parallel segments
+    the least-squares pair loses digits as 1 / sin^2 of their angle (3e-9 mm measured
+    at 1e-8 mm apart), so a golden-section search over ``t`` of the distance from
+    ``q0 + t d2`` to the other segment (convex in ``t``; each value a point-segment
+    distance, well conditioned) is a candidate too.
 
     Returns
     -------
@@ -318,6 +343,7 @@ def closest_segment_segment(p0, p1, q0, q1):
     for t_fixed, Q in ((0.0, q0), (1.0, q1)):
         P, s = _closest_on_segments(Q, p0, p1)
         cands.append((P, Q, s, np.full(len(Q), t_fixed)))
+    cands.append(_golden_pair(p0, p1, q0, d2))
     st = np.einsum("kij,kj->ki", np.linalg.pinv(np.stack([d1, -d2], axis=2)), q0 - p0)
     inside = np.all((st >= 0) & (st <= 1), axis=1)
     s, t = np.clip(st[:, 0], 0, 1), np.clip(st[:, 1], 0, 1)

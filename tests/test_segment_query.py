@@ -11,7 +11,13 @@ from oracle import closest_per_triangle, segment_triangle_distances
 
 from ctfix.covtree import FEATURE_EDGE, FEATURE_FACE, FEATURE_VERTEX, CovarianceTree
 from ctfix.covtree.geometry import REGION_E01
-from ctfix.covtree.segment import closest_segment_triangle, segment_features_kernel, segment_outputs, segment_workspace
+from ctfix.covtree.segment import (
+    _within_span,
+    closest_segment_triangle,
+    segment_features_kernel,
+    segment_outputs,
+    segment_workspace,
+)
 from ctfix.mesh import Mesh
 
 TOL = 1e-9
@@ -199,6 +205,26 @@ def test_soups_against_brute_force(data, leaf):
     mesh = data.draw(soups())
     tree = CovarianceTree.build(mesh, leaf_size=leaf)
     a, b = data.draw(segments(mesh))
+    check_segment_features(tree, mesh, a, b, data.draw(radii))
+
+
+@settings(max_examples=examples(120), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), leaf=st.integers(1, 6))
+def test_segments_spanning_the_mesh_against_brute_force(data, leaf):
+    """A segment stretched past the mesh on both sides, so that every triangle projects
+    inside its span: the query takes the interior search alone (segment._within_span)
+    for every run, and still finds every triangle's closest pair (brute force)."""
+    mesh = data.draw(st.one_of(closed_meshes(), soups()))
+    tree = CovarianceTree.build(mesh, leaf_size=leaf)
+    a, b = data.draw(segments(mesh))
+    d = b - a
+    if np.linalg.norm(d) < 1e-6:
+        d = data.draw(unit)
+    d = d / np.linalg.norm(d)
+    u = (mesh.vertices - a) @ d
+    a, b = a + (u.min() - data.draw(st.floats(0.01, 5.0))) * d, a + (u.max() + data.draw(st.floats(0.01, 5.0))) * d
+    dx, dy, dz = b - a
+    assert _within_span(*a, dx, dy, dz, tree.arrays.tri, 0, tree.arrays.tri.shape[1])
     check_segment_features(tree, mesh, a, b, data.draw(radii))
 
 

@@ -11,10 +11,13 @@ Exact in float64: every candidate pair lies on the segment and on the triangle, 
 closest pair is always among them (:func:`_run_pairs`). Triangles are tested a run at a
 time in SIMD loops, like the point query's. A ball around each triangle first drops those
 surely beyond the radius (:func:`_near_slots`: a shaft lying along a surface meets the
-boxes of thousands of triangles and the balls of far fewer); of the rest, each end's
-closest point settles most (the squared distance along the segment is convex), and only
-the others are searched for a pair inside the segment. Where the closest points are not
-unique (the segment parallel to a face or an edge) one pair is reported.
+boxes of thousands of triangles and the balls of far fewer). A run of triangles that
+all lie within the segment's span (every vertex projecting inside it, as along a shaft
+lying on a surface) needs only the search for a pair inside the segment
+(:func:`_within_span`); in other runs each end's closest point settles most (the
+squared distance along the segment is convex), and only the others are searched so.
+Where the closest points are not unique (the segment parallel to a face or an edge)
+one pair is reported.
 
 Rows of ``out_f`` (see :func:`segment_outputs`), columns:
 
@@ -372,6 +375,35 @@ def _interior_pairs(ax, ay, az, bx, by, bz, t, s0, s1, out):
         out[6 * RUN + k], out[7 * RUN + k], out[8 * RUN + k] = u, best, region
 
 
+# Margin of the span test, as a fraction of the segment: far above the rounding of a
+# vertex's parameter (~1e-15 at the coordinates ctfix accepts).
+SPAN_EPS = 1e-9
+
+
+@njit(cache=True, error_model="numpy")
+def _within_span(ax, ay, az, dx, dy, dz, t, s0, n):
+    """Whether every vertex of the triangles in slots ``[s0, s0 + n)`` projects strictly
+    inside segment ``a + u d`` (``0 < u < 1`` by :data:`SPAN_EPS`; ``d`` nonzero).
+
+    Then each triangle's closest pair to the segment is its closest pair to the segment's
+    line: at a closest pair of the line and the triangle, the line's point is the
+    projection of the triangle's point, whose parameter lies between its vertices' (the
+    projection is affine). Neither end can then be closer than a pair inside, and
+    :func:`_interior_pairs` alone finds the pair (a shaft lying along a surface, its ends
+    far from the triangles near it, skips both ends' point tests).
+    """
+    inv = 1.0 / (dx * dx + dy * dy + dz * dz)
+    lo, hi = SPAN_EPS, 1.0 - SPAN_EPS
+    outside = 0
+    for k in range(n):  # vectorised: a count, not an early exit
+        s = s0 + k
+        u0 = ((t[0, s] - ax) * dx + (t[1, s] - ay) * dy + (t[2, s] - az) * dz) * inv
+        u1 = ((t[3, s] - ax) * dx + (t[4, s] - ay) * dy + (t[5, s] - az) * dz) * inv
+        u2 = ((t[6, s] - ax) * dx + (t[7, s] - ay) * dy + (t[8, s] - az) * dz) * inv
+        outside += (min(u0, u1, u2) <= lo) | (max(u0, u1, u2) >= hi)
+    return outside == 0
+
+
 @njit(cache=True)
 def _run_pairs(ax, ay, az, bx, by, bz, limit, t, s0, s1, scratch):
     """The closest pair of segment ab and each triangle in slots ``[s0, s1)`` (at most
@@ -379,16 +411,23 @@ def _run_pairs(ax, ay, az, bx, by, bz, limit, t, s0, s1, scratch):
     9: ``DROPPED`` for a triangle surely beyond ``limit`` (squared distance), else
     ``SETTLED``).
 
-    Both ends are tested against all the triangles at once with the point query's
-    branch-free test (``b`` only when a triangle waits for it), :func:`_settle_a` and
-    :func:`_settle_b` settle what they can, and :func:`_interior_pairs` looks for pairs
-    inside the segment for the rest, over the span that holds them when they fill
-    :data:`SPAN_FILL` of it, else one at a time.
+    A run whose triangles all lie within the segment's span (:func:`_within_span`) goes
+    to :func:`_interior_pairs` alone. Otherwise both ends are tested against all the
+    triangles at once with the point query's branch-free test (``b`` only when a
+    triangle waits for it), :func:`_settle_a` and :func:`_settle_b` settle what they
+    can, and :func:`_interior_pairs` looks for pairs inside the segment for the rest,
+    over the span that holds them when they fill :data:`SPAN_FILL` of it, else one at
+    a time.
     """
     n = min(s1 - s0, RUN)
     dx, dy, dz = bx - ax, by - ay, bz - az
     d_len = np.sqrt(dx * dx + dy * dy + dz * dz)
     pa, pb, pair, inner, one = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
+    if d_len > 0.0 and _within_span(ax, ay, az, dx, dy, dz, t, s0, n):
+        _interior_pairs(ax, ay, az, bx, by, bz, t, s0, s0 + n, pair)
+        for k in range(n):
+            pair[9 * RUN + k] = SETTLED
+        return
     closest_on_triangles(ax, ay, az, t, s0, s0 + n, pa)
     _fix_flagged(ax, ay, az, t, s0, n, pa)
     if _settle_a(ax, ay, az, dx, dy, dz, d_len, limit, t, s0, n, pa, pair) == 0:
