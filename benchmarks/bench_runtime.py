@@ -17,13 +17,16 @@ in one run (``--against COMMIT``, a temporary git worktree of it runs
 the same driver, alternating with this tree, best median of each kept), and the
 temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``) with a
 1 mm burr on a 60 mm shaft beside the same set without the shaft and the tip-only tick on
-the phantom head's segmented skull (``--temporal-bone``). ``--robots`` times the whole
+the phantom head's segmented skull (``--temporal-bone``); that set's shaft query on the
+segments of its slowest ticks beside an older commit's (``--shaft-query COMMIT``, the same
+worktree alternation). ``--robots`` times the whole
 tool on the 1.3M-face mesh driven by the Mark I, the UR5 and the Panda in one run, the
 same pushes for each (target: Panda p99 <= 1.3x the Mark I's).
 
     .venv/bin/python benchmarks/bench_runtime.py [--quick] [--shaft-only]
     .venv/bin/python benchmarks/bench_runtime.py --against 66c77e2 [--mesh BONE.ply]
     .venv/bin/python benchmarks/bench_runtime.py --temporal-bone [--duration 10]
+    .venv/bin/python benchmarks/bench_runtime.py --shaft-query e17d774 [--duration 5]
     .venv/bin/python benchmarks/bench_runtime.py --robots [--duration 5]
 """
 
@@ -168,10 +171,12 @@ print(json.dumps(out))
 """
 
 
-def against_commit(commit: str, mesh: Path, duration: float, rounds: int = 3) -> dict:
-    """This tree's and ``commit``'s tick on ``mesh``, in alternating subprocesses: per tree
-    and loop, each round's (median, p99, max penetration)."""
+def _alternating(commit: str, driver: str, args: list, rounds: int = 3) -> dict:
+    """``driver`` (a Python script printing one JSON object of labelled rows last) run with
+    ``args`` in this tree and in a temporary git worktree of ``commit``, in alternating
+    subprocesses: per tree and label, each round's row."""
     import json
+    import os
     import subprocess
     import tempfile
 
@@ -185,18 +190,91 @@ def against_commit(commit: str, mesh: Path, duration: float, rounds: int = 3) ->
             for _ in range(rounds):
                 for label, tree_root in (("this tree", root), (commit, old)):
                     proc = subprocess.run(
-                        [sys.executable, "-c", DRIVER, str(mesh), str(duration)],
+                        [sys.executable, "-c", driver, *map(str, args)],
                         cwd=tree_root,
-                        env={**__import__("os").environ, "PYTHONPATH": str(tree_root)},
+                        env={**os.environ, "PYTHONPATH": str(tree_root)},
                         capture_output=True,
                         text=True,
                         check=True,
                     )
-                    for loop, row in json.loads(proc.stdout.strip().splitlines()[-1]).items():
-                        results.setdefault(f"{label}, {loop}", []).append(row)
+                    for key, row in json.loads(proc.stdout.strip().splitlines()[-1]).items():
+                        results.setdefault(f"{label}, {key}", []).append(row)
         finally:
             subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(old)], capture_output=True)
     return results
+
+
+def against_commit(commit: str, mesh: Path, duration: float, rounds: int = 3) -> dict:
+    """This tree's and ``commit``'s tick on ``mesh``, in alternating subprocesses: per tree
+    and loop, each round's (median, p99, max penetration)."""
+    return _alternating(commit, DRIVER, [mesh, duration], rounds)
+
+
+# Times the shaft's segment query of each fixture of a set on saved segments (compiled
+# timing, best of 10 per segment): per fixture, the median over the segments it finds
+# features near, their count and the features found.
+QUERY_DRIVER = """
+import json, sys
+import numpy as np
+from numba import njit
+from ctfix.covtree.segment import segment_features_kernel, segment_outputs, segment_workspace
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
+from ctfix.sim.loop import _monotonic_ns
+
+@njit
+def best_us(segs, radius, nf, ni, tri, tri_feat, normals, offsets, perm, stack, seen, scratch, out_f, out_i):
+    best = np.full(segs.shape[0], np.inf)
+    found = np.zeros(segs.shape[0], np.int64)
+    for rep in range(10):
+        for i in range(segs.shape[0]):
+            a, b = segs[i, :3], segs[i, 3:]
+            t0 = _monotonic_ns()
+            found[i] = segment_features_kernel(a[0], a[1], a[2], b[0], b[1], b[2], radius, nf, ni, tri, tri_feat,
+                                               normals, offsets, perm, stack, seen, scratch, out_f, out_i)
+            best[i] = min(best[i], (_monotonic_ns() - t0) / 1e3)
+    return best, found
+
+fs = load_fixture_set(sys.argv[1])
+z = np.load(sys.argv[2])
+out = {}
+for k, (name, tree) in enumerate(zip(fs.names, fs.trees)):
+    A = tree.arrays
+    out_f, out_i = segment_outputs(1 << 15)
+    best, found = best_us(z["segments"], float(z["radii"][k]), A.nodes_f, A.nodes_i, A.tri, A.tri_feat,
+                          A.feat_normals, A.offsets, A.perm, tree._stack, A.seen, segment_workspace(), out_f, out_i)
+    near = found > 0
+    out[name] = (float(np.median(best[near])) if near.any() else 0.0, int(near.sum()), int(found.sum()))
+print(json.dumps(out))
+"""
+
+
+def shaft_query_against(commit: str, duration: float) -> tuple:
+    """The temporal-bone set's shaft query in this tree and ``commit``'s, on the segments
+    of the slowest 1 % of ticks of a ``random`` and a ``lever`` run with the shaft (this
+    tree's runs), in alternating subprocesses. Each fixture's query radius is its widest in a tick: shaft
+    radius, margin and largest inflation, plus the shaft's reach at the tool speed limit
+    over ``eta``."""
+    import tempfile
+
+    from ctfix.runtime.virtual_fixtures.base import SQRT3
+    from ctfix.sim.set_run import simulate_set
+
+    with tempfile.TemporaryDirectory() as tmp:
+        fs, toml = temporal_bone_set(Path(tmp))
+        control = fs.control_config(ControlConfig())
+        segments = []
+        for scenario in ("random", "lever"):
+            result = simulate_set(fs, SimConfig(scenario=scenario, duration_s=duration, seed=1), control)
+            slow = np.flatnonzero(result.tick_us >= np.percentile(result.tick_us, 99))
+            slow = slow[slow > 0] - 1  # the tick's query used the tool where the tick before left it
+            segments.append(np.hstack([result.tip_mm[slow], result.shaft_end_mm[slow]]))
+        segments = np.vstack(segments)
+        reach = SQRT3 * control.max_tool_speed_mm_s * control.dt / control.eta
+        grow = [0.0] * len(fs) if fs.inflations_mm is None else [float(np.max(g)) for g in fs.inflations_mm]
+        radii = [control.shaft_radius_mm + f.margin_mm + g + reach for f, g in zip(fs.fixtures, grow)]
+        saved = Path(tmp) / "segments.npz"
+        np.savez(saved, segments=segments, radii=np.array(radii))
+        return len(segments), _alternating(commit, QUERY_DRIVER, [toml, saved])
 
 
 def head_skull(folder: Path) -> Path:
@@ -209,26 +287,35 @@ def head_skull(folder: Path) -> Path:
     return folder / "segment" / "bone.ply"
 
 
+def temporal_bone_set(folder: Path) -> tuple:
+    """The temporal-bone phantom (``ctfix phantom --kind temporal-bone``) and its meshed
+    structures written into ``folder``: its fixture set and the set's file."""
+    import subprocess
+
+    from ctfix.runtime.virtual_fixtures.set import load_fixture_set
+
+    exe = Path(sys.executable).with_name("ctfix")
+    ct = folder / "tb.nii.gz"
+    subprocess.run([str(exe), "phantom", "--kind", "temporal-bone", "-o", str(ct)], check=True, capture_output=True)
+    seg, meshes = folder / "tb_structures.seg.nrrd", folder / "tb_meshes"
+    subprocess.run([str(exe), "structures", str(seg), "-o", str(meshes), "--ct", str(ct)], check=True,
+                   capture_output=True)  # fmt: skip
+    toml = folder / "tb_fixtures.toml"
+    return load_fixture_set(toml), toml
+
+
 def temporal_bone(duration: float) -> dict:
     """The temporal-bone phantom's set: burr + 60 mm shaft against the same set without the
     shaft, and the tip-only tick on the phantom head's skull, random pushes, one run."""
-    import subprocess
     import tempfile
     from dataclasses import replace
 
     from ctfix.mesh import load_mesh
-    from ctfix.runtime.virtual_fixtures.set import Tool, load_fixture_set
+    from ctfix.runtime.virtual_fixtures.set import Tool
     from ctfix.sim.set_run import simulate_set
 
-    exe = Path(sys.executable).with_name("ctfix")
     with tempfile.TemporaryDirectory() as tmp:
-        ct = Path(tmp) / "tb.nii.gz"
-        subprocess.run([str(exe), "phantom", "--kind", "temporal-bone", "-o", str(ct)], check=True, capture_output=True)
-        seg = Path(tmp) / "tb_structures.seg.nrrd"
-        meshes = Path(tmp) / "tb_meshes"
-        subprocess.run([str(exe), "structures", str(seg), "-o", str(meshes), "--ct", str(ct)], check=True,
-                       capture_output=True)  # fmt: skip
-        fs = load_fixture_set(Path(tmp) / "tb_fixtures.toml")
+        fs, _ = temporal_bone_set(Path(tmp))
         faces = {f.name: t.topology.n_faces for f, t in zip(fs.fixtures, fs.trees)}
         out = {"faces": faces}
         burr_only = replace(fs, tool=Tool(burr_radius_mm=fs.tool.burr_radius_mm))
@@ -252,6 +339,9 @@ def main() -> None:
     parser.add_argument("--mesh", type=Path, help="Mesh for --against (default: the phantom's segmented bone).")
     parser.add_argument("--temporal-bone", action="store_true", help="Only: the temporal-bone fixture set.")
     parser.add_argument("--robots", action="store_true", help="Only: the whole tool driven by each robot.")
+    parser.add_argument(
+        "--shaft-query", metavar="COMMIT", help="Only: the temporal-bone set's shaft query beside COMMIT's."
+    )
     parser.add_argument(
         "--duration", type=float, default=5.0, help="Simulated seconds per run (--against, set, robots)."
     )
@@ -293,6 +383,17 @@ def main() -> None:
         for loop in ("Python loop", "compiled loop"):
             new = min(r[0] for r in res[f"this tree, {loop}"])
             print(f"  median ratio this tree ({loop}) / {args.against}: {new / old:.2f} (target <= 0.5)")
+        return
+    if args.shaft_query:
+        n, res = shaft_query_against(args.shaft_query, args.duration)
+        print(f"shaft query of the temporal-bone set on the segments of the slowest 1 % of ticks ({n}), best of 10")
+        print(f"{'tree, fixture':>36s} {'medians us':>24s} {'segments near':>14s} {'features':>9s}")
+        for label, runs in res.items():
+            print(f"{label:>36s} {', '.join(f'{r[0]:.1f}' for r in runs):>24s} {runs[0][1]:14d} {runs[0][2]:9d}")
+        for name in sorted({label.split(", ", 1)[1] for label in res}):
+            new, old = (min(r[0] for r in res[f"{t}, {name}"]) for t in ("this tree", args.shaft_query))
+            if old > 0:
+                print(f"  {name}: best median ratio this tree / {args.shaft_query} {new / old:.2f}")
         return
     if args.temporal_bone:
         tb = temporal_bone(args.duration)
