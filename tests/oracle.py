@@ -297,7 +297,7 @@ def box_overlapping_pairs(vertices, faces) -> np.ndarray:
 
 def _golden_pair(p0, p1, q0, d2, iterations=90):
     """The pair at the golden-section minimum over t in [0, 1] of the distance from
-    ``q0 + t d2`` to segment p0p1, row by row."""
+    ``q0 + t d2`` to segment p0p1, row by row (rows of the same length)."""
 
     def dist(t):
         Q = q0 + t[:, None] * d2
@@ -325,7 +325,7 @@ def closest_segment_segment(p0, p1, q0, q1):
     the unit square is at the unconstrained pair or on the square's boundary, and each
     boundary side is one end against the other segment. For nearly parallel segments
     the least-squares pair loses digits as 1 / sin^2 of their angle (3e-9 mm measured
-    at 1e-8 mm apart), so a golden-section search over ``t`` of the distance from
+    at 1e-8 mm apart), so there a golden-section search over ``t`` of the distance from
     ``q0 + t d2`` to the other segment (convex in ``t``; each value a point-segment
     distance, well conditioned) is a candidate too.
 
@@ -343,7 +343,18 @@ def closest_segment_segment(p0, p1, q0, q1):
     for t_fixed, Q in ((0.0, q0), (1.0, q1)):
         P, s = _closest_on_segments(Q, p0, p1)
         cands.append((P, Q, s, np.full(len(Q), t_fixed)))
-    cands.append(_golden_pair(p0, p1, q0, d2))
+    # Only nearly parallel rows need the search (sin^2 of the angle below 1e-6: there the
+    # least-squares pair may be off by more than 1e-10 of the segments' size); the others
+    # repeat the first end's pair.
+    cross2 = np.einsum("ij,ij->i", np.cross(d1, d2), np.cross(d1, d2))
+    scale2 = np.einsum("ij,ij->i", d1, d1) * np.einsum("ij,ij->i", d2, d2)
+    parallel = cross2 <= 1e-6 * scale2
+    P, Q, s, t = (np.array(x, float) for x in cands[0])
+    if parallel.any():
+        P[parallel], Q[parallel], s[parallel], t[parallel] = _golden_pair(
+            p0[parallel], p1[parallel], q0[parallel], d2[parallel]
+        )
+    cands.append((P, Q, s, t))
     st = np.einsum("kij,kj->ki", np.linalg.pinv(np.stack([d1, -d2], axis=2)), q0 - p0)
     inside = np.all((st >= 0) & (st <= 1), axis=1)
     s, t = np.clip(st[:, 0], 0, 1), np.clip(st[:, 1], 0, 1)
