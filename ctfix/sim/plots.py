@@ -84,7 +84,7 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
     ax.set_title(f"tick time: median {m['median']:.0f} us, p99 {m['p99']:.0f} us")
     ax.set_xlabel("tick time (us)")
     ax.set_yscale("log")
-    ax.legend(fontsize=8)
+    ax.legend(loc="upper right", fontsize=8)  # "best" searches every bar: slow, and a warning
     _save(fig, folder / "ticks.png")
 
     fig = plt.figure(figsize=(6, 6))
@@ -124,6 +124,6 @@ def write_plots(result, mesh, folder: Path, deadline_us: float) -> dict[str, Pat
         n = result.clearance_mm.shape[1]
         nearest = "" if n <= len(meshes) else f", the {len(meshes)} nearest of {n} structures"
         ax.set_title(f"tool-tip path (structures' frame{nearest})")
-    ax.legend(fontsize=8)
+    ax.legend(loc="upper left", fontsize=8)
     _save(fig, folder / "path.png")
     return {"distance": folder / "distance.png", "ticks": folder / "ticks.png", "path": folder / "path.png"}
