@@ -22,8 +22,13 @@ def closest_per_triangle(p, vertices, faces):
 
     Method: project onto the plane and test barycentric coordinates; otherwise the best
     of the three edge segments (a different algorithm from the tree's Voronoi regions).
+    Computed in the inputs' precision (at least float64): ``np.longdouble`` inputs keep
+    the barycentrics of a 1e-6 mm wide sliver good to far below 1e-9 mm, where float64
+    loses ~4e-10 mm.
     """
-    p = np.asarray(p, float)
+    dtype = np.result_type(np.asarray(p).dtype, vertices.dtype, np.float64)
+    p = np.asarray(p, dtype)
+    vertices = np.asarray(vertices, dtype)
     tri = vertices[faces]
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     n = np.cross(b - a, c - a)
@@ -42,8 +47,8 @@ def closest_per_triangle(p, vertices, faces):
         bw = (d00 * d21 - d01 * d20) / den
         bu = 1 - bv - bw
     inside = ok & (bu > 0) & (bv > 0) & (bw > 0)
-    best = np.full(len(faces), np.inf)
-    point = np.zeros((len(faces), 3))
+    best = np.full(len(faces), np.inf, dtype)
+    point = np.zeros((len(faces), 3), dtype)
     kind = np.zeros(len(faces), int)
     local = np.zeros(len(faces), int)  # face: 0; edge k: side k; vertex k
     for k in range(3):
@@ -346,7 +351,8 @@ def closest_segment_segment(p0, p1, q0, q1):
     # Only nearly parallel rows need the search (sin^2 of the angle below 1e-6: there the
     # least-squares pair may be off by more than 1e-10 of the segments' size); the others
     # repeat the first end's pair.
-    cross2 = np.einsum("ij,ij->i", np.cross(d1, d2), np.cross(d1, d2))
+    cross = np.cross(d1, d2)
+    cross2 = np.einsum("ij,ij->i", cross, cross)
     scale2 = np.einsum("ij,ij->i", d1, d1) * np.einsum("ij,ij->i", d2, d2)
     parallel = cross2 <= 1e-6 * scale2
     P, Q, s, t = (np.array(x, float) for x in cands[0])

@@ -66,7 +66,9 @@ def check_segment_features(tree, mesh, a, b, radius):
             assert point_to_segment(c, *mesh.vertices[tree.topology.edges[fid]]) <= TOL
         else:
             assert fid == face
-            _, off_face, _, _ = closest_per_triangle(c, mesh.vertices, mesh.faces[fid : fid + 1])
+            # In extended precision: on a sliver the float64 oracle is off by ~4e-10 mm.
+            wide = mesh.vertices.astype(np.longdouble)
+            _, off_face, _, _ = closest_per_triangle(c.astype(np.longdouble), wide, mesh.faces[fid : fid + 1])
             assert off_face[0] <= TOL
         gid = tree.topology.global_feature_id(kind, fid)
         if kind == FEATURE_FACE or d <= 1e-12:
