@@ -2,7 +2,8 @@
 
 Run-length components against scipy.ndimage.label, the half-edge closed-manifold test and
 face components against trimesh and scipy's graph components, Taubin smoothing against
-trimesh's filter, slab-wise decimation against the bound it must keep.
+trimesh's filter, slab-wise decimation against the bound it must keep, and the decimation
+that keeps the input around its defects against independent manifold and crossing checks.
 """
 
 import numpy as np
@@ -13,11 +14,22 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
+from scipy.ndimage import gaussian_filter
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from skimage.measure import marching_cubes
 
 from ctfix.ct.deviation import surface_deviation
-from ctfix.ct.repair import RepairParams, SurfaceReference, accept_candidate, decimate, tidy_decimated
+from ctfix.ct.repair import (
+    RepairParams,
+    SurfaceReference,
+    accept_candidate,
+    clean_mesh,
+    decimate,
+    decimate_within,
+    defect_vertices,
+    tidy_decimated,
+)
 from ctfix.ct.runs import label_runs, paint_components
 from ctfix.ct.surface import marching_cubes_binary, refine_vertices, uncross_faces
 from ctfix.mesh import Mesh
@@ -29,6 +41,7 @@ from ctfix.mesh.topology import (
     half_edges_paired,
     is_closed_manifold,
     signed_volume,
+    unpaired_half_edges,
 )
 
 grids = st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)).flatmap(
@@ -161,6 +174,75 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
     deep = tidy_decimated(decimate(raw, 0.98, block_faces=15_000))
     assert is_closed_manifold(deep)
     assert 0.018 * raw.n_faces <= deep.n_faces <= 0.025 * raw.n_faces
+
+
+@settings(max_examples=examples(100), deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n_extra=st.integers(0, 3), n_drop=st.integers(0, 2), n_flip=st.integers(0, 2))
+def test_unpaired_half_edges_against_counting(seed, n_extra, n_drop, n_flip):
+    # A closed octahedron, then faces dropped, flipped, and extra faces on its edges
+    # (edges of three and four faces), each half-edge judged by counting walks.
+    rng = np.random.default_rng(seed)
+    tm = trimesh.creation.icosphere(subdivisions=0)
+    faces = np.delete(tm.faces, rng.choice(len(tm.faces), n_drop, replace=False), axis=0)
+    flip = rng.choice(len(faces), n_flip, replace=False)
+    faces[flip] = faces[flip][:, ::-1]
+    n = len(tm.vertices)
+    extra = [(*faces[rng.integers(len(faces))][[0, 1]], n + k) for k in range(n_extra)]
+    faces = np.vstack([faces, np.asarray(extra, np.int64).reshape(-1, 3)])
+    walks = {}
+    for a, b in faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2):
+        walks[a, b] = walks.get((a, b), 0) + 1
+    expected = [walks[a, b] != 1 or walks.get((b, a), 0) != 1 for a, b in faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)]
+    got = unpaired_half_edges(np.ascontiguousarray(faces), n + n_extra)
+    np.testing.assert_array_equal(got, expected)
+    assert half_edges_paired(faces, n + n_extra) == (not any(expected))
+
+
+def test_frozen_faces_are_kept_and_met_vertex_for_vertex():
+    tm = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+    mesh = Mesh(tm.vertices, tm.faces)
+    frozen = tm.triangles_center[:, 2] > 12.0  # a cap
+    out = tidy_decimated(decimate(mesh, 0.8, 10**9, frozen))
+    assert is_closed_manifold(out) and trimesh.Trimesh(out.vertices, out.faces, process=False).is_watertight
+    assert out.n_faces < 0.4 * mesh.n_faces
+
+    def keys(triangles):
+        return {tuple(np.sort(t.round(9), axis=0).ravel()) for t in triangles}
+
+    assert keys(mesh.vertices[mesh.faces[frozen]]) <= keys(out.vertices[out.faces])
+
+
+def _ball_with_thin_sheets(seed):
+    # A ball of bone with plates one voxel thick on one side, on a 0.5 mm grid: where
+    # quadric edge collapse pinches the two sides of a plate together, tears a slit or
+    # folds a face through another.
+    z, y, x = np.mgrid[:40, :40, :40]
+    sheets = np.abs(gaussian_filter(np.random.default_rng(seed).normal(size=(40, 40, 40)), 4.0)) < 0.004
+    bone = ((z - 20) ** 2 + (y - 20) ** 2 + (x - 20) ** 2 < 14**2) | (sheets & (x < 12))
+    padded = np.pad(bone[1:-1, 1:-1, 1:-1], 1).astype(np.float32)
+    vertices, faces, _, _ = marching_cubes(padded, 0.5, spacing=(0.5, 0.5, 0.5))
+    return clean_mesh(Mesh(vertices.astype(np.float64), faces), RepairParams(min_component_mm3=0.0), True)[0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_decimation_keeps_the_input_around_its_defects(seed):
+    raw = _ball_with_thin_sheets(seed)
+    assert is_closed_manifold(raw)
+    plain = tidy_decimated(decimate(raw, 0.7, 10**9))
+    crossing = self_intersecting_pairs(plain.vertices, plain.faces)
+    assert len(defect_vertices(plain)) > 0 and (not is_closed_manifold(plain) or len(crossing) > 0)
+    reference = SurfaceReference(raw, 20_000)
+    out, dev = decimate_within(raw, 0.7, reference, 10**9, None)
+    assert is_closed_manifold(out) and len(self_intersecting_pairs(out.vertices, out.faces)) == 0
+    assert len(defect_vertices(out)) == 0
+    tm = trimesh.Trimesh(out.vertices, out.faces, process=False)
+    assert tm.is_watertight and tm.is_winding_consistent
+    assert out.n_faces < 0.7 * raw.n_faces  # the plates keep many of theirs; the ball is decimated
+    assert dev == reference.deviation(out)
+    # With a bound, it holds on the samples, and on 50,000 others within a tenth.
+    bounded, dev = decimate_within(raw, 0.7, reference, 10**9, 0.2)
+    assert is_closed_manifold(bounded) and dev["hausdorff_mm"] <= 0.2
+    assert surface_deviation(bounded, raw, 50_000, seed=7)["hausdorff_mm"] <= 0.22
 
 
 def test_voxels_exactly_at_the_iso_level_give_no_zero_area_faces():

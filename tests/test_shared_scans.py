@@ -10,7 +10,7 @@ from ctfix.mesh import load_mesh
 from ctfix.mesh.topology import is_closed_manifold
 
 
-def _assert_watertight_mesh(out, min_cm3, max_cm3):
+def _assert_watertight_mesh(out, min_cm3, max_cm3, min_reduction):
     mesh = load_mesh(out / "bone.stl")
     assert is_closed_manifold(mesh)
     m = json.loads((out / "manifest.json").read_text())["metrics"]["mesh"]
@@ -20,19 +20,23 @@ def _assert_watertight_mesh(out, min_cm3, max_cm3):
     # No face crosses another: head_ct had 18 crossing pairs from smoothing, the DICOM
     # phantom 3 from decimation.
     assert m["self_intersecting_pairs"] == 0
+    # Quadric decimation pinches thin bone into non-manifold edges and collapses its small
+    # tunnels past the bound; the faces around each such place are kept (ctfix.ct.repair).
+    assert m["reduction"] >= min_reduction, m["reduction"]
 
 
 @pytest.mark.parametrize(
-    "name, min_cm3, max_cm3",
+    "name, min_cm3, max_cm3, min_reduction",
     [
-        ("pelvis_ct.nii.gz", 250, 4000),  # lumbar spine, pelvis, femoral heads (3 mm voxels)
-        ("phantom_head_dicom", 50, 2000),  # skull-like shell of the head phantom
+        # Lumbar spine, pelvis, femoral heads: at 3 mm voxels no decimation holds 0.2 mm.
+        ("pelvis_ct.nii.gz", 250, 4000, 0.0),
+        ("phantom_head_dicom", 50, 2000, 0.85),  # skull-like shell of the head phantom
     ],
 )
-def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3):
+def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3, min_reduction):
     out = tmp_path / "out"
     run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", check=True)
-    _assert_watertight_mesh(out, min_cm3, max_cm3)
+    _assert_watertight_mesh(out, min_cm3, max_cm3, min_reduction)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +52,7 @@ def head_ct_run(shared_data, tmp_path_factory):
 
 
 def test_head_ct_gives_watertight_mesh(head_ct_run):
-    _assert_watertight_mesh(head_ct_run / "segment", 150, 1500)  # adult skull and facial bones
+    _assert_watertight_mesh(head_ct_run / "segment", 150, 1500, 0.45)  # adult skull and facial bones
 
 
 def test_default_pipeline_runs_to_the_end_on_the_real_head_ct(head_ct_run):

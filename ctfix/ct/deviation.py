@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ctfix.mesh import Mesh
@@ -69,6 +71,49 @@ def reference_points(reference, n_samples: int, max_points: int = 200_000, seed:
     return np.vstack(out)
 
 
+class Deviation(NamedTuple):
+    """Sampled distances between a mesh and a reference, both ways (mm)."""
+
+    mesh_points: np.ndarray  # (P, 3) the mesh's vertices and face samples
+    to_reference: np.ndarray  # (P,) each one's distance to the reference
+    reference_points: np.ndarray  # (Q, 3) the reference's (reference_points)
+    from_reference: np.ndarray  # (Q,) each one's distance to the mesh
+
+    def summary(self) -> dict:
+        """``to_reference`` and ``from_reference`` summaries (max, mean, p95, rms in mm),
+        ``hausdorff_mm`` (larger max), ``mean_mm`` (mean of both directions)."""
+        return {
+            "to_reference": _summary(self.to_reference),
+            "from_reference": _summary(self.from_reference),
+            "hausdorff_mm": float(max(self.to_reference.max(), self.from_reference.max())),
+            "mean_mm": float(0.5 * (self.to_reference.mean() + self.from_reference.mean())),
+        }
+
+    def points_beyond(self, bound_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        """The sampled points of either side farther than ``bound_mm`` from the other, and
+        their distances."""
+        far_to, far_from = self.to_reference > bound_mm, self.from_reference > bound_mm
+        points = np.vstack([self.mesh_points[far_to], self.reference_points[far_from]])
+        return points, np.concatenate([self.to_reference[far_to], self.from_reference[far_from]])
+
+
+def sampled_distances(
+    mesh: Mesh,
+    reference,
+    n_samples: int = 100_000,
+    seed: int = 0,
+    reference_field: DistanceField | None = None,
+    reference_samples: np.ndarray | None = None,
+) -> Deviation:
+    """The samples behind :func:`surface_deviation` and their distances (same parameters)."""
+    field_ref = reference_field or DistanceField(reference)
+    if reference_samples is None:
+        reference_samples = reference_points(reference, n_samples, seed=seed + 1)
+    points = surface_samples(mesh, n_samples, seed)
+    from_reference = DistanceField(mesh).distance(reference_samples)
+    return Deviation(points, field_ref.distance(points), reference_samples, from_reference)
+
+
 def surface_deviation(
     mesh: Mesh,
     reference,
@@ -97,14 +142,4 @@ def surface_deviation(
         ``to_reference`` and ``from_reference`` summaries (max, mean, p95, rms in mm),
         ``hausdorff_mm`` (larger max), ``mean_mm`` (mean of both directions).
     """
-    field_ref = reference_field or DistanceField(reference)
-    if reference_samples is None:
-        reference_samples = reference_points(reference, n_samples, seed=seed + 1)
-    d_to = field_ref.distance(surface_samples(mesh, n_samples, seed))
-    d_from = DistanceField(mesh).distance(reference_samples)
-    return {
-        "to_reference": _summary(d_to),
-        "from_reference": _summary(d_from),
-        "hausdorff_mm": float(max(d_to.max(), d_from.max())),
-        "mean_mm": float(0.5 * (d_to.mean() + d_from.mean())),
-    }
+    return sampled_distances(mesh, reference, n_samples, seed, reference_field, reference_samples).summary()

@@ -1,9 +1,11 @@
 """Decimation under a measured error bound, and repair to a watertight 2-manifold.
 
-Quadric decimation (fast-simplification) can leave non-manifold edges or holes, so every
-decimated mesh is cleaned, re-oriented and re-verified with manifold3d; a result that is
-not a closed 2-manifold is never accepted. When no decimation level both meets the bound
-and stays manifold, manifold3d's own tolerance-bounded simplification is the fallback.
+Quadric decimation (fast-simplification) can leave non-manifold edges, slits or crossing
+faces, so the input's faces around each such defect are kept undecimated and the rest is
+decimated again (:func:`decimate_within`), and every result is re-verified with manifold3d;
+a result that is not a closed 2-manifold is never accepted. When no decimation level both
+meets the bound and stays manifold, manifold3d's own tolerance-bounded simplification is
+the fallback.
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ from dataclasses import dataclass
 import fast_simplification
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
-from ctfix.ct.deviation import DistanceField, reference_points, surface_deviation
+from ctfix.ct.deviation import Deviation, DistanceField, reference_points, sampled_distances
 from ctfix.errors import ProcessingError
 from ctfix.mesh import Mesh, triangle_normals
 from ctfix.mesh.intersect import self_intersecting_pairs
@@ -27,11 +30,16 @@ from ctfix.mesh.topology import (
     is_closed_manifold,
     signed_volumes,
     to_manifold,
+    unpaired_half_edges,
 )
 
 MIN_REDUCTION = 0.9
 MIN_DECIMATE_FACES = 200  # smaller components are kept whole
 MIN_COMPONENT_FACES = 20  # no component is decimated below this
+FREEZE_ROUNDS = 5  # decimations per level at most, each keeping more faces around defects
+FIRST_LEVELS = (MIN_REDUCTION, 0.75, 0.5, 0.25)  # reductions tried until one holds the bound
+FREEZE_LIMIT = 0.5  # a level that would keep more of its input undecimated has failed
+FREEZE_EDGES = 2.0  # faces are frozen this many median edge lengths around a defect
 
 
 @dataclass(frozen=True)
@@ -163,17 +171,27 @@ def tidy_decimated(mesh: Mesh) -> Mesh:
     return drop_unreferenced(mesh.vertices, faces)
 
 
+def _merge_coincident(pieces_v: list, pieces_f: list) -> Mesh:
+    """Concatenate meshes and merge their vertices of equal coordinates: the pieces' frozen
+    borders, which decimation left exactly where they were."""
+    offsets = np.cumsum([0] + [len(v) for v in pieces_v[:-1]])
+    vertices, inverse = np.unique(np.vstack(pieces_v), axis=0, return_inverse=True)
+    faces = inverse.ravel()[np.vstack([np.asarray(f) + o for f, o in zip(pieces_f, offsets)])]
+    return Mesh(vertices, faces)
+
+
 def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric decimation of one component to about ``target`` faces.
+    """Quadric decimation of one component to about ``target`` faces, its border kept.
 
     fast-simplification holds ~300 bytes per face, several times the mesh itself. A
     component above ``block_faces`` is decimated in slabs of at most that many faces
     along its longest axis, each with its cut border frozen so neighbouring slabs still
     meet vertex for vertex; a second pass over slabs shifted by half a slab decimates the
-    strips left along the first cuts.
+    strips left along the first cuts. A closed component has no border: freezing it
+    changes nothing there (the same output, bit for bit).
     """
     if len(faces) <= block_faces:
-        return fast_simplification.simplify(vertices, faces, target_count=target)
+        return fast_simplification.simplify(vertices, faces, target_count=target, preserve_border=True)
     for shift in (0.0, 0.5):
         axis = int(np.argmax(np.ptp(vertices, axis=0)))
         centre = vertices[faces, axis].mean(axis=1)
@@ -182,7 +200,7 @@ def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces:
         block = np.searchsorted(np.asarray(cuts), centre)
         del centre
         keep_ratio = min(1.0, target / len(faces))
-        pieces_v, pieces_f, offset = [], [], 0
+        pieces_v, pieces_f = [], []
         for b in np.unique(block):
             sub = faces[block == b]
             used, local = np.unique(sub, return_inverse=True)
@@ -193,22 +211,26 @@ def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int, block_faces:
                     sub_v, sub_f, target_count=max(count, MIN_COMPONENT_FACES), preserve_border=True
                 )
             pieces_v.append(sub_v)
-            pieces_f.append(np.asarray(sub_f) + offset)
-            offset += len(sub_v)
-        # Frozen border vertices keep their exact coordinates in every slab: merge them.
-        vertices, inverse = np.unique(np.vstack(pieces_v), axis=0, return_inverse=True)
-        faces = inverse.ravel()[np.vstack(pieces_f)]
+            pieces_f.append(sub_f)
+        merged = _merge_coincident(pieces_v, pieces_f)
+        vertices, faces = merged.vertices, merged.faces
         if len(faces) <= 1.02 * target:
             break  # the strips along the cuts are negligible already
     return vertices, faces
 
 
-def decimate(mesh: Mesh, reduction: float, block_faces: int) -> Mesh:
+def decimate(mesh: Mesh, reduction: float, block_faces: int, frozen: np.ndarray | None = None) -> Mesh:
     """Quadric decimation of each component by ``reduction``; small ones are kept whole.
 
     Decimating the whole mesh at once would collapse small components (a styloid, a
-    sesamoid) to nothing, which the Hausdorff bound then rejects at every level.
+    sesamoid) to nothing, which the Hausdorff bound then rejects at every level. Faces
+    marked ``frozen`` ((M,) bool) are kept as they are; the rest is decimated with its
+    border to them fixed, so the two meet vertex for vertex.
     """
+    if frozen is not None and frozen.any():
+        rest = decimate(drop_unreferenced(mesh.vertices, mesh.faces[~frozen]), reduction, block_faces)
+        kept = drop_unreferenced(mesh.vertices, mesh.faces[frozen])
+        return _merge_coincident([rest.vertices, kept.vertices], [rest.faces, kept.faces])
     n, labels = face_components(mesh.faces, len(mesh.vertices))
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(n + 1))
@@ -225,6 +247,24 @@ def decimate(mesh: Mesh, reduction: float, block_faces: int) -> Mesh:
         pieces_f.append(np.asarray(local) + offset)
         offset += len(verts)
     return Mesh(np.vstack(pieces_v), np.vstack(pieces_f))
+
+
+def defect_vertices(mesh: Mesh) -> np.ndarray:
+    """Vertices of the defects that bar a mesh from being a closed 2-manifold without
+    crossing faces: the ends of every half-edge that does not pair
+    (:func:`~ctfix.mesh.topology.unpaired_half_edges`) and the corners of every face that
+    crosses another (:func:`~ctfix.mesh.intersect.self_intersecting_pairs`).
+
+    Returns
+    -------
+    numpy.ndarray
+        Sorted unique vertex indices; empty when there is no such defect.
+    """
+    faces = np.ascontiguousarray(mesh.faces, np.int64)
+    unpaired = unpaired_half_edges(faces, len(mesh.vertices)).reshape(-1, 3)
+    ends = np.concatenate([faces[unpaired], faces[np.roll(unpaired, 1, axis=1)]])
+    crossing = faces[self_intersecting_pairs(mesh.vertices, faces).ravel()].ravel()
+    return np.unique(np.concatenate([ends, crossing]))
 
 
 def _manifold_simplify(mesh: Mesh, tolerance_mm: float) -> Mesh:
@@ -244,13 +284,16 @@ class SurfaceReference:
         self.field: DistanceField | None = None
         self.samples: np.ndarray | None = None
 
-    def deviation(self, candidate: Mesh) -> dict:
+    def distances(self, candidate: Mesh) -> Deviation:
         if self.field is None:
             self.field = DistanceField(self.mesh)
             self.samples = reference_points(self.mesh, self.n_samples)
-        return surface_deviation(
+        return sampled_distances(
             candidate, self.mesh, self.n_samples, reference_field=self.field, reference_samples=self.samples
         )
+
+    def deviation(self, candidate: Mesh) -> dict:
+        return self.distances(candidate).summary()
 
 
 def accept_candidate(candidate: Mesh, reference: SurfaceReference):
@@ -269,17 +312,73 @@ def accept_candidate(candidate: Mesh, reference: SurfaceReference):
     return cleaned, reference.deviation(cleaned)
 
 
+def decimate_within(
+    mesh: Mesh, reduction: float, reference: SurfaceReference, block_faces: int, max_error_mm: float | None
+) -> tuple[Mesh | None, dict | None]:
+    """:func:`decimate`, again and again with more of the input's faces kept, until the result
+    has no defect (:func:`defect_vertices`) and no sample deviates from ``reference`` by more
+    than ``max_error_mm`` (``None``: no bound).
+
+    Edge collapse by quadrics does not check the link condition: where two sheets of thin
+    bone come within an edge of each other it can pinch them into an edge of four faces,
+    tear a slit or fold a face through another; and where it collapses a thin plate or a
+    small tunnel it breaks the bound there, not everywhere. So the k-th round freezes the
+    input's faces that touch a vertex within ``2 k`` median edge lengths
+    (:data:`FREEZE_EDGES`) of a defect, or within that plus its distance of a sample beyond
+    the bound (twice that radius, and so on, until some face is frozen anew): the surface
+    there stays as it was and the rest is decimated again. Collapses beside a frozen patch
+    can make a new defect, which the next round freezes in turn.
+
+    Returns
+    -------
+    mesh : Mesh or None
+        The decimated mesh, tidied, a closed 2-manifold without crossing faces; ``None``
+        when :data:`FREEZE_ROUNDS` ran out, more than :data:`FREEZE_LIMIT` of the input
+        would be frozen, or manifold3d refused a mesh with no defect found here.
+    deviation : dict or None
+        Its deviation to ``reference`` (:meth:`~ctfix.ct.deviation.Deviation.summary`).
+    """
+    frozen = np.zeros(mesh.n_faces, bool)
+    edges = mesh.vertices[mesh.faces[:, [1, 2, 0]]] - mesh.vertices[mesh.faces]
+    median_edge = float(np.median(np.linalg.norm(edges, axis=2)))
+    del edges
+    tree = None
+    for round_ in range(1, FREEZE_ROUNDS + 1):
+        candidate = tidy_decimated(decimate(mesh, reduction, block_faces, frozen))
+        if candidate.n_faces == 0:
+            return None, None
+        bad = defect_vertices(candidate)
+        distances = reference.distances(candidate)
+        far, depth = distances.points_beyond(np.inf if max_error_mm is None else max_error_mm)
+        if len(bad) == 0 and len(far) == 0:
+            # No unpaired half-edge and no crossing: manifold3d's check is what remains.
+            return (candidate, distances.summary()) if is_closed_manifold(candidate) else (None, None)
+        points, depth = np.vstack([candidate.vertices[bad], far]), np.concatenate([np.zeros(len(bad)), depth])
+        if tree is None:
+            tree = cKDTree(mesh.vertices)
+        scale, n_frozen = FREEZE_EDGES * round_, frozen.sum()
+        while frozen.sum() == n_frozen:
+            near = np.zeros(len(mesh.vertices), bool)
+            near[np.concatenate(tree.query_ball_point(points, scale * median_edge + depth)).astype(np.int64)] = True
+            frozen = frozen | near[mesh.faces].any(axis=1)
+            scale *= 2.0
+        if frozen.sum() > FREEZE_LIMIT * mesh.n_faces:
+            break
+    return None, None
+
+
 def decimate_and_repair(
     raw: Mesh, params: RepairParams = RepairParams(), marching_cubes: bool = False
 ) -> tuple[Mesh, dict]:
     """Decimate ``raw`` and return a verified closed 2-manifold with measured error.
 
-    Without ``target_faces``, the mesh is decimated to 10 % of its faces, then halved
-    again while the symmetric Hausdorff distance to ``raw`` stays within
-    ``max_error_mm``; if even 10 % exceeds the bound, the reduction is backed off by
-    bisection and manifold3d's tolerance-bounded simplification is tried as well, the
-    smaller result within the bound winning (with a warning that less than 90 %
-    reduction was reached). Components too small to decimate are kept whole.
+    Without ``target_faces``, the mesh is decimated to 10 % of its faces, or where that
+    cannot hold ``max_error_mm`` to the first of :data:`FIRST_LEVELS` that can, each level
+    repaired where it broke (:func:`decimate_within`); then it is reduced further from
+    there while the symmetric Hausdorff distance to ``raw`` stays within the bound. When
+    no level holds, manifold3d's tolerance-bounded simplification is tried. A result
+    short of 90 % fewer faces carries a warning with the reduction reached. Components
+    too small to decimate are kept whole.
 
     Parameters
     ----------
@@ -310,7 +409,7 @@ def decimate_and_repair(
     best, best_dev, method = None, None, "fast-simplification"
     if params.target_faces is not None:
         reduction = max(0.0, 1.0 - params.target_faces / n_raw)
-        best, best_dev = accept_candidate(decimate(raw_clean, reduction, params.block_faces), reference)
+        best, best_dev = decimate_within(raw_clean, reduction, reference, params.block_faces, None)
         if best is not None and best_dev["hausdorff_mm"] > params.max_error_mm:
             warnings.append(
                 f"decimation to {params.target_faces} faces deviates "
@@ -319,45 +418,40 @@ def decimate_and_repair(
             )
     else:
 
-        def within(cand, dev):
-            return cand is not None and dev["hausdorff_mm"] <= params.max_error_mm
+        def level(mesh, reduction):
+            return decimate_within(mesh, reduction, reference, params.block_faces, params.max_error_mm)
 
-        cand, dev = accept_candidate(decimate(raw_clean, MIN_REDUCTION, params.block_faces), reference)
-        if within(cand, dev):
-            best, best_dev = cand, dev
-            # Keep reducing from the accepted mesh (cheap; the error is always measured
-            # against raw): by 75 % while the error is under half the bound, else by 50 %,
-            # and a failed 75 % step is retried at 50 % before stopping.
-            while best.n_faces > 2 * MIN_DECIMATE_FACES:
-                steps = (0.75, 0.5) if best_dev["hausdorff_mm"] < 0.5 * params.max_error_mm else (0.5,)
-                for step in steps:
-                    cand, dev = accept_candidate(decimate(best, step, params.block_faces), reference)
-                    if within(cand, dev) and cand.n_faces < best.n_faces:
-                        break
-                else:
+        # The first level that holds the bound, from 90 % fewer faces down; then on from it
+        # (cheap; the error is always measured against raw): by 75 % while the error is
+        # under half the bound, else by 50 %, a 75 % step that fails or saves under a
+        # tenth retried at 50 % first.
+        for reduction in FIRST_LEVELS:
+            best, best_dev = level(raw_clean, reduction)
+            if best is not None:
+                break
+        while best is not None and best.n_faces > 2 * MIN_DECIMATE_FACES:
+            steps = (0.75, 0.5) if best_dev["hausdorff_mm"] < 0.5 * params.max_error_mm else (0.5,)
+            for step in steps:
+                cand, dev = level(best, step)
+                if cand is not None and cand.n_faces < 0.9 * best.n_faces:
                     break
-                best, best_dev = cand, dev
-        else:
-            lo, hi = 0.0, MIN_REDUCTION
-            for _ in range(4):
-                mid = 0.5 * (lo + hi)
-                cand, dev = accept_candidate(decimate(raw_clean, mid, params.block_faces), reference)
-                if within(cand, dev):
-                    best, best_dev, lo = cand, dev, mid
-                else:
-                    hi = mid
+            else:
+                break
+            best, best_dev = cand, dev
+        if best is None:
             # manifold3d collapses only edges whose removal keeps the surface within its
-            # tolerance: slower to reduce, but it may go further where quadrics stop.
+            # tolerance: slower to reduce, and it keeps the topology.
             cand, dev = accept_candidate(_manifold_simplify(raw_clean, params.max_error_mm), reference)
-            if within(cand, dev) and (best is None or cand.n_faces < best.n_faces):
+            if cand is not None and dev["hausdorff_mm"] <= params.max_error_mm:
                 best, best_dev, method = cand, dev, "manifold3d.simplify"
-    n_crossing = 0  # every candidate was checked by accept_candidate
+    n_crossing = 0  # every candidate was checked for crossings (decimate_within, accept_candidate)
     if best is None:
         best = raw_clean
         best_dev = reference.deviation(best)
         method = "none"
         warnings.append(
-            "no decimation stayed a closed 2-manifold without crossing faces; the undecimated surface is kept"
+            f"no decimation stayed a closed 2-manifold without crossing faces within {params.max_error_mm} mm; "
+            "the undecimated surface is kept"
         )
         n_crossing = len(self_intersecting_pairs(best.vertices, best.faces))
     if best_dev["hausdorff_mm"] > params.max_error_mm and params.target_faces is None:

@@ -21,21 +21,35 @@ def to_manifold(mesh: Mesh) -> manifold3d.Manifold:
 
 
 @njit(cache=True)
-def half_edges_paired(faces, n_vertices):
-    keys = np.empty(3 * faces.shape[0], np.int64)
+def unpaired_half_edges(faces, n_vertices):
+    """Half-edges that do not pair: ``(3 M,)`` bool, half-edge ``3 f + e`` running from
+    corner ``e`` of face ``f`` to corner ``e + 1``.
+
+    A half-edge pairs when it is walked once and its reverse once: anything else is an
+    open edge, an edge of more than two faces, or neighbours that wind opposite ways.
+    """
+    m = 3 * faces.shape[0]
+    keys = np.empty(m, np.int64)
     for f in range(faces.shape[0]):
         for e in range(3):
             keys[3 * f + e] = faces[f, e] * np.int64(n_vertices) + faces[f, (e + 1) % 3]
-    keys.sort()
-    for k in range(len(keys)):
-        if k > 0 and keys[k] == keys[k - 1]:
-            return False  # an edge walked twice the same way: non-manifold or inconsistent
+    ordered = np.sort(keys)
+    bad = np.zeros(m, np.bool_)
+    for k in range(m):
+        at = np.searchsorted(ordered, keys[k])
+        if at + 1 < m and ordered[at + 1] == keys[k]:
+            bad[k] = True  # walked twice the same way
+            continue
         i, j = keys[k] // n_vertices, keys[k] % n_vertices
         twin = j * np.int64(n_vertices) + i
-        at = np.searchsorted(keys, twin)
-        if at == len(keys) or keys[at] != twin:
-            return False  # an open edge, or one whose neighbour winds the other way
-    return True
+        at = np.searchsorted(ordered, twin)
+        bad[k] = at == m or ordered[at] != twin or (at + 1 < m and ordered[at + 1] == twin)
+    return bad
+
+
+def half_edges_paired(faces: np.ndarray, n_vertices: int) -> bool:
+    """Every half-edge pairs (:func:`unpaired_half_edges`): closed, edge-manifold, consistently wound."""
+    return not unpaired_half_edges(np.ascontiguousarray(faces), int(n_vertices)).any()
 
 
 def is_closed_manifold(mesh: Mesh) -> bool:
