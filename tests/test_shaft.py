@@ -152,6 +152,34 @@ def test_a_fixture_set_keeps_the_shaft_off_a_keep_out_rim(tmp_path):
     assert res.metrics["shaft"]["ticks_shaft_nearest"] > 0
 
 
+@pytest.mark.parametrize("shaft", [False, True])
+def test_random_starts_clear_the_bone_under_a_roof(shaft):
+    # A slab of bone with a flat 3 mm cavity: 5 mm along its floor's normal is inside the
+    # roof, so a start taken there would begin deep in the margin (a fail-safe stop on
+    # every tick).
+    from ctfix.covtree import CovarianceTree
+    from ctfix.mesh import Mesh
+    from ctfix.runtime.tool import ToolModel
+    from ctfix.sim.scenarios import make_scenario
+
+    outer, inner = trimesh.creation.box(extents=(40, 40, 20)), trimesh.creation.box(extents=(30, 30, 3))
+    for _ in range(3):
+        outer, inner = outer.subdivide(), inner.subdivide()
+    inner.invert()
+    solid = trimesh.util.concatenate([outer, inner])
+    tree = CovarianceTree.build(Mesh(solid.vertices, solid.faces))
+    up = solid.face_normals[:, 2] > 0.7
+    starts = solid.triangles_center[up] + 5.0 * solid.face_normals[up]
+    assert (open3d_signed_distance(solid.vertices, solid.faces, starts) < 0).any()  # such starts exist
+    tool = ToolModel(burr_radius_mm=1.0, shaft_radius_mm=0.8, shaft_length_mm=60.0 if shaft else 0.0)
+    for seed in range(12):
+        start = make_scenario("random", tree, 1.0, np.random.default_rng(seed), tool=tool).start
+        axis = np.array([start, start + [0.0, 0.0, tool.shaft_length_mm]])
+        assert open3d_signed_distance(solid.vertices, solid.faces, start[None])[0] - 1.0 >= 1.0 - 1e-4, seed
+        if shaft:
+            assert open3d_shaft_clearance(solid.vertices, solid.faces, axis[:1], axis[1:], 0.8)[0] >= 1.0 - 1e-4
+
+
 # -- the tip alone is today's -------------------------------------------------------------
 def test_no_shaft_length_is_the_tip_alone():
     tree = tree_of("notch")

@@ -225,6 +225,16 @@ def forbidden_point(
     raise ValueError(f"found no point {depth_mm:g} mm past the margin in {tries} tries")
 
 
+def _start_clearance_mm(tree: CovarianceTree, tool, tip: np.ndarray) -> float:
+    """Clearance of a vertical tool with its tip at ``tip``: the burr's, and its shaft's."""
+    closest = tree.closest_point(tip, warm_start=False)
+    burr = (closest.signed_distance if np.isfinite(closest.signed_distance) else closest.distance) - tool.burr_radius_mm
+    if not tool.has_shaft:
+        return burr
+    end = tip + np.array([0.0, 0.0, tool.shaft_length_mm])
+    return min(burr, segment_clearance_mm(tree, tip, end, tool.shaft_radius_mm))
+
+
 def make_scenario(
     name: str,
     tree: CovarianceTree,
@@ -261,12 +271,11 @@ def make_scenario(
         c, n = _feature_point(tree, FEATURE_VERTEX, _sharpest_vertex(tree))
     else:
         c, n = _feature_point(tree, FEATURE_FACE, _upper_face(tree, rng))
-    if name == "random" and tool.has_shaft:
-        # The tool starts vertical: a start whose shaft is clear by 1 mm, from 64 tries.
+    if name == "random":
+        # A start 5 mm along an upward face's normal can still be within reach of other
+        # bone (a cavity's floor under its roof): the first of 64 whose tool is clear by 1 mm.
         for _ in range(64):
-            tip = c + 5.0 * n
-            end = tip + np.array([0.0, 0.0, tool.shaft_length_mm])
-            if segment_clearance_mm(tree, tip, end, tool.shaft_radius_mm) >= 1.0:
+            if _start_clearance_mm(tree, tool, c + 5.0 * n) >= 1.0:
                 break
             c, n = _feature_point(tree, FEATURE_FACE, _upper_face(tree, rng))
     if name == "approach":
