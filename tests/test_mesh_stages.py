@@ -177,10 +177,16 @@ def test_slab_decimation_keeps_a_closed_manifold_within_bound():
 
 
 @settings(max_examples=examples(100), deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n_extra=st.integers(0, 3), n_drop=st.integers(0, 2), n_flip=st.integers(0, 2))
-def test_unpaired_half_edges_against_counting(seed, n_extra, n_drop, n_flip):
-    # A closed octahedron, then faces dropped, flipped, and extra faces on its edges
-    # (edges of three and four faces), each half-edge judged by counting walks.
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n_extra=st.integers(0, 3),
+    n_drop=st.integers(0, 2),
+    n_flip=st.integers(0, 2),
+    degenerate=st.booleans(),
+)
+def test_unpaired_half_edges_against_counting(seed, n_extra, n_drop, n_flip, degenerate):
+    # A closed icosahedron, then faces dropped, flipped, extra faces on its edges (edges
+    # of three and four faces) and degenerate ones, each half-edge judged by counting walks.
     rng = np.random.default_rng(seed)
     tm = trimesh.creation.icosphere(subdivisions=0)
     faces = np.delete(tm.faces, rng.choice(len(tm.faces), n_drop, replace=False), axis=0)
@@ -189,10 +195,13 @@ def test_unpaired_half_edges_against_counting(seed, n_extra, n_drop, n_flip):
     n = len(tm.vertices)
     extra = [(*faces[rng.integers(len(faces))][[0, 1]], n + k) for k in range(n_extra)]
     faces = np.vstack([faces, np.asarray(extra, np.int64).reshape(-1, 3)])
+    if degenerate:
+        faces = np.vstack([faces, faces[rng.integers(len(faces))][[0, 0, 1]]])
     walks = {}
     for a, b in faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2):
         walks[a, b] = walks.get((a, b), 0) + 1
-    expected = [walks[a, b] != 1 or walks.get((b, a), 0) != 1 for a, b in faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)]
+    half = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    expected = [a == b or walks[a, b] != 1 or walks.get((b, a), 0) != 1 for a, b in half]
     got = unpaired_half_edges(np.ascontiguousarray(faces), n + n_extra)
     np.testing.assert_array_equal(got, expected)
     assert half_edges_paired(faces, n + n_extra) == (not any(expected))

@@ -25,25 +25,30 @@ def unpaired_half_edges(faces, n_vertices):
     """Half-edges that do not pair: ``(3 M,)`` bool, half-edge ``3 f + e`` running from
     corner ``e`` of face ``f`` to corner ``e + 1``.
 
-    A half-edge pairs when it is walked once and its reverse once: anything else is an
-    open edge, an edge of more than two faces, or neighbours that wind opposite ways.
+    A half-edge pairs when its edge is walked exactly twice, once each way: anything else
+    is an open edge, an edge of more than two faces, neighbours that wind the same way, or
+    a face's edge from a vertex to itself.
     """
     m = 3 * faces.shape[0]
-    keys = np.empty(m, np.int64)
+    keys = np.empty(m, np.int64)  # the edge, either way
+    forward = np.empty(m, np.bool_)
     for f in range(faces.shape[0]):
         for e in range(3):
-            keys[3 * f + e] = faces[f, e] * np.int64(n_vertices) + faces[f, (e + 1) % 3]
-    ordered = np.sort(keys)
-    bad = np.zeros(m, np.bool_)
-    for k in range(m):
-        at = np.searchsorted(ordered, keys[k])
-        if at + 1 < m and ordered[at + 1] == keys[k]:
-            bad[k] = True  # walked twice the same way
-            continue
-        i, j = keys[k] // n_vertices, keys[k] % n_vertices
-        twin = j * np.int64(n_vertices) + i
-        at = np.searchsorted(ordered, twin)
-        bad[k] = at == m or ordered[at] != twin or (at + 1 < m and ordered[at + 1] == twin)
+            a, b = faces[f, e], faces[f, (e + 1) % 3]
+            keys[3 * f + e] = min(a, b) * np.int64(n_vertices) + max(a, b)
+            forward[3 * f + e] = a < b
+    order = np.argsort(keys)
+    bad = np.ones(m, np.bool_)
+    start = 0
+    while start < m:
+        end = start + 1
+        while end < m and keys[order[end]] == keys[order[start]]:
+            end += 1
+        if end - start == 2:
+            i, j = order[start], order[start + 1]
+            if forward[i] != forward[j]:
+                bad[i] = bad[j] = False
+        start = end
     return bad
 
 
