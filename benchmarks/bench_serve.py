@@ -2,7 +2,8 @@
 ZeroMQ echo, in the same run.
 
 ``ctfix serve`` runs as a subprocess (as a lab would run it), with a Slicer-like OpenIGTLink
-viewer connected unless ``--no-viewer``; a paced 1 kHz client (ZeroMQ REQ) pushes the tool
+viewer (pyigtl, in a process of its own, as Slicer is) connected unless ``--no-viewer``; a
+paced 1 kHz client (ZeroMQ REQ) pushes the tool
 onto a sphere and times each 108-byte request to its 76-byte reply. Anchors: the same
 ticks replayed in-process at the same pace (the controller ``serve`` builds,
 :func:`ctfix.service.source.controller_from_source`: the compiled tick, no transport), and
@@ -56,6 +57,32 @@ for _ in range({budget}):
     s.send(reply)
 """
 
+# A Slicer-like viewer: pyigtl's client, which keeps the arrival time of every ToolTipToMesh
+# until a line on stdin, then prints them. In its own process, as Slicer is: in the robot
+# client's process its receiving thread would take the GIL from the timed loop.
+VIEWER = """
+import json, sys, time, pyigtl
+
+class Frames(dict):
+    def __init__(self):
+        super().__init__()
+        self.tool_times = []
+
+    def __setitem__(self, name, message):
+        if name == "ToolTipToMesh":
+            self.tool_times.append(time.monotonic())
+        super().__setitem__(name, message)
+
+frames = Frames()
+client = pyigtl.OpenIGTLinkClient("127.0.0.1", {port}, start_now=False)
+client.incoming_messages = frames
+client.start()
+print("started", flush=True)
+sys.stdin.readline()
+client.stop()
+print(json.dumps(frames.tool_times), flush=True)
+"""
+
 
 def paced(sock: zmq.Socket, n: int, payload_for) -> np.ndarray:
     """``n`` requests at 1 kHz, ``payload_for(i, last_reply)`` building each; the round
@@ -102,13 +129,15 @@ def serve_run(sphere: Path, reg: Path, T_mesh_from_robot, n: int, viewer: bool, 
     text = "".join(lines)
     address = re.search(r"^robot: (\S+)", text, re.M).group(1)
     igtl_port = int(re.search(r"OpenIGTLink [\d.]+:(\d+)", text).group(1))
-    client, frames = None, Frames()
+    viewer_proc = None
     if viewer:
-        import pyigtl
-
-        client = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_port, start_now=False)
-        client.incoming_messages = frames
-        client.start()
+        viewer_proc = subprocess.Popen(
+            [sys.executable, "-c", VIEWER.format(port=igtl_port)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        viewer_proc.stdout.readline()
     ctx, sock = connected(address)
     centre = np.linalg.inv(T_mesh_from_robot)[:3, 3]
     log, solve_us = [], []
@@ -127,35 +156,22 @@ def serve_run(sphere: Path, reg: Path, T_mesh_from_robot, n: int, viewer: bool, 
         log.append((q.copy(), wrench))
         return encode_request(i + 1, DT_S, q, wrench)
 
+    stream_hz = float("nan")
     try:
         t0 = time.monotonic()
         rtt = paced(sock, n, tick)
-        stream_hz = frames.tool_frames_between(t0, time.monotonic())
+        t1 = time.monotonic()
     finally:
         sock.close()
         ctx.term()
-        if client is not None:
-            client.stop()
+        if viewer_proc is not None:
+            out, _ = viewer_proc.communicate("stop\n", timeout=10)
+            tool_times = json.loads(out.strip().splitlines()[-1])
+            # time.monotonic is the system's monotonic clock: the same in both processes.
+            stream_hz = sum(t0 <= t <= t1 for t in tool_times) / (t1 - t0)
         proc.terminate()
         proc.wait(timeout=10)
     return rtt, log, np.array(solve_us), stream_hz
-
-
-class Frames(dict):
-    """pyigtl's per-device inbox that also keeps the arrival time of every ToolTipToMesh."""
-
-    def __init__(self):
-        super().__init__()
-        self.tool_times: list[float] = []
-
-    def __setitem__(self, name, message):
-        if name == "ToolTipToMesh":
-            self.tool_times.append(time.monotonic())
-        super().__setitem__(name, message)
-
-    def tool_frames_between(self, t0: float, t1: float) -> float:
-        """ToolTipToMesh frames per second received in [t0, t1]."""
-        return sum(t0 <= t <= t1 for t in self.tool_times) / (t1 - t0)
 
 
 def echo_run(payloads: list[bytes]):
