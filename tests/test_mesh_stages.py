@@ -254,6 +254,17 @@ def test_decimation_keeps_the_input_around_its_defects(seed):
     assert surface_deviation(bounded, raw, 50_000, seed=7)["hausdorff_mm"] <= 0.22
 
 
+def test_a_level_whose_input_crosses_itself_fails():
+    # Two closed spheres that cross: the crossing faces are the input's own, and no
+    # freezing can take them away.
+    a = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    b = a.copy().apply_translation([6.0, 0.0, 0.0])
+    both = trimesh.util.concatenate([a, b])
+    mesh = Mesh(both.vertices, both.faces)
+    assert len(self_intersecting_pairs(mesh.vertices, mesh.faces)) > 0
+    assert decimate_within(mesh, 0.5, SurfaceReference(mesh, 2000), 10**9, None) == (None, None)
+
+
 def test_voxels_exactly_at_the_iso_level_give_no_zero_area_faces():
     # Bone at exactly the threshold puts each edge's crossing on the bone voxel's centre:
     # without care the vertices of several edges of one voxel coincide.

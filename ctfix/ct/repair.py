@@ -325,16 +325,18 @@ def decimate_within(
     small tunnel it breaks the bound there, not everywhere. So the k-th round freezes the
     input's faces that touch a vertex within ``2 k`` median edge lengths
     (:data:`FREEZE_EDGES`) of a defect, or within that plus its distance of a sample beyond
-    the bound (twice that radius, and so on, until some face is frozen anew): the surface
-    there stays as it was and the rest is decimated again. Collapses beside a frozen patch
-    can make a new defect, which the next round freezes in turn.
+    the bound (up to 8 times that radius, until some face is frozen anew; else the defect
+    is the input's own): the surface there stays as it was and the rest is decimated again.
+    Collapses beside a frozen patch can make a new defect, which the next round freezes in
+    turn.
 
     Returns
     -------
     mesh : Mesh or None
         The decimated mesh, tidied, a closed 2-manifold without crossing faces; ``None``
         when :data:`FREEZE_ROUNDS` ran out, more than :data:`FREEZE_LIMIT` of the input
-        would be frozen, or manifold3d refused a mesh with no defect found here.
+        would be frozen, a defect lies where the input is frozen (its own), or manifold3d
+        refused a mesh with no defect found here.
     deviation : dict or None
         Its deviation to ``reference`` (:meth:`~ctfix.ct.deviation.Deviation.summary`).
     """
@@ -356,12 +358,17 @@ def decimate_within(
         points, depth = np.vstack([candidate.vertices[bad], far]), np.concatenate([np.zeros(len(bad)), depth])
         if tree is None:
             tree = cKDTree(mesh.vertices)
-        scale, n_frozen = FREEZE_EDGES * round_, frozen.sum()
-        while frozen.sum() == n_frozen:
+        scale = FREEZE_EDGES * round_
+        for _ in range(4):
             near = np.zeros(len(mesh.vertices), bool)
             near[np.concatenate(tree.query_ball_point(points, scale * median_edge + depth)).astype(np.int64)] = True
-            frozen = frozen | near[mesh.faces].any(axis=1)
+            grown = frozen | near[mesh.faces].any(axis=1)
+            if grown.sum() > frozen.sum():
+                break
             scale *= 2.0
+        else:
+            break  # nothing left to freeze near them: the input's own defects
+        frozen = grown
         if frozen.sum() > FREEZE_LIMIT * mesh.n_faces:
             break
     return None, None
