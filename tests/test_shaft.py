@@ -175,9 +175,11 @@ def test_random_starts_clear_the_bone_under_a_roof(shaft):
     for seed in range(12):
         start = make_scenario("random", tree, 1.0, np.random.default_rng(seed), tool=tool).start
         axis = np.array([start, start + [0.0, 0.0, tool.shaft_length_mm]])
-        assert open3d_signed_distance(solid.vertices, solid.faces, start[None])[0] - 1.0 >= 1.0 - 1e-4, seed
+        burr = open3d_signed_distance(solid.vertices, solid.faces, start[None])[0] - tool.burr_radius_mm
+        assert burr >= 1.0 - 1e-4, seed  # the clearance a start must have
         if shaft:
-            assert open3d_shaft_clearance(solid.vertices, solid.faces, axis[:1], axis[1:], 0.8)[0] >= 1.0 - 1e-4
+            clearance = open3d_shaft_clearance(solid.vertices, solid.faces, axis[:1], axis[1:], tool.shaft_radius_mm)
+            assert clearance[0] >= 1.0 - 1e-4, seed
 
 
 # -- the tip alone is today's -------------------------------------------------------------
