@@ -350,8 +350,10 @@ def decimate_within(
         if candidate.n_faces == 0:
             return None, None
         bad = defect_vertices(candidate)
-        distances = reference.distances(candidate)
-        far, depth = distances.points_beyond(np.inf if max_error_mm is None else max_error_mm)
+        far, depth = np.zeros((0, 3)), np.zeros(0)
+        if len(bad) == 0 or max_error_mm is not None:  # without a bound, only an answer is measured
+            distances = reference.distances(candidate)
+            far, depth = distances.points_beyond(np.inf if max_error_mm is None else max_error_mm)
         if len(bad) == 0 and len(far) == 0:
             # No unpaired half-edge and no crossing: manifold3d's check is what remains.
             return (candidate, distances.summary()) if is_closed_manifold(candidate) else (None, None)

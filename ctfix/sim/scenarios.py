@@ -226,9 +226,9 @@ def forbidden_point(
 
 
 def _start_clearance_mm(tree: CovarianceTree, tool, tip: np.ndarray) -> float:
-    """Clearance of a vertical tool with its tip at ``tip``: the burr's, and its shaft's."""
-    closest = tree.closest_point(tip, warm_start=False)
-    burr = (closest.signed_distance if np.isfinite(closest.signed_distance) else closest.distance) - tool.burr_radius_mm
+    """Clearance of a vertical tool with its tip at ``tip``: the burr's (a capsule of no
+    length), and its shaft's."""
+    burr = segment_clearance_mm(tree, tip, tip, tool.burr_radius_mm)
     if not tool.has_shaft:
         return burr
     end = tip + np.array([0.0, 0.0, tool.shaft_length_mm])
