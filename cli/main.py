@@ -142,9 +142,8 @@ def segment(
     config: SegmentConfig = None,
 ):
     """CT to a watertight bone mesh: bone.stl, bone.ply, mask.nii.gz, qa/*.png, manifest.json."""
-    from ctfix.pipeline.stages import stage_for_command
+    from ctfix.ct.chain import STAGE as stage
 
-    stage = stage_for_command("segment")
     with user_errors():
         with step_progress(stage.steps, quiet or as_json) as on_step:
             manifest = stage.run(config, {"ct": input_path}, outdir, on_step)
@@ -179,9 +178,8 @@ def structures(
     config: StructuresConfig = None,
 ):
     """Critical structures to one closed mesh each: <name>.stl/.ply, qa/<name>.png, structures.json, manifest.json."""
-    from ctfix.pipeline.stages import stage_for_command
+    from ctfix.structures.stage import STAGE as stage
 
-    stage = stage_for_command("structures")
     with user_errors():
         manifest = stage.run(config, {"segmentation": segmentation, "ct": ct}, outdir, None)
     record = manifest.to_dict()
@@ -329,9 +327,8 @@ def simulate(
     config: EvaluateConfig = None,
 ):
     """Drive the simulated Mark I against a mesh fixture; write trajectory, metrics, plots, manifest."""
-    from ctfix.pipeline.stages import stage_for_command
+    from ctfix.sim.stage import STAGE as stage
 
-    stage = stage_for_command("simulate")
     with user_errors():
         if (mesh_or_tree is None) == (config.fixtures is None):
             raise InputError(None, "give a mesh or tree, or --fixtures SET.toml (one of them)")
@@ -428,9 +425,8 @@ def register(
     config: RegisterConfig = None,
 ):
     """Register a point cloud to a mesh: T_mesh_from_points.json/.tfm, registered_points.ply, residuals.png."""
-    from ctfix.pipeline.stages import stage_for_command
+    from ctfix.register.stage import STAGE as stage
 
-    stage = stage_for_command("register")
     with user_errors():
         with step_progress(stage.steps, as_json) as on_step:
             manifest = stage.run(config, {"mesh": mesh, "points": points}, outdir, on_step)

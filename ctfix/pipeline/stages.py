@@ -24,8 +24,3 @@ EXTERNAL = ("ct", "points", "segmentation")
 def producer(artefact: str) -> Stage | None:
     """The registered stage that writes ``artefact``."""
     return next((s for s in STAGES.values() if artefact in s.outputs or artefact in s.extras), None)
-
-
-def stage_for_command(command: str) -> Stage:
-    """The stage a single-stage CLI command runs."""
-    return next(s for s in STAGES.values() if s.command == command)

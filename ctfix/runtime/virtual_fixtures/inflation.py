@@ -23,7 +23,9 @@ their largest value over a face or edge is at one of its vertices):
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2, norm
+
+# scipy.special's quantiles, not scipy.stats' (half a second to import in every process).
+from scipy.special import chdtri, ndtri
 
 from ctfix.covtree import CovarianceTree
 from ctfix.register.uncertainty import displacement_covariance, normal_sigma_mm
@@ -60,10 +62,10 @@ def coverage_factor(confidence: float, rank: int = 6, statistic: str = PER_POINT
     float
     """
     if statistic == PER_POINT:
-        return float(norm.ppf(confidence))
+        return float(ndtri(confidence))
     if statistic != SIMULTANEOUS:
         raise ValueError(f"statistic must be one of {', '.join(STATISTICS)}, not {statistic!r}")
-    return float(np.sqrt(chi2.ppf(confidence, max(rank, 1))))
+    return float(np.sqrt(chdtri(max(rank, 1), 1.0 - confidence)))
 
 
 def fallback_covariance(tre_mm: float) -> tuple[np.ndarray, np.ndarray]:
