@@ -19,6 +19,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
+from ctfix.ct import repair
 from ctfix.ct.deviation import surface_deviation
 from ctfix.ct.repair import (
     RepairParams,
@@ -26,6 +27,7 @@ from ctfix.ct.repair import (
     accept_candidate,
     clean_mesh,
     decimate,
+    decimate_and_repair,
     decimate_within,
     defect_vertices,
     tidy_decimated,
@@ -252,6 +254,21 @@ def test_decimation_keeps_the_input_around_its_defects(seed):
     bounded, dev = decimate_within(raw, 0.7, reference, 10**9, 0.2)
     assert is_closed_manifold(bounded) and dev["hausdorff_mm"] <= 0.2
     assert surface_deviation(bounded, raw, 50_000, seed=7)["hausdorff_mm"] <= 0.22
+
+
+def test_a_target_that_cannot_be_repaired_is_retried_with_more_faces(monkeypatch):
+    # One round per level: the sheets' defects at 20 % of the faces are not all repaired,
+    # and the surface was kept undecimated; at 30 % they are.
+    monkeypatch.setattr(repair, "FREEZE_ROUNDS", 1)
+    raw = _ball_with_thin_sheets(0)
+    reference = SurfaceReference(raw, 20_000)
+    target = int(0.2 * raw.n_faces)
+    assert decimate_within(raw, 1.0 - target / raw.n_faces, reference, 10**9, None) == (None, None)
+    out, report = decimate_and_repair(raw, RepairParams(target_faces=target, min_component_mm3=0.0))
+    assert is_closed_manifold(out) and len(self_intersecting_pairs(out.vertices, out.faces)) == 0
+    assert report["self_intersecting_pairs"] == 0 and report["method"] == "fast-simplification"
+    assert repair.TARGET_GROWTH * target <= report["faces"] < 0.5 * raw.n_faces
+    assert f"decimation to {target} faces could not be repaired" in " ".join(report["warnings"])
 
 
 def test_a_level_whose_input_crosses_itself_fails():

@@ -26,16 +26,19 @@ def _assert_watertight_mesh(out, min_cm3, max_cm3, min_reduction):
 
 
 @pytest.mark.parametrize(
-    "name, min_cm3, max_cm3, min_reduction",
+    "name, options, min_cm3, max_cm3, min_reduction",
     [
         # Lumbar spine, pelvis, femoral heads: at 3 mm voxels no decimation holds 0.2 mm.
-        ("pelvis_ct.nii.gz", 250, 4000, 0.0),
-        ("phantom_head_dicom", 50, 2000, 0.85),  # skull-like shell of the head phantom
+        ("pelvis_ct.nii.gz", [], 250, 4000, 0.0),
+        # The skull-like shell of the head phantom, 889,876 raw faces (its default bound's
+        # result is in docs/benchmarks.md, real scans): one decimation, to 180,000 faces, pinches,
+        # tears and folds it in some 250 places, which three rounds repair.
+        ("phantom_head_dicom", ["--target-faces", "180000"], 50, 2000, 0.78),
     ],
 )
-def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, min_cm3, max_cm3, min_reduction):
+def test_real_scan_gives_watertight_mesh(shared_data, tmp_path, name, options, min_cm3, max_cm3, min_reduction):
     out = tmp_path / "out"
-    run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", check=True)
+    run_cli("segment", shared_data / "ct" / name, "-o", out, "--quiet", *options, check=True)
     _assert_watertight_mesh(out, min_cm3, max_cm3, min_reduction)
 
 

@@ -40,6 +40,7 @@ FREEZE_ROUNDS = 5  # decimations per level at most, each keeping more faces arou
 FIRST_LEVELS = (MIN_REDUCTION, 0.75, 0.5, 0.25)  # reductions tried until one holds the bound
 FREEZE_LIMIT = 0.5  # a level that would keep more of its input undecimated has failed
 FREEZE_EDGES = 2.0  # faces are frozen this many median edge lengths around a defect
+TARGET_TRIES, TARGET_GROWTH = 4, 1.5  # a target that fails is retried keeping 1.5x the faces
 
 
 @dataclass(frozen=True)
@@ -361,9 +362,18 @@ def decimate_within(
         if tree is None:
             tree = cKDTree(mesh.vertices)
         scale = FREEZE_EDGES * round_
+        # The faces at each point's nearest vertex are frozen below whatever else is: when
+        # they alone pass the limit (a level off nearly everywhere), the ball queries,
+        # seconds for the hundred thousand points of such a level, would change nothing.
+        gap, nearest = tree.query(points, workers=-1)
+        hit = np.zeros(len(mesh.vertices), bool)
+        hit[nearest[gap <= scale * median_edge + depth]] = True
+        if (frozen | hit[mesh.faces].any(axis=1)).sum() > FREEZE_LIMIT * mesh.n_faces:
+            break
         for _ in range(4):
             near = np.zeros(len(mesh.vertices), bool)
-            near[np.concatenate(tree.query_ball_point(points, scale * median_edge + depth)).astype(np.int64)] = True
+            balls = tree.query_ball_point(points, scale * median_edge + depth, workers=-1)
+            near[np.concatenate(balls).astype(np.int64)] = True
             grown = frozen | near[mesh.faces].any(axis=1)
             if grown.sum() > frozen.sum():
                 break
@@ -386,8 +396,10 @@ def decimate_and_repair(
     repaired where it broke (:func:`decimate_within`); then it is reduced further from
     there while the symmetric Hausdorff distance to ``raw`` stays within the bound. When
     no level holds, manifold3d's tolerance-bounded simplification is tried. A result
-    short of 90 % fewer faces carries a warning with the reduction reached. Components
-    too small to decimate are kept whole.
+    short of 90 % fewer faces carries a warning with the reduction reached. With
+    ``target_faces``, a decimation to that count that cannot be repaired is tried again
+    keeping 1.5 times as many faces (:data:`TARGET_TRIES` tries in all), with a warning.
+    Components too small to decimate are kept whole.
 
     Parameters
     ----------
@@ -417,8 +429,19 @@ def decimate_and_repair(
     warnings: list[str] = []
     best, best_dev, method = None, None, "fast-simplification"
     if params.target_faces is not None:
-        reduction = max(0.0, 1.0 - params.target_faces / n_raw)
-        best, best_dev = decimate_within(raw_clean, reduction, reference, params.block_faces, None)
+        # A target whose decimation the rounds cannot repair is retried keeping more
+        # faces, as the bound's levels are, rather than left undecimated.
+        keep = min(1.0, params.target_faces / n_raw)
+        for tries in range(1, TARGET_TRIES + 1):
+            best, best_dev = decimate_within(raw_clean, 1.0 - keep, reference, params.block_faces, None)
+            if best is not None or tries == TARGET_TRIES or TARGET_GROWTH * keep >= 1.0:
+                break
+            keep *= TARGET_GROWTH
+        if best is not None and keep > params.target_faces / n_raw:
+            warnings.append(
+                f"decimation to {params.target_faces} faces could not be repaired; "
+                f"{best.n_faces} faces from one to {round(keep * n_raw)} instead"
+            )
         if best is not None and best_dev["hausdorff_mm"] > params.max_error_mm:
             warnings.append(
                 f"decimation to {params.target_faces} faces deviates "
@@ -458,9 +481,9 @@ def decimate_and_repair(
         best = raw_clean
         best_dev = reference.deviation(best)
         method = "none"
+        within = f"within {params.max_error_mm} mm" if params.target_faces is None else "at any face count tried"
         warnings.append(
-            f"no decimation stayed a closed 2-manifold without crossing faces within {params.max_error_mm} mm; "
-            "the undecimated surface is kept"
+            f"no decimation stayed a closed 2-manifold without crossing faces {within}; the undecimated surface is kept"
         )
         n_crossing = len(self_intersecting_pairs(best.vertices, best.faces))
     if best_dev["hausdorff_mm"] > params.max_error_mm and params.target_faces is None:
