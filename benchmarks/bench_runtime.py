@@ -304,23 +304,37 @@ def temporal_bone_set(folder: Path) -> tuple:
     return load_fixture_set(toml), toml
 
 
+PROXY_MM = 0.1  # the shaft proxies' tolerance in the proxied run
+
+
 def temporal_bone(duration: float) -> dict:
     """The temporal-bone phantom's set: burr + 60 mm shaft against the same set without the
-    shaft, and the tip-only tick on the phantom head's skull, random pushes, one run."""
+    shaft, the same set with the shaft held off proxies (``shaft_proxy_mm``), and the
+    tip-only tick on the phantom head's skull, random pushes, one run."""
     import tempfile
     from dataclasses import replace
 
     from ctfix.mesh import load_mesh
-    from ctfix.runtime.virtual_fixtures.set import Tool
+    from ctfix.runtime.virtual_fixtures.set import Tool, load_fixture_set
     from ctfix.sim.set_run import simulate_set
 
     with tempfile.TemporaryDirectory() as tmp:
-        fs, _ = temporal_bone_set(Path(tmp))
+        fs, toml = temporal_bone_set(Path(tmp))
         faces = {f.name: t.topology.n_faces for f, t in zip(fs.fixtures, fs.trees)}
         out = {"faces": faces}
         burr_only = replace(fs, tool=Tool(burr_radius_mm=fs.tool.burr_radius_mm))
+        proxied = toml.with_name("tb_fixtures_proxies.toml")
+        proxied.write_text(
+            toml.read_text().replace('role = "keep_out"\n', f'role = "keep_out"\nshaft_proxy_mm = {PROXY_MM}\n')
+        )
+        t0 = time.perf_counter()
+        proxy_set = load_fixture_set(proxied)
+        out["proxy load s"] = time.perf_counter() - t0
+        out["proxies"] = {
+            f.name: (p[0].topology.n_faces, p[1]) for f, p in zip(proxy_set.fixtures, proxy_set.shaft_proxies) if p
+        }
         for scenario in ("random", "lever"):
-            for label, set_ in (("burr + shaft", fs), ("burr only", burr_only)):
+            for label, set_ in (("burr + shaft", fs), ("burr + shaft, proxies", proxy_set), ("burr only", burr_only)):
                 config = SimConfig(scenario=scenario, duration_s=duration, seed=1)
                 out[f"{label}, {scenario}"] = simulate_set(set_, config, set_.control_config(ControlConfig())).metrics
         skull = head_skull(Path(tmp))
@@ -398,23 +412,29 @@ def main() -> None:
     if args.temporal_bone:
         tb = temporal_bone(args.duration)
         print(f"temporal-bone set, {args.duration:g} s at 1 kHz per run; faces {tb['faces']}")
-        labels = [f"{t}, {s}" for s in ("random", "lever") for t in ("burr + shaft", "burr only")]
-        head = f"{'tool, pushes':>21s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s}"
-        print(f"{head} {'min clearance mm':>17s}")
+        proxies = ", ".join(f"{k} {n} faces within {b:.3f} mm" for k, (n, b) in tb["proxies"].items())
+        print(f"shaft proxies ({PROXY_MM} mm, built in {tb['proxy load s']:.1f} s with the set): {proxies}")
+        tools = ("burr + shaft", "burr + shaft, proxies", "burr only")
+        labels = [f"{t}, {s}" for s in ("random", "lever") for t in tools]
+        head = f"{'tool, pushes':>30s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s}"
+        print(f"{head} {'min clearance mm':>17s} {'shaft min clearance mm':>23s}")
         for label in [*labels, "tip only, skull"]:
             m = tb[label]
+            shaft = m.get("shaft", {}).get("min_clearance_mm", float("nan"))
             print(
-                f"{label:>21s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
-                f"{m['fail_safe_stops']:6d} {m.get('min_clearance_mm', float('nan')):17.4f}"
+                f"{label:>30s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
+                f"{m['fail_safe_stops']:6d} {m.get('min_clearance_mm', float('nan')):17.4f} {shaft:23.4f}"
             )
         tip_only = tb["tip only, skull"]["tick_us"]["p99"]
         for s in ("random", "lever"):
-            shaft, burr = (tb[f"{t}, {s}"]["tick_us"]["p99"] for t in ("burr + shaft", "burr only"))
-            print(f"  {s}: shaft / no-shaft p99 ratio {shaft / burr:.2f} (target <= 1.3)")
-            print(
-                f"  {s}: set with shaft / tip-only skull ({tb['skull faces']} faces) p99 ratio "
-                f"{shaft / tip_only:.2f} (target <= 2)"
-            )
+            burr = tb[f"burr only, {s}"]["tick_us"]["p99"]
+            for t in tools[:2]:
+                shaft = tb[f"{t}, {s}"]["tick_us"]["p99"]
+                print(f"  {s}, {t}: shaft / no-shaft p99 ratio {shaft / burr:.2f} (target <= 1.3)")
+                print(
+                    f"  {s}, {t}: set with shaft / tip-only skull ({tb['skull faces']} faces) p99 ratio "
+                    f"{shaft / tip_only:.2f} (target <= 2)"
+                )
         return
     subs = (5, 6) if args.quick else (5, 6, 7, 8)
     CovarianceTree.build(bumpy_sphere(2))

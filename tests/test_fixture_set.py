@@ -100,13 +100,13 @@ def write_set(folder: Path, text: str, meshes: dict | None = None) -> Path:
     return path
 
 
-def build_scene(folder: Path) -> tuple:
-    """The scene's set written into ``folder`` and loaded, and its meshes by name."""
+def build_scene(folder: Path, text: str = SCENE_TOML) -> tuple:
+    """The scene's set (``text``) written into ``folder`` and loaded, and its meshes by name."""
     meshes = scene_meshes()
     tube = meshes.pop("tube")
     (folder / "extra").mkdir()
     tube.export(folder / "extra" / "tube.stl")
-    path = write_set(folder, SCENE_TOML, meshes)
+    path = write_set(folder, text, meshes)
     return load_fixture_set(path), {**meshes, "tube": tube}
 
 

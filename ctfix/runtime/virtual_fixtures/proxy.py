@@ -1,0 +1,134 @@
+"""A coarse stand-in for a structure, for the shaft: fewer triangles, a proven distance.
+
+A shaft lying along a finely meshed sheet (a sigmoid sinus, a dura) is within reach of
+thousands of its triangles at once, and an exact query visits every one of them each
+tick. A decimated copy of the structure (the *proxy*) has a tenth of them. If every point
+of the structure lies within ``h`` of the proxy (the one-sided Hausdorff distance from the
+structure to the proxy), then for any point ``x``, ``d(x, structure) >= d(x, proxy) - h``:
+take the structure's point ``y`` closest to ``x`` and a proxy point ``c`` within ``h`` of
+``y``; ``d(x, proxy) <= |x - c| <= |x - y| + h``. So the shaft kept ``R + h`` off the
+proxy is kept ``R`` off the structure: the proxy's rows are sufficient, conservative by
+at most ``2 h`` (the proxy may also lie up to ``h``-ish inside). The burr keeps the exact
+mesh.
+
+``h`` is bounded, not sampled (:func:`distance_bound_mm`): the distance to the proxy is
+1-Lipschitz, and every point of a structure's triangle lies within ``e / (m sqrt(3))`` of
+a node of that triangle's grid of ``m`` subdivisions per side (``e`` its longest edge: no
+point of a triangle is farther from its nearest corner than its circumradius, at most the
+longest edge over ``sqrt(3)`` in an acute triangle and half of it in any other), so ``h``
+is at most the largest distance at a node plus that.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ctfix.ct.deviation import DistanceField
+from ctfix.ct.repair import RepairParams, SurfaceReference, decimate_within
+from ctfix.mesh import Mesh
+
+# Reductions tried, the coarsest first; the first that holds the tolerance on samples is
+# taken, and then bounded exactly.
+PROXY_LEVELS = (0.95, 0.9, 0.75, 0.5)
+# The grid's spacing is chosen so that its covering radius is this fraction of the tolerance.
+COVER_FRACTION = 0.25
+# Nodes a bound may measure in all (a few seconds' work); a mesh of long slivers that would
+# need more keeps its own mesh for the shaft.
+MAX_NODES = 30_000_000
+# Open3D measures in float32 about the mesh centre: 1e-5 mm at 100 mm, with room to spare.
+FLOAT32_SLACK_MM = 1e-4
+# Nodes measured per call, to bound the memory of a CT-sized structure's grid.
+CHUNK_POINTS = 1 << 20
+
+
+def _grid(m: int) -> np.ndarray:
+    """(K, 3) barycentric weights of a triangle's grid of ``m`` subdivisions per side."""
+    i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+    keep = i + j <= m
+    i, j = i[keep], j[keep]
+    return np.stack([m - i - j, i, j], axis=1) / m
+
+
+def distance_bound_mm(surface: Mesh, proxy: Mesh, cover_mm: float) -> float:
+    """An upper bound on the distance from any point of ``surface`` to ``proxy``.
+
+    Parameters
+    ----------
+    surface, proxy : Mesh
+    cover_mm : float
+        Largest distance from a point of ``surface`` to the nearest node measured (> 0):
+        each triangle gets as many subdivisions as this needs.
+
+    Returns
+    -------
+    float
+        ``max`` over the nodes of their distance to ``proxy``, plus each one's covering
+        radius (module notes), plus :data:`FLOAT32_SLACK_MM`.
+
+    Raises
+    ------
+    ValueError
+        ``cover_mm`` not > 0, or more than :data:`MAX_NODES` nodes needed.
+    """
+    if not cover_mm > 0.0:
+        raise ValueError(f"cover_mm must be > 0, not {cover_mm}")
+    tri = surface.vertices[surface.faces]
+    longest = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(axis=1)
+    m = np.maximum(np.ceil(longest / (np.sqrt(3.0) * cover_mm)), 1.0)
+    nodes = float(((m + 1) * (m + 2) / 2).sum())
+    if nodes > MAX_NODES:
+        raise ValueError(f"a grid {cover_mm:g} mm fine needs {nodes:.3g} nodes (at most {MAX_NODES:.3g})")
+    m = m.astype(np.int64)
+    field = DistanceField(proxy)
+    bound = 0.0
+    for mi in np.unique(m):
+        faces = np.flatnonzero(m == mi)
+        weights = _grid(int(mi))
+        per_chunk = max(1, CHUNK_POINTS // len(weights))
+        for s in range(0, len(faces), per_chunk):
+            f = faces[s : s + per_chunk]
+            nodes = np.einsum("kc,fcd->fkd", weights, tri[f]).reshape(-1, 3)
+            d = field.distance(nodes).reshape(len(f), len(weights)).max(axis=1)
+            bound = max(bound, float((d + longest[f] / (mi * np.sqrt(3.0))).max()))
+    return bound + FLOAT32_SLACK_MM
+
+
+def shaft_proxy(surface: Mesh, tolerance_mm: float, n_samples: int = 100_000) -> tuple[Mesh, float]:
+    """The coarsest decimation of ``surface`` within ``tolerance_mm`` of it, and its bound.
+
+    Parameters
+    ----------
+    surface : Mesh
+        A closed 2-manifold (a fixture's mesh).
+    tolerance_mm : float
+        Largest sampled deviation accepted, both ways (> 0); the returned bound is
+        proven (:func:`distance_bound_mm`, with a grid covering a quarter of it).
+    n_samples : int
+        Samples per side for choosing the level.
+
+    Returns
+    -------
+    proxy : Mesh
+        A closed 2-manifold without crossing faces (:func:`~ctfix.ct.repair.decimate_within`),
+        or ``surface`` itself when no level holds or the bound would need more than
+        :data:`MAX_NODES` nodes.
+    bound_mm : float
+        Every point of ``surface`` lies within this of ``proxy`` (0 for ``surface`` itself).
+
+    Raises
+    ------
+    ValueError
+        A tolerance that is not a finite number > 0.
+    """
+    if not (np.isfinite(tolerance_mm) and tolerance_mm > 0.0):
+        raise ValueError(f"a shaft proxy's tolerance must be finite and > 0 mm, not {tolerance_mm}")
+    reference = SurfaceReference(surface, n_samples)
+    block = RepairParams().block_faces
+    for reduction in PROXY_LEVELS:
+        proxy, _ = decimate_within(surface, reduction, reference, block, tolerance_mm)
+        if proxy is not None:
+            try:
+                return proxy, distance_bound_mm(surface, proxy, COVER_FRACTION * tolerance_mm)
+            except ValueError:
+                break  # slivers too long to bound at this tolerance
+    return surface, 0.0

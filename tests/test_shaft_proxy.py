@@ -1,0 +1,91 @@
+"""The shaft held off a decimated copy of each structure (ctfix.runtime.virtual_fixtures.proxy):
+the copy's distance bound against dense samples measured by the covariance tree (not
+Open3D, which the bound uses), and the shaft kept clear of the true meshes by Open3D."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from test_fixture_set import SCENE_TOML, build_scene
+from test_shaft import TOLERANCE_MM, open3d_shaft_clearance
+
+from ctfix.covtree import CovarianceTree
+from ctfix.errors import InputError
+from ctfix.mesh import Mesh
+from ctfix.mesh.sampling import surface_samples
+from ctfix.runtime.virtual_fixtures.proxy import COVER_FRACTION, distance_bound_mm, shaft_proxy
+from ctfix.sim.run import SimConfig
+from ctfix.sim.set_run import simulate_set
+
+PROXY_TOML = SCENE_TOML.replace("margin_mm = 1.0\n", "margin_mm = 1.0\nshaft_proxy_mm = 0.1\n").replace(
+    'mesh = "extra/tube.stl"\nrole = "keep_out"\n', 'mesh = "extra/tube.stl"\nrole = "keep_out"\nshaft_proxy_mm = 0.1\n'
+)
+
+
+def _bumpy_ball(seed: int) -> Mesh:
+    m = trimesh.creation.icosphere(subdivisions=5, radius=8.0)
+    v = np.asarray(m.vertices, float)
+    rng = np.random.default_rng(seed)
+    k = rng.normal(size=(4, 3))
+    bumps = sum(0.4 * np.sin(v @ kk) for kk in k)
+    return Mesh(v * (1.0 + 0.05 * bumps / 8.0)[:, None], np.asarray(m.faces))
+
+
+def _distances(points: np.ndarray, mesh: Mesh) -> np.ndarray:
+    return CovarianceTree.build(mesh).closest_points(points)["distance"]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_every_point_of_the_surface_lies_within_the_bound_of_its_proxy(seed):
+    surface = _bumpy_ball(seed)
+    proxy, bound = shaft_proxy(surface, 0.1)
+    assert proxy.n_faces < 0.5 * surface.n_faces and bound > 0
+    d = _distances(surface_samples(surface, 300_000, seed=seed + 10), proxy)
+    assert d.max() <= bound
+    # A bound, not a guess: within the grid's covering radius of what the samples see.
+    assert bound <= d.max() + COVER_FRACTION * 0.1 + 0.01
+
+
+def test_the_bound_of_a_shifted_copy_is_the_shift():
+    m = trimesh.creation.icosphere(subdivisions=3, radius=5.0)
+    surface = Mesh(np.asarray(m.vertices, float), np.asarray(m.faces))
+    shifted = Mesh(surface.vertices + [0.3, 0.0, 0.0], surface.faces)
+    bound = distance_bound_mm(surface, shifted, 0.02)
+    assert 0.3 - 1e-9 <= bound <= 0.3 + 0.02 + 1e-3
+    assert _distances(surface_samples(surface, 100_000), shifted).max() <= bound
+
+
+def test_the_lever_keeps_the_shaft_off_the_true_meshes_with_proxies(tmp_path):
+    fs, meshes = build_scene(tmp_path, PROXY_TOML)
+    proxies = dict(zip(fs.names, fs.shaft_proxies))
+    assert proxies["cavity"] is None and proxies["stapes"] is None  # a keep-in region; none asked for
+    for name in ("nerve", "tube"):
+        tree, bound = proxies[name]
+        assert tree.topology.n_faces < fs.trees[fs.names.index(name)].topology.n_faces and 0 < bound < 0.2
+    res = simulate_set(fs, SimConfig(scenario="lever", duration_s=1.5, seed=2))
+    assert res.metrics["fail_safe_stops"] == 0
+    nearest = np.inf
+    for spec, sign in zip(fs.fixtures, fs.signs):
+        if sign < 0:
+            continue
+        mesh = meshes[{"stapes": "ball"}.get(spec.name, spec.name)]
+        offset = fs.tool.shaft_radius_mm + spec.margin_mm
+        clearance = open3d_shaft_clearance(mesh.vertices, mesh.faces, res.tip_mm, res.shaft_end_mm, offset)
+        assert clearance.min() >= -TOLERANCE_MM, (spec.name, clearance.min())
+        nearest = min(nearest, clearance.min())
+    assert nearest <= 1.0  # the lever does bring the shaft to a structure
+    # The simulation's own exact check of the shaft, on the fixtures' meshes.
+    assert res.metrics["shaft"]["min_clearance_mm"] >= -1e-9
+
+
+def test_a_proxy_for_a_keep_in_region_is_refused(tmp_path):
+    text = SCENE_TOML.replace('role = "keep_in"\n', 'role = "keep_in"\nshaft_proxy_mm = 0.1\n')
+    with pytest.raises(InputError, match="fixture cavity: shaft_proxy_mm is for keep-out fixtures"):
+        build_scene(tmp_path, text)
+
+
+def test_a_proxy_tolerance_out_of_range_is_refused(tmp_path):
+    text = PROXY_TOML.replace("shaft_proxy_mm = 0.1", "shaft_proxy_mm = 5.0", 1)
+    with pytest.raises(InputError, match="shaft_proxy_mm"):
+        build_scene(tmp_path, text)
