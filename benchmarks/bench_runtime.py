@@ -16,8 +16,9 @@ The compiled tick is timed beside an older commit's tick on the same mesh, side 
 in one run (``--against COMMIT``, a temporary git worktree of it runs
 the same driver, alternating with this tree, best median of each kept), and the
 temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``) with a
-1 mm burr on a 60 mm shaft beside the same set without the shaft and the tip-only tick on
-the phantom head's segmented skull (``--temporal-bone``); that set's shaft query on the
+1 mm burr on a 60 mm shaft beside the same set with the shaft held off 0.1 mm proxies
+(``shaft_proxy_mm``), the same set without the shaft and the tip-only tick on the phantom
+head's segmented skull (``--temporal-bone``, alternating rounds); that set's shaft query on the
 segments of its slowest ticks beside an older commit's (``--shaft-query COMMIT``, the same
 worktree alternation). ``--robots`` times the whole
 tool on the 1.3M-face mesh driven by the Mark I, the UR5 and the Panda in one run, the
@@ -25,7 +26,7 @@ same pushes for each (target: Panda p99 <= 1.3x the Mark I's).
 
     .venv/bin/python benchmarks/bench_runtime.py [--quick] [--shaft-only]
     .venv/bin/python benchmarks/bench_runtime.py --against 66c77e2 [--mesh BONE.ply]
-    .venv/bin/python benchmarks/bench_runtime.py --temporal-bone [--duration 10]
+    .venv/bin/python benchmarks/bench_runtime.py --temporal-bone [--duration 10] [--rounds 3]
     .venv/bin/python benchmarks/bench_runtime.py --shaft-query e17d774 [--duration 5]
     .venv/bin/python benchmarks/bench_runtime.py --robots [--duration 5]
 """
@@ -307,10 +308,11 @@ def temporal_bone_set(folder: Path) -> tuple:
 PROXY_MM = 0.1  # the shaft proxies' tolerance in the proxied run
 
 
-def temporal_bone(duration: float) -> dict:
+def temporal_bone(duration: float, rounds: int = 3) -> dict:
     """The temporal-bone phantom's set: burr + 60 mm shaft against the same set without the
     shaft, the same set with the shaft held off proxies (``shaft_proxy_mm``), and the
-    tip-only tick on the phantom head's skull, random pushes, one run."""
+    tip-only tick on the phantom head's skull, random pushes, ``rounds`` alternating
+    rounds in one process (each configuration's run of median p99 reported)."""
     import tempfile
     from dataclasses import replace
 
@@ -333,15 +335,23 @@ def temporal_bone(duration: float) -> dict:
         out["proxies"] = {
             f.name: (p[0].topology.n_faces, p[1]) for f, p in zip(proxy_set.fixtures, proxy_set.shaft_proxies) if p
         }
-        for scenario in ("random", "lever"):
-            for label, set_ in (("burr + shaft", fs), ("burr + shaft, proxies", proxy_set), ("burr only", burr_only)):
-                config = SimConfig(scenario=scenario, duration_s=duration, seed=1)
-                out[f"{label}, {scenario}"] = simulate_set(set_, config, set_.control_config(ControlConfig())).metrics
         skull = head_skull(Path(tmp))
         tree = CovarianceTree.build(load_mesh(skull))
         out["skull faces"] = tree.topology.n_faces
-        config = SimConfig(scenario="random", duration_s=duration, seed=1)
-        out["tip only, skull"] = simulate(tree, config, ControlConfig()).metrics
+        runs: dict = {}
+        for _ in range(rounds):  # alternating, so that a slow spell of the machine hits every run
+            for scenario in ("random", "lever"):
+                sets = (("burr + shaft", fs), ("burr + shaft, proxies", proxy_set), ("burr only", burr_only))
+                for label, set_ in sets:
+                    config = SimConfig(scenario=scenario, duration_s=duration, seed=1)
+                    metrics = simulate_set(set_, config, set_.control_config(ControlConfig())).metrics
+                    runs.setdefault(f"{label}, {scenario}", []).append(metrics)
+            config = SimConfig(scenario="random", duration_s=duration, seed=1)
+            runs.setdefault("tip only, skull", []).append(simulate(tree, config, ControlConfig()).metrics)
+    for label, ms in runs.items():
+        # The run whose p99 is the median of the rounds' stands for the configuration.
+        ms = sorted(ms, key=lambda m: m["tick_us"]["p99"])
+        out[label] = {**ms[len(ms) // 2], "p99s": [m["tick_us"]["p99"] for m in ms]}
     return out
 
 
@@ -359,6 +369,7 @@ def main() -> None:
     parser.add_argument(
         "--duration", type=float, default=5.0, help="Simulated seconds per run (--against, set, robots)."
     )
+    parser.add_argument("--rounds", type=int, default=3, help="Alternating rounds of --temporal-bone's runs.")
     args = parser.parse_args()
     if args.robots:
         faces, runs = robot_rows(8, args.duration)
@@ -410,7 +421,7 @@ def main() -> None:
                 print(f"  {name}: best median ratio this tree / {args.shaft_query} {new / old:.2f}")
         return
     if args.temporal_bone:
-        tb = temporal_bone(args.duration)
+        tb = temporal_bone(args.duration, args.rounds)
         print(f"temporal-bone set, {args.duration:g} s at 1 kHz per run; faces {tb['faces']}")
         proxies = ", ".join(f"{k} {n} faces within {b:.3f} mm" for k, (n, b) in tb["proxies"].items())
         print(f"shaft proxies ({PROXY_MM} mm, built in {tb['proxy load s']:.1f} s with the set): {proxies}")
@@ -424,6 +435,7 @@ def main() -> None:
             print(
                 f"{label:>30s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
                 f"{m['fail_safe_stops']:6d} {m.get('min_clearance_mm', float('nan')):17.4f} {shaft:23.4f}"
+                f"   p99s {', '.join(f'{v:.1f}' for v in m['p99s'])}"
             )
         tip_only = tb["tip only, skull"]["tick_us"]["p99"]
         for s in ("random", "lever"):

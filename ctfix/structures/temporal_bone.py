@@ -756,6 +756,9 @@ FIXTURE_SET = """\
 # a 1 mm burr on a 60 mm shaft kept 0.5 mm off the facial nerve, the carotid and the sigmoid
 # sinus, with 2 mm slow zones. Mesh the structures into the folder named here first:
 #   ctfix structures {seg} -o {meshes} --ct {ct}
+# shaft_proxy_mm = 0.1 in a [[fixture]] holds the shaft off a decimated copy of that
+# structure instead (about twice as fast a tick along the sinus, the shaft kept up to
+# about 0.25 mm farther; docs/method.md, shaft proxies).
 structures = "{meshes}"
 
 [tool]
