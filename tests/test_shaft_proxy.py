@@ -1,4 +1,4 @@
-"""The shaft held off a decimated copy of each structure (ctfix.runtime.virtual_fixtures.proxy):
+"""The shaft held off a decimated copy of each structure (ctfix.structures.proxy):
 the copy's distance bound against dense samples measured by the covariance tree (not
 Open3D, which the bound uses), and the shaft kept clear of the true meshes by Open3D."""
 
@@ -14,9 +14,9 @@ from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.mesh import Mesh
 from ctfix.mesh.sampling import surface_samples
-from ctfix.runtime.virtual_fixtures.proxy import COVER_FRACTION, distance_bound_mm, shaft_proxy
 from ctfix.sim.run import SimConfig
 from ctfix.sim.set_run import simulate_set
+from ctfix.structures.proxy import COVER_FRACTION, distance_bound_mm, shaft_proxy
 
 PROXY_TOML = SCENE_TOML.replace("margin_mm = 1.0\n", "margin_mm = 1.0\nshaft_proxy_mm = 0.1\n").replace(
     'mesh = "extra/tube.stl"\nrole = "keep_out"\n', 'mesh = "extra/tube.stl"\nrole = "keep_out"\nshaft_proxy_mm = 0.1\n'

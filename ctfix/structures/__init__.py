@@ -4,7 +4,8 @@
 multi-label NIfTI, or a label map with a table; ``structure_mesh`` turns one structure
 into a closed, outward-facing mesh in LPS mm; ``run_structures`` is the stage that writes
 them all; ``phantom_structures`` are temporal-bone structures with exact signed distances
-in the bundled phantom head.
+in the bundled phantom head; ``proxy.shaft_proxy`` is a structure's coarse stand-in for
+the shaft, with a proven distance bound.
 """
 
 from ctfix.structures.meshing import MeshParams, structure_mesh
