@@ -111,17 +111,6 @@ def test_a_fixture_set_ticks_the_same(scene_set, scenario, shaft, rate_hz):
         assert "recovering" in seen
 
 
-def test_a_set_with_shaft_proxies_ticks_the_same(tmp_path):
-    from test_shaft_proxy import PROXY_TOML
-
-    fs = build_scene(tmp_path, PROXY_TOML)[0]
-    control = fs.control_config(ControlConfig())
-    for lever in (False, True):
-        sc = make_set_scenario(fs, 3.0, np.random.default_rng(2), tool=control.tool, lever=lever)
-        worst, seen = lockstep(lambda T: fs.mesh_fixtures(T), sc, control, 2500)
-        assert "fixture" in seen and worst <= AGREE, (lever, seen)
-
-
 @pytest.mark.parametrize("name", ["approach", "slide", "corner", "random", "lever", "forbidden"])
 def test_a_single_mesh_ticks_the_same(ball_tree, name):
     shaft = name in ("lever", "random")

@@ -1,12 +1,14 @@
 """The shaft held off a decimated copy of each structure (ctfix.structures.proxy):
 the copy's distance bound against dense samples measured by the covariance tree (not
-Open3D, which the bound uses), and the shaft kept clear of the true meshes by Open3D."""
+Open3D, which the bound uses), the shaft kept clear of the true meshes by Open3D, and
+the compiled tick against the Python reference with proxies."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import trimesh
+from test_compiled_tick import AGREE, lockstep
 from test_fixture_set import SCENE_TOML, build_scene
 from test_shaft import TOLERANCE_MM, open3d_shaft_clearance
 
@@ -14,13 +16,22 @@ from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
 from ctfix.mesh import Mesh
 from ctfix.mesh.sampling import surface_samples
+from ctfix.runtime.control import ControlConfig
 from ctfix.sim.run import SimConfig
+from ctfix.sim.scenarios import make_set_scenario
 from ctfix.sim.set_run import simulate_set
 from ctfix.structures.proxy import COVER_FRACTION, distance_bound_mm, shaft_proxy
 
-PROXY_TOML = SCENE_TOML.replace("margin_mm = 1.0\n", "margin_mm = 1.0\nshaft_proxy_mm = 0.1\n").replace(
-    'mesh = "extra/tube.stl"\nrole = "keep_out"\n', 'mesh = "extra/tube.stl"\nrole = "keep_out"\nshaft_proxy_mm = 0.1\n'
+# The nerve and the tube held off proxies; 0.2 mm, since the capsules' long slivers need
+# many nodes for a bound.
+PROXY_TOML = SCENE_TOML.replace("margin_mm = 1.0\n", "margin_mm = 1.0\nshaft_proxy_mm = 0.2\n").replace(
+    'mesh = "extra/tube.stl"\nrole = "keep_out"\n', 'mesh = "extra/tube.stl"\nrole = "keep_out"\nshaft_proxy_mm = 0.2\n'
 )
+
+
+@pytest.fixture(scope="module")
+def proxy_scene(tmp_path_factory):
+    return build_scene(tmp_path_factory.mktemp("proxy_scene"), PROXY_TOML)
 
 
 def _bumpy_ball(seed: int) -> Mesh:
@@ -56,13 +67,13 @@ def test_the_bound_of_a_shifted_copy_is_the_shift():
     assert _distances(surface_samples(surface, 100_000), shifted).max() <= bound
 
 
-def test_the_lever_keeps_the_shaft_off_the_true_meshes_with_proxies(tmp_path):
-    fs, meshes = build_scene(tmp_path, PROXY_TOML)
+def test_the_lever_keeps_the_shaft_off_the_true_meshes_with_proxies(proxy_scene):
+    fs, meshes = proxy_scene
     proxies = dict(zip(fs.names, fs.shaft_proxies))
     assert proxies["cavity"] is None and proxies["stapes"] is None  # a keep-in region; none asked for
     for name in ("nerve", "tube"):
         tree, bound = proxies[name]
-        assert tree.topology.n_faces < fs.trees[fs.names.index(name)].topology.n_faces and 0 < bound < 0.2
+        assert tree.topology.n_faces < fs.trees[fs.names.index(name)].topology.n_faces and 0 < bound < 0.3
     res = simulate_set(fs, SimConfig(scenario="lever", duration_s=1.5, seed=2))
     assert res.metrics["fail_safe_stops"] == 0
     nearest = np.inf
@@ -79,6 +90,15 @@ def test_the_lever_keeps_the_shaft_off_the_true_meshes_with_proxies(tmp_path):
     assert res.metrics["shaft"]["min_clearance_mm"] >= -1e-9
 
 
+def test_the_compiled_tick_agrees_with_proxies(proxy_scene):
+    fs = proxy_scene[0]
+    control = fs.control_config(ControlConfig())
+    for lever in (False, True):
+        sc = make_set_scenario(fs, 3.0, np.random.default_rng(2), tool=control.tool, lever=lever)
+        worst, seen = lockstep(lambda T: fs.mesh_fixtures(T), sc, control, 2500)
+        assert "fixture" in seen and worst <= AGREE, (lever, seen)
+
+
 def test_a_proxy_for_a_keep_in_region_is_refused(tmp_path):
     text = SCENE_TOML.replace('role = "keep_in"\n', 'role = "keep_in"\nshaft_proxy_mm = 0.1\n')
     with pytest.raises(InputError, match="fixture cavity: shaft_proxy_mm is for keep-out fixtures"):
@@ -86,6 +106,6 @@ def test_a_proxy_for_a_keep_in_region_is_refused(tmp_path):
 
 
 def test_a_proxy_tolerance_out_of_range_is_refused(tmp_path):
-    text = PROXY_TOML.replace("shaft_proxy_mm = 0.1", "shaft_proxy_mm = 5.0", 1)
+    text = PROXY_TOML.replace("shaft_proxy_mm = 0.2", "shaft_proxy_mm = 5.0", 1)
     with pytest.raises(InputError, match="shaft_proxy_mm"):
         build_scene(tmp_path, text)
