@@ -7,9 +7,10 @@ of the structure lies within ``h`` of the proxy (the one-sided Hausdorff distanc
 structure to the proxy), then for any point ``x``, ``d(x, structure) >= d(x, proxy) - h``:
 take the structure's point ``y`` closest to ``x`` and a proxy point ``c`` within ``h`` of
 ``y``; ``d(x, proxy) <= |x - c| <= |x - y| + h``. So the shaft kept ``R + h`` off the
-proxy is kept ``R`` off the structure: the proxy's rows are sufficient, conservative by
-at most ``2 h`` (the proxy may also lie up to ``h``-ish inside). The burr keeps the exact
-mesh.
+proxy is kept ``R`` off the structure: the proxy's rows are sufficient. They cost room:
+``d(x, structure) <= d(x, proxy) + h'`` with ``h'`` the proxy's own distance to the
+structure (sampled within the tolerance), so the shaft may be held up to ``h + h'``
+(about ``2 h``) farther than ``R``. The burr keeps the exact mesh.
 
 ``h`` is bounded, not sampled (:func:`distance_bound_mm`): the distance to the proxy is
 1-Lipschitz, and every point of a structure's triangle lies within ``e / (m sqrt(3))`` of
