@@ -51,7 +51,7 @@ def main() -> int:
 def _single_ticks() -> None:
     """The compiled tick called from Python: with an arm's kinematics passed in (the
     Panda, 7 joints) and on the Mark I (``serve``'s call), which the pipelines, whose
-    simulation loop is compiled whole, do not compile."""
+    simulation loop is compiled whole, do not compile; and the reference controller's QP."""
     import numpy as np
     import trimesh
 
@@ -61,6 +61,7 @@ def _single_ticks() -> None:
     from ctfix.runtime.robot.examples import make_robot
     from ctfix.runtime.tick import make_controller
     from ctfix.runtime.virtual_fixtures.mesh import MeshFixture
+    from ctfix.runtime.virtual_fixtures.plane import Plane
 
     ball = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
     tree = CovarianceTree.build(Mesh(np.asarray(ball.vertices, float), np.asarray(ball.faces)))
@@ -68,6 +69,11 @@ def _single_ticks() -> None:
         for shaft in (0.0, 40.0):
             control = ControlConfig(tool_radius_mm=1.0, shaft_length_mm=shaft, shaft_radius_mm=1.0)
             make_controller(robot, [MeshFixture(tree, np.eye(4))], control).tick(robot.home(), np.zeros(6))
+    # Another fixture kind (a plane) runs the Python reference controller, whose call of the
+    # QP kernel (ctfix.runtime.solver) is an overload of its own.
+    robot = make_robot("markI")
+    plane = Plane(robot.tip(robot.home()) - [0.0, 0.0, 5.0], [0.0, 0.0, 1.0])
+    make_controller(robot, [plane], ControlConfig()).tick(robot.home(), np.zeros(6))
 
 
 if __name__ == "__main__":

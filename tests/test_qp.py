@@ -373,7 +373,9 @@ def _solve_many(ws, H, F, A, lower, upper, lo, hi, X):
     # A compiled caller, as the per-tick kernel will be.
     worst = 1
     for k in range(F.shape[0]):
-        status, _ = qp.solve_qp_kernel(ws, H, F[k], A, lower, upper, lo, hi, 1000, k > 0)
+        # qp.MAX_ITER, not a literal: a literal int would be an overload of its own, the
+        # whole kernel compiled again for this test.
+        status, _ = qp.solve_qp_kernel(ws, H, F[k], A, lower, upper, lo, hi, qp.MAX_ITER, k > 0)
         worst = min(worst, status)
         X[k] = ws.x
     return worst
