@@ -1,4 +1,4 @@
-"""Fill numba's cache: run both bundled pipelines once on a tiny phantom CT, and single ticks.
+"""Fill numba's cache: both bundled pipelines on a tiny phantom CT, a scan its bone fills, single ticks.
 
 numba compiles a kernel the first time it is called with given argument types and keeps
 the machine code in ``__pycache__`` (``cache=True``); a first ``make demo`` spent over a
@@ -24,6 +24,7 @@ OVERRIDES = ["evaluate.duration_s=0.05", "register.allow_poor=true"]
 
 
 def main() -> int:
+    from ctfix.ct.chain import SegmentConfig, run_chain
     from ctfix.ct.phantom import PhantomParams, synthesize
     from ctfix.pipeline.run import run_pipeline
     from ctfix.pipeline.schema import load_pipeline
@@ -43,6 +44,14 @@ def main() -> int:
         for name, extra in (("default", {}), ("mastoidectomy", {"segmentation": segmentation})):
             pipeline = load_pipeline(ROOT / "pipelines" / f"{name}.toml", OVERRIDES)
             run_pipeline(pipeline, ct, folder / name, **extra)
+        # A scan whose bone reaches its edges (a skull filling the field of view): the
+        # bone's box is the whole mask, a contiguous array, the run-length kernels'
+        # other layout.
+        params = replace(PhantomParams(), shape_ijk=(30, 36, 17), spacing_mm=(4.0, 4.0, 6.0))
+        filled = folder / "filled.nii.gz"
+        volume = synthesize(params)
+        write_image(volume.hu, volume.affine, filled)
+        run_chain(filled, folder / "filled", SegmentConfig(target_faces=2000, smoothing="none"))
         _single_ticks()
     print(f"warm-up: numba kernels compiled and cached in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -74,6 +83,9 @@ def _single_ticks() -> None:
     robot = make_robot("markI")
     plane = Plane(robot.tip(robot.home()) - [0.0, 0.0, 5.0], [0.0, 0.0, 1.0])
     make_controller(robot, [plane], ControlConfig()).tick(robot.home(), np.zeros(6))
+    # The Python API's own calls of kernels the tick compiles into itself.
+    tree.features_near_segment(np.zeros(3), np.array([0.0, 0.0, 30.0]), 2.0)
+    robot.point_jacobian(robot.home(), 10.0)
 
 
 if __name__ == "__main__":
