@@ -15,12 +15,15 @@ penetration <= 0.05 mm.
 The compiled tick is timed beside an older commit's tick on the same mesh, side by side
 in one run (``--against COMMIT``, a temporary git worktree of it runs
 the same driver, alternating with this tree, best median of each kept), and the
-temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``) with a
-1 mm burr on a 60 mm shaft beside the same set with the shaft held off 0.1 mm proxies
-(``shaft_proxy_mm``), the same set without the shaft and the tip-only tick on the phantom
-head's segmented skull (``--temporal-bone``, alternating rounds); that set's shaft query on the
-segments of its slowest ticks beside an older commit's (``--shaft-query COMMIT``, the same
-worktree alternation). ``--robots`` times the whole
+temporal-bone phantom's fixture set (``ctfix phantom --kind temporal-bone``, a 1 mm burr
+on a 60 mm shaft held off the structures' 0.1 mm proxies, stored by the ``ctfix
+structures`` command the set names) beside the same set with the shaft on the exact
+meshes, the same set without the shaft and the tip-only tick on the phantom head's
+segmented skull (``--temporal-bone``, alternating rounds; beside each p99 the p99 of
+every tick's best time over the rounds, which repeat the same ticks: the computation
+without the machine's interruptions); that set's shaft query on the
+segments of its slowest ticks with the exact meshes beside an older commit's
+(``--shaft-query COMMIT``, the same worktree alternation). ``--robots`` times the whole
 tool on the 1.3M-face mesh driven by the Mark I, the UR5 and the Panda in one run, the
 same pushes for each (target: Panda p99 <= 1.3x the Mark I's).
 
@@ -34,6 +37,7 @@ same pushes for each (target: Panda p99 <= 1.3x the Mark I's).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -49,6 +53,7 @@ from ctfix.runtime.robot import MarkI, make_robot  # noqa: E402
 from ctfix.runtime.virtual_fixtures import MultiPlane  # noqa: E402
 from ctfix.sim.run import SimConfig, simulate  # noqa: E402
 from ctfix.sim.scenarios import make_scenario  # noqa: E402
+from ctfix.structures.temporal_bone import SHAFT_PROXY_MM  # noqa: E402
 
 
 def mesh_rows(subdivisions, duration):
@@ -258,10 +263,12 @@ def shaft_query_against(commit: str, duration: float) -> tuple:
     import tempfile
 
     from ctfix.runtime.virtual_fixtures.base import SQRT3
+    from ctfix.runtime.virtual_fixtures.set import load_fixture_set
     from ctfix.sim.set_run import simulate_set
 
     with tempfile.TemporaryDirectory() as tmp:
-        fs, toml = temporal_bone_set(Path(tmp))
+        toml = exact_meshes(temporal_bone_set(Path(tmp))[0])
+        fs = load_fixture_set(toml)
         control = fs.control_config(ControlConfig())
         segments = []
         for scenario in ("random", "lever"):
@@ -288,31 +295,39 @@ def head_skull(folder: Path) -> Path:
     return folder / "segment" / "bone.ply"
 
 
+def exact_meshes(toml: Path) -> Path:
+    """A copy of a fixture set beside it that holds the shaft off the exact meshes."""
+    exact = toml.with_name(f"{toml.stem}_exact.toml")
+    exact.write_text(re.sub(r"(?m)^shaft_proxy_mm = .*\n", "", toml.read_text()))
+    return exact
+
+
 def temporal_bone_set(folder: Path) -> tuple:
-    """The temporal-bone phantom (``ctfix phantom --kind temporal-bone``) and its meshed
-    structures written into ``folder``: its fixture set and the set's file."""
+    """The temporal-bone phantom (``ctfix phantom --kind temporal-bone``) and its
+    structures meshed into ``folder`` by the command its set names (with the shaft proxies
+    stored): the set's file and the seconds ``ctfix structures`` spent on the proxies."""
+    import json
+    import shlex
     import subprocess
 
-    from ctfix.runtime.virtual_fixtures.set import load_fixture_set
+    from ctfix.structures.temporal_bone import structures_command
 
     exe = Path(sys.executable).with_name("ctfix")
     ct = folder / "tb.nii.gz"
     subprocess.run([str(exe), "phantom", "--kind", "temporal-bone", "-o", str(ct)], check=True, capture_output=True)
     seg, meshes = folder / "tb_structures.seg.nrrd", folder / "tb_meshes"
-    subprocess.run([str(exe), "structures", str(seg), "-o", str(meshes), "--ct", str(ct)], check=True,
-                   capture_output=True)  # fmt: skip
-    toml = folder / "tb_fixtures.toml"
-    return load_fixture_set(toml), toml
-
-
-PROXY_MM = 0.1  # the shaft proxies' tolerance in the proxied run
+    command = shlex.split(structures_command(seg, meshes, ct))[1:]
+    subprocess.run([str(exe), *command], check=True, capture_output=True)
+    manifest = json.loads((meshes / "manifest.json").read_text())
+    return folder / "tb_fixtures.toml", manifest["timings_s"]["shaft_proxy"]
 
 
 def temporal_bone(duration: float, rounds: int = 3) -> dict:
-    """The temporal-bone phantom's set: burr + 60 mm shaft against the same set without the
-    shaft, the same set with the shaft held off proxies (``shaft_proxy_mm``), and the
-    tip-only tick on the phantom head's skull, random pushes, ``rounds`` alternating
-    rounds in one process (each configuration's run of median p99 reported)."""
+    """The temporal-bone phantom's set (burr + 60 mm shaft, the shaft held off the
+    structures' stored proxies) against the same set with the shaft on the exact meshes
+    (no ``shaft_proxy_mm``) and without the shaft, and the tip-only tick on the phantom
+    head's skull, ``rounds`` alternating rounds in one process (each configuration's run
+    of median p99 reported, and the p99 of each tick's best time over the rounds)."""
     import tempfile
     from dataclasses import replace
 
@@ -321,37 +336,43 @@ def temporal_bone(duration: float, rounds: int = 3) -> dict:
     from ctfix.sim.set_run import simulate_set
 
     with tempfile.TemporaryDirectory() as tmp:
-        fs, toml = temporal_bone_set(Path(tmp))
-        faces = {f.name: t.topology.n_faces for f, t in zip(fs.fixtures, fs.trees)}
-        out = {"faces": faces}
-        burr_only = replace(fs, tool=Tool(burr_radius_mm=fs.tool.burr_radius_mm))
-        proxied = toml.with_name("tb_fixtures_proxies.toml")
-        proxied.write_text(
-            toml.read_text().replace('role = "keep_out"\n', f'role = "keep_out"\nshaft_proxy_mm = {PROXY_MM}\n')
-        )
+        toml, proxy_s = temporal_bone_set(Path(tmp))
         t0 = time.perf_counter()
-        proxy_set = load_fixture_set(proxied)
-        out["proxy load s"] = time.perf_counter() - t0
+        proxy_set = load_fixture_set(toml)
+        out = {"proxy build s": proxy_s, "load s": time.perf_counter() - t0}
+        out["faces"] = {f.name: t.topology.n_faces for f, t in zip(proxy_set.fixtures, proxy_set.trees)}
         out["proxies"] = {
             f.name: (p[0].topology.n_faces, p[1]) for f, p in zip(proxy_set.fixtures, proxy_set.shaft_proxies) if p
         }
+        fs = load_fixture_set(exact_meshes(toml))
+        burr_only = replace(fs, tool=Tool(burr_radius_mm=fs.tool.burr_radius_mm))
         skull = head_skull(Path(tmp))
         tree = CovarianceTree.build(load_mesh(skull))
         out["skull faces"] = tree.topology.n_faces
         runs: dict = {}
         for _ in range(rounds):  # alternating, so that a slow spell of the machine hits every run
             for scenario in ("random", "lever"):
-                sets = (("burr + shaft", fs), ("burr + shaft, proxies", proxy_set), ("burr only", burr_only))
+                sets = (("burr + shaft, exact", fs), ("burr + shaft, proxies", proxy_set), ("burr only", burr_only))
                 for label, set_ in sets:
                     config = SimConfig(scenario=scenario, duration_s=duration, seed=1)
-                    metrics = simulate_set(set_, config, set_.control_config(ControlConfig())).metrics
-                    runs.setdefault(f"{label}, {scenario}", []).append(metrics)
+                    result = simulate_set(set_, config, set_.control_config(ControlConfig()))
+                    runs.setdefault(f"{label}, {scenario}", []).append(result)
             config = SimConfig(scenario="random", duration_s=duration, seed=1)
-            runs.setdefault("tip only, skull", []).append(simulate(tree, config, ControlConfig()).metrics)
-    for label, ms in runs.items():
+            runs.setdefault("tip only, skull", []).append(simulate(tree, config, ControlConfig()))
+    for label, results in runs.items():
         # The run whose p99 is the median of the rounds' stands for the configuration.
-        ms = sorted(ms, key=lambda m: m["tick_us"]["p99"])
+        ms = sorted((r.metrics for r in results), key=lambda m: m["tick_us"]["p99"])
         out[label] = {**ms[len(ms) // 2], "p99s": [m["tick_us"]["p99"] for m in ms]}
+        # The rounds repeat the same ticks (the loop is deterministic): each tick's best
+        # time is its computation without the machine's interruptions.
+        if any(not np.array_equal(r.q, results[0].q) for r in results):
+            raise RuntimeError(f"{label}: the rounds' trajectories differ")
+        best = np.min([r.tick_us for r in results], axis=0)
+        slowest = [r.tick_us >= np.percentile(r.tick_us, 99) for r in results]
+        out[label]["raw p99"] = out[label]["tick_us"]["p99"]
+        out[label]["best p99"] = float(np.percentile(best, 99))
+        out[label]["shared slowest"] = int(np.sum(slowest[0] & slowest[1])) if len(results) > 1 else None
+        out[label]["slowest count"] = int(np.sum(slowest[0]))
     return out
 
 
@@ -424,29 +445,34 @@ def main() -> None:
         tb = temporal_bone(args.duration, args.rounds)
         print(f"temporal-bone set, {args.duration:g} s at 1 kHz per run; faces {tb['faces']}")
         proxies = ", ".join(f"{k} {n} faces within {b:.3f} mm" for k, (n, b) in tb["proxies"].items())
-        print(f"shaft proxies ({PROXY_MM} mm, built in {tb['proxy load s']:.1f} s with the set): {proxies}")
-        tools = ("burr + shaft", "burr + shaft, proxies", "burr only")
+        print(
+            f"shaft proxies ({SHAFT_PROXY_MM:g} mm, {tb['proxy build s']:.1f} s in ctfix structures; the set "
+            f"loaded in {tb['load s']:.1f} s): {proxies}"
+        )
+        tools = ("burr + shaft, exact", "burr + shaft, proxies", "burr only")
         labels = [f"{t}, {s}" for s in ("random", "lever") for t in tools]
-        head = f"{'tool, pushes':>30s} {'median us':>10s} {'p99 us':>8s} {'misses':>7s} {'stops':>6s}"
-        print(f"{head} {'min clearance mm':>17s} {'shaft min clearance mm':>23s}")
+        head = f"{'tool, pushes':>30s} {'median us':>10s} {'p99 us':>8s} {'best p99':>9s} {'misses':>7s}"
+        print(f"{head} {'stops':>6s} {'min clearance mm':>17s} {'shaft min clearance mm':>23s}")
         for label in [*labels, "tip only, skull"]:
             m = tb[label]
             shaft = m.get("shaft", {}).get("min_clearance_mm", float("nan"))
             print(
-                f"{label:>30s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['deadline_misses']:7d} "
-                f"{m['fail_safe_stops']:6d} {m.get('min_clearance_mm', float('nan')):17.4f} {shaft:23.4f}"
-                f"   p99s {', '.join(f'{v:.1f}' for v in m['p99s'])}"
+                f"{label:>30s} {m['tick_us']['median']:10.1f} {m['tick_us']['p99']:8.1f} {m['best p99']:9.1f} "
+                f"{m['deadline_misses']:7d} {m['fail_safe_stops']:6d} {m.get('min_clearance_mm', float('nan')):17.4f} "
+                f"{shaft:23.4f}   p99s {', '.join(f'{v:.1f}' for v in m['p99s'])}; slowest 1 % of rounds 1 and 2 "
+                f"share {m['shared slowest']} of {m['slowest count']} ticks"
             )
-        tip_only = tb["tip only, skull"]["tick_us"]["p99"]
-        for s in ("random", "lever"):
-            burr = tb[f"burr only, {s}"]["tick_us"]["p99"]
-            for t in tools[:2]:
-                shaft = tb[f"{t}, {s}"]["tick_us"]["p99"]
-                print(f"  {s}, {t}: shaft / no-shaft p99 ratio {shaft / burr:.2f} (target <= 1.3)")
-                print(
-                    f"  {s}, {t}: set with shaft / tip-only skull ({tb['skull faces']} faces) p99 ratio "
-                    f"{shaft / tip_only:.2f} (target <= 2)"
-                )
+        for key in ("raw p99", "best p99"):
+            tip_only = tb["tip only, skull"][key]
+            for s in ("random", "lever"):
+                burr = tb[f"burr only, {s}"][key]
+                for t in tools[:2]:
+                    shaft = tb[f"{t}, {s}"][key]
+                    print(f"  {s}, {t}: shaft / no-shaft {key} ratio {shaft / burr:.2f} (target <= 1.3)")
+                    print(
+                        f"  {s}, {t}: set with shaft / tip-only skull ({tb['skull faces']} faces) {key} ratio "
+                        f"{shaft / tip_only:.2f} (target <= 2)"
+                    )
         return
     subs = (5, 6) if args.quick else (5, 6, 7, 8)
     CovarianceTree.build(bumpy_sphere(2))

@@ -56,7 +56,7 @@ def phantom(
     from ctfix.ct.phantom import PhantomParams, synthesize, true_surface_mesh, write_params
     from ctfix.mesh import save_mesh
     from ctfix.structures.phantom import write_phantom_structures
-    from ctfix.structures.temporal_bone import TemporalBoneParams, write_temporal_bone
+    from ctfix.structures.temporal_bone import TemporalBoneParams, structures_command, write_temporal_bone
     from ctfix.volume import write_image
 
     with user_errors():
@@ -78,7 +78,7 @@ def phantom(
             out_console.print(
                 f"wrote {output} ({'x'.join(map(str, volume.shape_ijk))} voxels) and "
                 + ", ".join(p.name for p in written.values() if p != output)
-                + f"; mesh it: ctfix structures {written['seg_nrrd']} -o {meshes} --ct {output}"
+                + f"; mesh it: {structures_command(written['seg_nrrd'], meshes, output)}"
             )
             return
         if spacing_mm is not None:
@@ -187,10 +187,12 @@ def structures(
         print_json(record)
         return
     for name, m in record["metrics"]["structures"].items():
+        proxy = m.get("shaft_proxy") or {}
+        proxy = f", shaft proxy {proxy['faces']:,} faces within {proxy['bound_mm']:.3f} mm" if proxy.get("ply") else ""
         out_console.print(
             f"[green]ok[/] {name}: {m['faces']:,} faces, {m['components']} component(s), mesh "
             f"{m['mesh_volume_mm3']:.1f} mm^3 (mask {m['mask_volume_mm3']:.1f}), "
-            f"{'watertight' if m['watertight'] else 'NOT watertight'}"
+            f"{'watertight' if m['watertight'] else 'NOT watertight'}{proxy}"
         )
     warn(record["warnings"])
     out_console.print(f"outputs in {outdir} (LPS mm; see structures.json)")

@@ -5,22 +5,31 @@ the compiled tick against the Python reference with proxies."""
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 import trimesh
+from conftest import ROOT, run_cli
 from test_compiled_tick import AGREE, lockstep
 from test_fixture_set import SCENE_TOML, build_scene
 from test_shaft import TOLERANCE_MM, open3d_shaft_clearance
 
+import ctfix.runtime.virtual_fixtures.set as fixture_set_module
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
-from ctfix.mesh import Mesh
+from ctfix.mesh import Mesh, load_mesh, save_mesh
 from ctfix.mesh.sampling import surface_samples
 from ctfix.runtime.control import ControlConfig
+from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.run import SimConfig
 from ctfix.sim.scenarios import make_set_scenario
 from ctfix.sim.set_run import simulate_set
+from ctfix.structures import run_structures
+from ctfix.structures.meshing import MeshParams
 from ctfix.structures.proxy import COVER_FRACTION, distance_bound_mm, shaft_proxy
+
+SEG = ROOT / "data" / "phantom_head_structures.seg.nrrd"
 
 # The nerve and the tube held off proxies; 0.2 mm, since the capsules' long slivers need
 # many nodes for a bound.
@@ -109,3 +118,95 @@ def test_a_proxy_tolerance_out_of_range_is_refused(tmp_path):
     text = PROXY_TOML.replace("shaft_proxy_mm = 0.2", "shaft_proxy_mm = 5.0", 1)
     with pytest.raises(InputError, match="shaft_proxy_mm"):
         build_scene(tmp_path, text)
+
+
+# A structures folder with the sinus's proxy stored (ctfix structures --shaft-proxy-mm), and
+# a set holding the shaft off it.
+STORED_TOML = """\
+structures = "s"
+
+[tool]
+burr_radius_mm = 0.5
+shaft_radius_mm = 0.6
+shaft_length_mm = 60.0
+
+[[fixture]]
+structure = "facial_nerve"
+role = "keep_out"
+margin_mm = 0.5
+
+[[fixture]]
+structure = "sigmoid_sinus"
+role = "keep_out"
+margin_mm = 0.5
+shaft_proxy_mm = 0.2
+"""
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("stored")
+    record = run_structures(
+        SEG,
+        folder / "s",
+        ["facial_nerve", "sigmoid_sinus"],
+        params=MeshParams(smoothing_iterations=2),
+        shaft_proxy_mm=0.2,
+        shaft_proxy_select=["sigmoid_sinus"],
+    )
+    (folder / "set.toml").write_text(STORED_TOML)
+    return folder, {r["name"]: r for r in record["structures"]}
+
+
+def test_a_set_loads_the_proxy_ctfix_structures_stored(stored, monkeypatch):
+    folder, records = stored
+    assert "shaft_proxy" not in records["facial_nerve"]  # not selected
+    entry = records["sigmoid_sinus"]["shaft_proxy"]
+    assert entry["tolerance_mm"] == 0.2 and entry["faces"] < 0.5 * records["sigmoid_sinus"]["faces"]
+    surface = load_mesh(folder / "s" / records["sigmoid_sinus"]["ply"])
+    proxy = load_mesh(folder / "s" / entry["ply"])
+    # The recorded bound is the stored file's (its vertices rounded as PLY stores them),
+    # and it holds on dense samples measured by the covariance tree.
+    assert distance_bound_mm(surface, proxy, COVER_FRACTION * 0.2) == entry["bound_mm"]
+    assert _distances(surface_samples(surface, 200_000, seed=3), proxy).max() <= entry["bound_mm"]
+
+    def no_build(*args):
+        raise AssertionError("the stored proxy was built again")
+
+    monkeypatch.setattr(fixture_set_module, "shaft_proxy", no_build)
+    fs = load_fixture_set(folder / "set.toml")
+    tree, bound = fs.shaft_proxies[1]
+    assert fs.shaft_proxies[0] is None and bound == entry["bound_mm"]
+    np.testing.assert_array_equal(tree.mesh.faces, proxy.faces)
+    # Another tolerance than the stored one is built as the set loads.
+    monkeypatch.undo()
+    (folder / "other.toml").write_text(STORED_TOML.replace("shaft_proxy_mm = 0.2", "shaft_proxy_mm = 0.3"))
+    other = load_fixture_set(folder / "other.toml").shaft_proxies[1]
+    assert other is not None and other[0].topology.n_faces <= tree.topology.n_faces
+
+
+def test_an_edited_stored_proxy_is_refused(stored, tmp_path):
+    folder, records = stored
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    name = records["sigmoid_sinus"]["shaft_proxy"]["ply"]
+    proxy = load_mesh(copy / "s" / name)
+    save_mesh(Mesh(proxy.vertices * 0.9, proxy.faces), copy / "s" / name)
+    with pytest.raises(InputError, match="not the shaft proxy .* records for 'sigmoid_sinus'.*SHA-256 differs"):
+        load_fixture_set(copy / "set.toml")
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--shaft-proxy-select", "sigmoid_sinus"], "shaft_proxy_select needs shaft_proxy_mm"),
+        (["--shaft-proxy-mm", "0.2", "--shaft-proxy-select", "stapes"], "shaft proxies asked for stapes"),
+        (["--shaft-proxy-mm", "2"], "shaft-proxy-mm"),
+    ],
+)
+def test_ctfix_structures_refuses_bad_proxy_options(tmp_path, extra, needle):
+    out = tmp_path / "out"
+    proc = run_cli("structures", SEG, "-o", out, "--select", "sigmoid_sinus", *extra)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode != 0 and len(lines) == 1 and needle in lines[0], proc.stderr
+    assert not out.exists()

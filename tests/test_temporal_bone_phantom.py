@@ -15,6 +15,7 @@ from conftest import run_cli
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+import ctfix.runtime.virtual_fixtures.set as fixture_set_module
 from ctfix.ct.ingest import read_volume
 from ctfix.runtime.virtual_fixtures.set import load_fixture_set
 from ctfix.sim.scenarios import set_start
@@ -24,11 +25,13 @@ from ctfix.structures.temporal_bone import (
     CELL_BONE_MM,
     CELL_CORTEX_MM,
     NERVE_BONE_MM,
+    SHAFT_PROXY_MM,
     STRUCTURE_GAP_MM,
     CapSheet,
     TemporalBoneParams,
     TubeChain,
     check_layout,
+    structures_command,
     temporal_bone,
     temporal_bone_ct,
     temporal_bone_labels,
@@ -261,15 +264,23 @@ def test_written_files_read_back(tb, rasters, written):
     assert params["seed"] == 3 and params["spacing_mm"] == 0.5
 
 
-def test_fixture_set_guards_the_structures(written):
+def test_fixture_set_guards_the_structures(written, monkeypatch):
     text = written.with_name("tb_fixtures.toml").read_text()
     spec = tomllib.loads(text)
     assert spec["tool"] == {"burr_radius_mm": 0.5, "shaft_radius_mm": 0.6, "shaft_length_mm": 60.0}
     assert [f["structure"] for f in spec["fixture"]] == GUARDED
     assert all(f["margin_mm"] == 0.5 and f["slow_zone_mm"] == 2.0 for f in spec["fixture"])
-    # Mesh the guarded structures where the set looks for them; the set loads and has room.
-    run_structures(written.with_name("tb_structures.seg.nrrd"), written.with_name(spec["structures"]), GUARDED)
+    assert all(f["shaft_proxy_mm"] == SHAFT_PROXY_MM for f in spec["fixture"])
+    assert structures_command("tb_structures.seg.nrrd", spec["structures"], "tb.nii.gz") in text
+    # Mesh the guarded structures where the set looks for them, with the proxies the command
+    # stores; the set loads them (it builds none) and has room.
+    seg = written.with_name("tb_structures.seg.nrrd")
+    run_structures(
+        seg, written.with_name(spec["structures"]), shaft_proxy_mm=SHAFT_PROXY_MM, shaft_proxy_select=GUARDED
+    )
+    monkeypatch.setattr(fixture_set_module, "shaft_proxy", None)
     fs = load_fixture_set(written.with_name("tb_fixtures.toml"))
+    assert all(p is not None and p[1] > 0 for p in fs.shaft_proxies)
     start = set_start(fs, np.random.default_rng(0), tool=fs.tool_model)
     assert fs.clearances_mm(start).min() >= 1.0
 

@@ -1,5 +1,6 @@
-"""The index of a ``ctfix structures`` folder (``structures.json``): its records and the
-mesh file of each structure, checked (inside the folder, the SHA-256 it records).
+"""The index of a ``ctfix structures`` folder (``structures.json``): its records, the
+mesh file of each structure and its stored shaft proxy, checked (inside the folder, the
+SHA-256 it records).
 
 Read by fixture sets (:mod:`ctfix.runtime.virtual_fixtures.set`) and by
 ``ctfix register --structures``.
@@ -101,3 +102,55 @@ def structure_mesh_file(path: Path, who: str, folder: Path, index: dict, structu
                 )
             return candidate
     raise InputError(path, f"{who}: structure {structure!r} has no mesh file ({', '.join(c.name for c in candidates)})")
+
+
+def structure_shaft_proxy(
+    path: Path, who: str, folder: Path, index: dict, structure: str, tolerance_mm: float
+) -> tuple[Path | None, float] | None:
+    """The shaft proxy ``ctfix structures --shaft-proxy-mm`` stored for ``structure`` at
+    ``tolerance_mm``: ``(file, bound_mm)``, ``(None, 0.0)`` where it found that no
+    decimation holds the tolerance, or None where it stored none at that tolerance.
+
+    Parameters
+    ----------
+    path, who, folder, index, structure
+        As :func:`structure_mesh_file` takes them (call it first: it checks the structure's
+        record and mesh).
+    tolerance_mm : float
+        The fixture's ``shaft_proxy_mm``.
+
+    Raises
+    ------
+    InputError
+        An entry that is not one, a file outside ``folder`` or missing, or one whose SHA-256
+        differs from the entry's.
+    """
+    entry = index[structure][0].get("shaft_proxy")
+    if entry is None:
+        return None
+    try:
+        stored_mm, name, bound_mm, recorded = (entry[k] for k in ("tolerance_mm", "ply", "bound_mm", "sha256"))
+        if not isinstance(stored_mm, (int, float)) or not isinstance(name, (str, type(None))):
+            raise TypeError("its tolerance_mm is not a number or its ply not a file name")
+        if name is not None and not (isinstance(bound_mm, (int, float)) and 0.0 <= bound_mm < float("inf")):
+            raise TypeError(f"its bound_mm {bound_mm!r} is not a finite number >= 0")
+    except (KeyError, TypeError) as exc:
+        raise InputError(
+            path, f"{who}: the shaft_proxy of {structure!r} in {folder / STRUCTURES_INDEX} is not one ({exc})"
+        ) from None
+    if stored_mm != tolerance_mm:
+        return None
+    if name is None:
+        return None, 0.0
+    file = folder / name
+    if not file.resolve().is_relative_to(folder.resolve()):
+        raise InputError(path, f"{who}: the shaft proxy of {structure!r} is a file outside {folder}: {file}")
+    if not file.is_file():
+        raise InputError(path, f"{who}: the shaft proxy {file} of {structure!r} is missing")
+    if sha256_path(file) != recorded:
+        raise InputError(
+            path,
+            f"{who}: {file} is not the shaft proxy {folder / STRUCTURES_INDEX} records for {structure!r} "
+            "(its SHA-256 differs): it was replaced or edited after ctfix structures wrote it",
+        )
+    return file, float(bound_mm)

@@ -128,6 +128,9 @@ def shaft_proxy(surface: Mesh, tolerance_mm: float, n_samples: int = 100_000) ->
     for reduction in PROXY_LEVELS:
         proxy, _ = decimate_within(surface, reduction, reference, block, tolerance_mm)
         if proxy is not None:
+            # As a PLY file stores it (ctfix structures writes proxies): the bound is the
+            # stored mesh's.
+            proxy = Mesh(proxy.vertices.astype(np.float32).astype(np.float64), proxy.faces)
             try:
                 return proxy, distance_bound_mm(surface, proxy, COVER_FRACTION * tolerance_mm)
             except ValueError:

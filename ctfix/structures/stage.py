@@ -2,8 +2,10 @@
 
 Writes ``<name>.stl``, ``<name>.ply``, ``qa/<name>.png``, ``structures.json`` and
 ``manifest.json`` into the output folder (and, for a label map or TotalSegmentator input,
-``structures.seg.nrrd``, which 3D Slicer opens as a segmentation), all staged and moved into place only when every
-structure succeeded. With a CT, the segmentation's patient geometry is checked against
+``structures.seg.nrrd``, which 3D Slicer opens as a segmentation; with ``shaft_proxy_mm``,
+``<name>.shaft_proxy.ply``, the structure's shaft proxy with its proven bound in its record,
+which fixture sets asking for that tolerance load instead of building it), all staged and
+moved into place only when every structure succeeded. With a CT, the segmentation's patient geometry is checked against
 it first: disjoint extents, or a structure with no voxel on the CT, are refused; a structure
 partly off the CT is a warning stating how much of it is on it. The meshes are made on the
 segmentation's own grid either way, and the manifest records whether the two grids are the same.
@@ -27,6 +29,7 @@ from ctfix.mesh import Mesh, save_mesh
 from ctfix.stage import Stage
 from ctfix.structures.meshing import MeshParams, structure_mesh
 from ctfix.structures.model import Segmentation, file_stems, grid_corners_lps_mm
+from ctfix.structures.proxy import shaft_proxy
 from ctfix.structures.qa import write_structure_qa
 from ctfix.structures.readers import read_segmentation
 from ctfix.structures.slicer import write_seg_nrrd
@@ -42,6 +45,20 @@ class StructuresConfig(Config):
     max_error_mm: float | None = option(
         None, "Decimate within this Hausdorff distance (default: keep every face).", gt=0.0
     )
+    shaft_proxy_mm: float | None = option(
+        None,
+        "Also write each structure's shaft proxy within this tolerance, mm (a fixture's shaft_proxy_mm loads it).",
+        gt=0.0,
+        le=1.0,
+    )
+    shaft_proxy_select: list[str] | None = option(
+        None, "Structures to write shaft proxies of (repeatable; default: every one meshed)."
+    )
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.shaft_proxy_select is not None and self.shaft_proxy_mm is None:
+            raise ValueError("shaft_proxy_select needs shaft_proxy_mm (the proxies' tolerance)")
 
     def mesh_params(self) -> MeshParams:
         return MeshParams(
@@ -214,6 +231,23 @@ def _record(structure, stem: str, stats: dict, mesh: Mesh, files_sha256: dict) -
     }
 
 
+def _write_shaft_proxy(mesh: Mesh, tolerance_mm: float, folder, stem: str) -> dict:
+    """The ``shaft_proxy`` entry of a structure's record, its file written into ``folder``
+    (none when no decimation holds the tolerance: fixtures then hold the shaft off the mesh)."""
+    proxy, bound_mm = shaft_proxy(mesh, tolerance_mm)
+    if proxy is mesh:
+        return {"tolerance_mm": tolerance_mm, "ply": None, "faces": None, "bound_mm": None, "sha256": None}
+    name = f"{stem}.shaft_proxy.ply"
+    save_mesh(proxy, folder / name)
+    return {
+        "tolerance_mm": tolerance_mm,
+        "ply": name,
+        "faces": proxy.n_faces,
+        "bound_mm": bound_mm,
+        "sha256": sha256_path(folder / name),
+    }
+
+
 def run_structures(
     seg_path: str | os.PathLike,
     outdir: str | os.PathLike,
@@ -221,6 +255,9 @@ def run_structures(
     ct_path: str | os.PathLike | None = None,
     params: MeshParams = MeshParams(),
     progress: Callable[[str], None] | None = None,
+    *,
+    shaft_proxy_mm: float | None = None,
+    shaft_proxy_select=None,
 ) -> dict:
     """Mesh every (or every selected) structure of a segmentation and write the results.
 
@@ -237,6 +274,11 @@ def run_structures(
     params : MeshParams
     progress : callable, optional
         Called with each structure's name as its meshing starts.
+    shaft_proxy_mm : float, optional
+        Also write each structure's shaft proxy within this tolerance
+        (:func:`~ctfix.structures.proxy.shaft_proxy`), recorded as its ``shaft_proxy``.
+    shaft_proxy_select : list of str, optional
+        The structures to write proxies of (default: every one meshed).
 
     Returns
     -------
@@ -251,10 +293,23 @@ def run_structures(
     """
     notify = progress or (lambda name: None)
     check_output_folder(outdir, [seg_path, ct_path])
-    parameters = {"select": None if select is None else list(select), "ct": None if ct_path is None else str(ct_path)}
+    parameters = {
+        "select": None if select is None else list(select),
+        "ct": None if ct_path is None else str(ct_path),
+        "shaft_proxy_mm": shaft_proxy_mm,
+        "shaft_proxy_select": None if shaft_proxy_select is None else list(shaft_proxy_select),
+    }
     manifest = Manifest(stage="structures", parameters={**parameters, "meshing": asdict(params)})
     with manifest.timer("read"):
         seg = read_segmentation(seg_path, select)
+    proxied = set(seg.names if shaft_proxy_select is None else shaft_proxy_select)
+    unknown = sorted(proxied - set(seg.names))
+    if shaft_proxy_mm is not None and unknown:
+        raise InputError(
+            seg_path,
+            f"shaft proxies asked for {', '.join(unknown)}, which {'is' if len(unknown) == 1 else 'are'} not "
+            f"among the structures meshed ({', '.join(seg.names)})",
+        )
     manifest.add_input("segmentation", seg_path)
     if seg.table is not None:
         manifest.add_input("label_table", seg.table)
@@ -291,6 +346,16 @@ def run_structures(
                 write_structure_qa(structure, mesh, tmp / "qa" / f"{stem}.png")
             files_sha256 = {kind: sha256_path(tmp / f"{stem}.{kind}") for kind in ("stl", "ply")}
             records.append(_record(structure, stem, stats, mesh, files_sha256))
+            if shaft_proxy_mm is not None and structure.name in proxied:
+                with manifest.timer("shaft_proxy"):
+                    records[-1]["shaft_proxy"] = stats["shaft_proxy"] = _write_shaft_proxy(
+                        mesh, shaft_proxy_mm, tmp, stem
+                    )
+                if stats["shaft_proxy"]["ply"] is None:
+                    manifest.warnings.append(
+                        f"{structure.name}: no decimation holds the shaft proxy's {shaft_proxy_mm:g} mm: fixtures "
+                        "hold the shaft off its mesh"
+                    )
             stats_by_name[structure.name] = stats
             if stats["decimation"] is not None:
                 manifest.warnings.extend(f"{structure.name}: {w}" for w in stats["decimation"]["warnings"])
@@ -316,6 +381,7 @@ def run_structures(
         manifest.outputs = {
             "structures_json": "structures.json",
             "meshes": {r["name"]: {"stl": r["stl"], "ply": r["ply"], "sha256": r["mesh_sha256"]} for r in records},
+            "shaft_proxies": {r["name"]: r["shaft_proxy"]["ply"] for r in records if "shaft_proxy" in r},
             "qa": [r["qa"] for r in records],
         }
         if seg_nrrd is not None:
@@ -328,7 +394,14 @@ def run_stage(config: StructuresConfig, inputs: dict, folder, progress=None) -> 
     """The registered stage: :func:`run_structures` on the ``segmentation`` input, checked
     against the ``ct`` when there is one."""
     record = run_structures(
-        inputs["segmentation"], folder, config.select, inputs.get("ct"), config.mesh_params(), progress
+        inputs["segmentation"],
+        folder,
+        config.select,
+        inputs.get("ct"),
+        config.mesh_params(),
+        progress,
+        shaft_proxy_mm=config.shaft_proxy_mm,
+        shaft_proxy_select=config.shaft_proxy_select,
     )
     return Manifest.from_dict(record["manifest"])
 

@@ -751,14 +751,20 @@ def temporal_bone_ct(tb: TemporalBone, labels: np.ndarray, air: np.ndarray, marg
     return Volume(hu=np.clip(np.rint(hu), -1024, 3071).astype(np.int16), affine=tb.affine, meta=meta)
 
 
+# The structures the phantom's set guards, and the tolerance of their shaft proxies.
+GUARDED = ("facial_nerve", "carotid_artery", "sigmoid_sinus")
+SHAFT_PROXY_MM = 0.1
+
 FIXTURE_SET = """\
 # Fixture set for the synthetic temporal bone {ct} (ctfix phantom --kind temporal-bone --seed {seed}):
 # a 1 mm burr on a 60 mm shaft kept 0.5 mm off the facial nerve, the carotid and the sigmoid
-# sinus, with 2 mm slow zones. Mesh the structures into the folder named here first:
-#   ctfix structures {seg} -o {meshes} --ct {ct}
-# shaft_proxy_mm = 0.1 in a [[fixture]] holds the shaft off a decimated copy of that
-# structure instead (about twice as fast a tick along the sinus, the shaft kept up to
-# about 0.25 mm farther; docs/method.md, shaft proxies).
+# sinus, with 2 mm slow zones. Mesh the structures, with their shaft proxies, into the
+# folder named here first:
+#   {command}
+# shaft_proxy_mm holds the shaft (not the burr) off a decimated copy of each structure,
+# proven within about 0.12 mm of it: about twice as fast a tick along the sinus, the shaft
+# kept up to about 0.25 mm farther than its margin (docs/method.md, shaft proxies). Without
+# the key the shaft is held off the exact meshes.
 structures = "{meshes}"
 
 [tool]
@@ -772,6 +778,7 @@ role = "keep_out"
 margin_mm = 0.5
 slow_zone_mm = 2.0
 slow_speed_mm_s = 5.0
+shaft_proxy_mm = {proxy}
 
 [[fixture]]
 structure = "carotid_artery"
@@ -779,6 +786,7 @@ role = "keep_out"
 margin_mm = 0.5
 slow_zone_mm = 2.0
 slow_speed_mm_s = 10.0
+shaft_proxy_mm = {proxy}
 
 [[fixture]]
 structure = "sigmoid_sinus"
@@ -786,7 +794,15 @@ role = "keep_out"
 margin_mm = 0.5
 slow_zone_mm = 2.0
 slow_speed_mm_s = 10.0
+shaft_proxy_mm = {proxy}
 """
+
+
+def structures_command(seg, meshes, ct) -> str:
+    """The ``ctfix structures`` command that meshes the phantom's structures, with the
+    shaft proxies its set asks for, into the folder the set names."""
+    select = " ".join(f"--shaft-proxy-select {name}" for name in GUARDED)
+    return f"ctfix structures {seg} -o {meshes} --ct {ct} --shaft-proxy-mm {SHAFT_PROXY_MM:g} {select}"
 
 
 def write_temporal_bone(output: str | os.PathLike, params: TemporalBoneParams = TemporalBoneParams()) -> dict:
@@ -834,7 +850,10 @@ def write_temporal_bone(output: str | os.PathLike, params: TemporalBoneParams = 
     paths.update(write_label_files(seg_stem, labels, tb.affine, [*tb.structures, tb.bone], truth))
     paths["fixtures"] = output.with_name(stem + "_fixtures.toml")
     meshes = output.with_name(stem + "_meshes")
-    text = FIXTURE_SET.format(ct=output.name, seed=params.seed, seg=paths["seg_nrrd"].name, meshes=meshes.name)
+    command = structures_command(paths["seg_nrrd"].name, meshes.name, output.name)
+    text = FIXTURE_SET.format(
+        ct=output.name, seed=params.seed, command=command, meshes=meshes.name, proxy=SHAFT_PROXY_MM
+    )
     with atomic_file(paths["fixtures"]) as tmp:
         tmp.write_text(text)
     return {**paths, "volume": volume, "meshes": meshes}
