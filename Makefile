@@ -24,11 +24,15 @@ demo: $(STAMP)
 # Lint and format check first, then the suite on every core (pytest-xdist; expensive runs
 # are built once per session and shared, see tests/conftest.py), with the 15 slowest tests
 # listed. pytest exits 5 when it collected no test: that is a failure here, not a pass.
-PYTEST_ARGS := -n auto --dist worksteal --durations=15
+# Only the plugins the suite uses are loaded: pytest rewrites the asserts of every
+# installed plugin's package, and Open3D imports dash (a plugin) at import, which cost
+# each worker ~5 s of its start; bytecode is written (pytest caches its rewritten test
+# modules) even where PYTHONDONTWRITEBYTECODE is set.
+PYTEST_ARGS := -n auto --dist worksteal --durations=15 -p xdist.plugin -p _hypothesis_pytestplugin
 define run_suite
 	$(1)/bin/ruff check .
 	$(1)/bin/ruff format --check .
-	@$(1)/bin/python -m pytest $(PYTEST_ARGS); rc=$$?; \
+	@PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 PYTHONDONTWRITEBYTECODE= $(1)/bin/python -m pytest $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 endef
 

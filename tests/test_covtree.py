@@ -300,7 +300,7 @@ def test_open3d_agrees_on_a_large_mesh():
     theirs = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))
     d_ref = np.linalg.norm(theirs["points"].numpy() - pts, axis=1)
     np.testing.assert_allclose(ours["distance"], d_ref, atol=2e-4)  # float32 at 100 mm
-    sd = scene.compute_signed_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+    sd = scene.compute_signed_distance(o3d.core.Tensor(pts.astype(np.float32)), nsamples=5).numpy()
     clear = np.abs(sd) > 1e-3
     assert np.all(np.sign(ours["signed_distance"][clear]) == np.sign(sd[clear]))
 

@@ -8,9 +8,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import pytest
 import trimesh
+from open3d_oracle import open3d_signed_distance
 
 from ctfix.covtree import CovarianceTree
 from ctfix.errors import InputError
@@ -136,20 +136,13 @@ def analytic_clearance(tips: np.ndarray) -> np.ndarray:
     )
 
 
-def open3d_signed_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32))
-    )
-    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(float)
-
-
 def open3d_clearance(fixture_set, meshes: dict, tips: np.ndarray) -> np.ndarray:
     """(K, F) clearance measured by Open3D on the files the set was read from."""
     by_name = {"stapes": "ball"}
     cols = []
     for spec, sign, offset in zip(fixture_set.fixtures, fixture_set.signs, fixture_set.offsets_mm):
-        cols.append(sign * open3d_signed_distance(meshes[by_name.get(spec.name, spec.name)], tips) - offset)
+        mesh = meshes[by_name.get(spec.name, spec.name)]
+        cols.append(sign * open3d_signed_distance(mesh.vertices, mesh.faces, tips) - offset)
     return np.stack(cols, axis=1)
 
 
@@ -169,7 +162,9 @@ def test_a_set_reads_its_tool_fixtures_and_trees(scene):
     p = np.array([[1.0, 2.0, 3.0], [-7.0, -5.0, 7.5], [4.0, 0.0, -1.0]])
     for tree, name in zip(fs.trees, ["cavity", "nerve", "ball", "tube"]):
         np.testing.assert_allclose(
-            tree.closest_points(p)["signed_distance"], open3d_signed_distance(meshes[name], p), atol=1e-4
+            tree.closest_points(p)["signed_distance"],
+            open3d_signed_distance(meshes[name].vertices, meshes[name].faces, p),
+            atol=1e-4,
         )
     # Deepest point of the cavity: its centre region, 14 mm from the nearest wall.
     point, depth = fs.deepest_mm[0]
@@ -414,7 +409,7 @@ def test_a_margin_is_exact_while_sliding_along_a_sphere(tmp_path):
         SimConfig(duration_s=2.0),
         scenario=_pusher([0.0, 0.0, R + offset + 2.0], [0.0, 0.0, R - 4.0], 15.0, 2.0, velocity=[10.0, 0.0, 0.0]),
     )
-    d_mesh = open3d_signed_distance(ball, res.tip_mm)
+    d_mesh = open3d_signed_distance(ball.vertices, ball.faces, res.tip_mm)
     d_sphere = np.linalg.norm(res.tip_mm, axis=1)
     touching = np.flatnonzero(d_mesh - offset < 1e-3)
     contact = np.arange(touching[0], touching[-1] + 1)  # from first touch until it slides off the side
@@ -437,7 +432,7 @@ def test_keep_in_holds_the_whole_burr_inside_at_the_margin(tmp_path):
         excess = np.abs(res.tip_mm) - inner  # > 0: the burr pokes past the margin
         assert excess.max() <= TOLERANCE_MM, (k, excess.max())
         assert excess.max() >= -1e-3  # it did reach the margin
-        sd = open3d_signed_distance(box["room"], res.tip_mm)
+        sd = open3d_signed_distance(box["room"].vertices, box["room"].faces, res.tip_mm)
         assert (-sd - 2.0).min() >= -TOLERANCE_MM
         # At the margin along the pushed walls: exact, not approximate.
         at_wall = np.abs(res.tip_mm[-1]) - inner
@@ -455,7 +450,7 @@ def test_slow_zone_caps_the_tip_speed(tmp_path):
         res = simulate_set(fs, SimConfig(duration_s=1.5), scenario=_pusher(start, target, 50.0, 1.5, velocity))
         tips = np.vstack([start, res.tip_mm])
         speed = np.linalg.norm(np.diff(tips, axis=0), axis=1) / DT
-        before = open3d_signed_distance(ball, tips[:-1]) - offset  # clearance at each tick's start
+        before = open3d_signed_distance(ball.vertices, ball.faces, tips[:-1]) - offset  # clearance at each tick's start
         cap = slow + (V_MAX - slow) * np.clip(before, 0.0, None) / zone
         inside = before < zone
         assert inside.sum() > 300 and before.min() < 0.05  # it went in and reached the margin

@@ -5,9 +5,9 @@ import json
 import shutil
 
 import numpy as np
-import open3d as o3d
 import pytest
 from conftest import ROOT, run_cli
+from open3d_oracle import open3d_signed_distance
 
 from ctfix.mesh import load_mesh
 from ctfix.register.transform import load_json
@@ -26,11 +26,7 @@ def run(mastoid_run):
 
 def _signed_distance(mesh_path, points):
     mesh = load_mesh(mesh_path)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
-    )
-    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)
+    return open3d_signed_distance(mesh.vertices, mesh.faces, points)
 
 
 def test_every_stage_ran_and_the_report_shows_the_structures(run):

@@ -7,8 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from conftest import MASTOIDECTOMY
+from open3d_oracle import open3d_shaft_clearance, open3d_signed_distance
 from test_fixture_set import scene_meshes, write_set
-from test_urdf_control import check_joint_limits, open3d_signed_distance
+from test_urdf_control import check_joint_limits
 
 from ctfix.errors import InputError
 from ctfix.mesh import load_mesh
@@ -110,8 +111,6 @@ def test_the_panda_keeps_burr_and_shaft_clear_in_the_mastoidectomy_set(mastoid_r
     res = simulate_set(fixture_set, SimConfig(scenario=scenario, duration_s=duration, seed=0), control, robot=robot)
     assert res.metrics["robot"] == "panda" and res.metrics["fail_safe_stops"] == 0
     check_joint_limits(robot, res.q)
-    u = np.linspace(0.0, 1.0, 601)  # every 0.1 mm of the shaft
-    shaft = res.tip_mm[:, None, :] + u[None, :, None] * (res.shaft_end_mm - res.tip_mm)[:, None, :]
     nearest = np.inf
     for spec in fixture_set.fixtures:
         mesh = load_mesh(spec.source)
@@ -121,7 +120,7 @@ def test_the_panda_keeps_burr_and_shaft_clear_in_the_mastoidectomy_set(mastoid_r
         assert tip.min() >= -TOLERANCE_MM, (spec.name, tip.min())
         nearest = min(nearest, tip.min())
         if spec.role == "keep_out":  # the shaft is guarded by the keep-out structures
-            sd = open3d_signed_distance(mesh.vertices, mesh.faces, shaft.reshape(-1, 3)).reshape(shaft.shape[:2])
-            along = sd.min(axis=1) - spec.margin_mm - tool.shaft_radius_mm
+            offset = spec.margin_mm + tool.shaft_radius_mm
+            along = open3d_shaft_clearance(mesh.vertices, mesh.faces, res.tip_mm, res.shaft_end_mm, offset)
             assert along.min() >= -TOLERANCE_MM, (spec.name, along.min())
     assert nearest <= (1.0 if scenario == "random" else 5.0)  # the pushes do work the margins

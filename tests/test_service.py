@@ -281,7 +281,7 @@ def test_push_never_crosses_the_surface_and_matches_the_in_process_controller(
     scene.add_triangles(
         o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
     )
-    sd = scene.compute_signed_distance(o3d.core.Tensor(tips_mesh.astype(np.float32))).numpy()
+    sd = scene.compute_signed_distance(o3d.core.Tensor(tips_mesh.astype(np.float32)), nsamples=5).numpy()
     statuses = np.array([r[2] for _, _, r in log])
     assert np.isin(statuses, (1, 2)).sum() > 2000, np.bincount(statuses)
     assert sd.min() < TOOL_RADIUS_MM + 0.05, "the push never reached the surface"

@@ -1,10 +1,10 @@
 """The whole tool: rows on the shaft, checked against finite differences and Open3D."""
 
 import numpy as np
-import open3d as o3d
 import pytest
 import trimesh
 from conftest import run_cli
+from open3d_oracle import open3d_shaft_clearance, open3d_signed_distance
 from test_fixture_set import capsule, write_set
 from test_runtime import tree_of
 
@@ -19,28 +19,6 @@ from ctfix.sim.set_run import simulate_set
 
 TOLERANCE_MM = 0.05
 SHAFT = dict(tool_radius_mm=1.0, shaft_radius_mm=1.5, shaft_length_mm=60.0)
-
-
-def open3d_signed_distance(vertices, faces, points):
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
-    )
-    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(float)
-
-
-def shaft_points(tip_mm, end_mm, step_mm=0.1):
-    """(ticks, P, 3) points every ``step_mm`` along each recorded shaft axis, both ends included."""
-    length = float(np.linalg.norm(end_mm[0] - tip_mm[0]))
-    u = np.linspace(0.0, 1.0, int(np.ceil(length / step_mm)) + 1)
-    return tip_mm[:, None, :] + u[None, :, None] * (end_mm - tip_mm)[:, None, :]
-
-
-def open3d_shaft_clearance(vertices, faces, tip_mm, end_mm, offset_mm, sign=1.0):
-    """(ticks,) smallest clearance of the shaft axis points beyond ``offset_mm``, by Open3D."""
-    pts = shaft_points(tip_mm, end_mm)
-    sd = open3d_signed_distance(vertices, faces, pts.reshape(-1, 3)).reshape(pts.shape[:2])
-    return (sign * sd).min(axis=1) - offset_mm
 
 
 def check_shaft(clearance, label):

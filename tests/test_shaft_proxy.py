@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import ROOT, run_cli
+from open3d_oracle import open3d_shaft_clearance
 from test_compiled_tick import AGREE, lockstep
 from test_fixture_set import SCENE_TOML, build_scene
-from test_shaft import TOLERANCE_MM, open3d_shaft_clearance
+from test_shaft import TOLERANCE_MM
 
 import ctfix.runtime.virtual_fixtures.set as fixture_set_module
 from ctfix.covtree import CovarianceTree

@@ -16,6 +16,7 @@ import pytest
 import trimesh
 import zmq
 from conftest import run_cli
+from open3d_oracle import open3d_signed_distance
 from test_fixture_set import build_scene, open3d_clearance
 from test_service import Server, exchange, request, save_registration
 
@@ -37,14 +38,7 @@ TOLERANCE_MM = 0.05
 
 
 def open3d_sd(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32))
-    )
-    query = o3d.core.Tensor(np.atleast_2d(points).astype(np.float32))
-    return scene.compute_signed_distance(query, nsamples=5).numpy().astype(float)
+    return open3d_signed_distance(mesh.vertices, mesh.faces, np.atleast_2d(points))
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,10 @@ burr and a shaft against a mesh, clearance checked by Open3D, joint limits, null
 import json
 
 import numpy as np
-import open3d as o3d
 import pytest
 import trimesh
 from conftest import run_cli
+from open3d_oracle import open3d_shaft_clearance, open3d_signed_distance
 from test_runtime import tree_of
 
 from ctfix.runtime.control import ControlConfig, FixtureController
@@ -30,23 +30,11 @@ def robots():
     return {name: make_robot(name) for name in ("panda", "ur5")}
 
 
-def open3d_signed_distance(vertices, faces, points):
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
-    )
-    query = o3d.core.Tensor(np.asarray(points, np.float32))
-    return scene.compute_signed_distance(query, nsamples=5).numpy().astype(float)
-
-
 def check_clearance(tree, res):
     """Open3D's clearance of the tip (beyond the burr) and of the shaft axis (beyond its radius), every tick."""
     mesh = tree.mesh
     tip = open3d_signed_distance(mesh.vertices, mesh.faces, res.tip_mm) - TOOL["tool_radius_mm"]
-    u = np.linspace(0.0, 1.0, 601)  # every 0.1 mm of the 60 mm shaft
-    pts = res.tip_mm[:, None, :] + u[None, :, None] * (res.shaft_end_mm - res.tip_mm)[:, None, :]
-    sd = open3d_signed_distance(mesh.vertices, mesh.faces, pts.reshape(-1, 3)).reshape(pts.shape[:2])
-    shaft = sd.min(axis=1) - TOOL["shaft_radius_mm"]
+    shaft = open3d_shaft_clearance(mesh.vertices, mesh.faces, res.tip_mm, res.shaft_end_mm, TOOL["shaft_radius_mm"])
     assert tip.min() >= -TOLERANCE_MM, tip.min()
     assert shaft.min() >= -TOLERANCE_MM, shaft.min()
     assert min(tip.min(), shaft.min()) <= 1.0  # the scenario does press the tool on the mesh
