@@ -5,11 +5,12 @@ Writes ``<name>.stl``, ``<name>.ply``, ``qa/<name>.png``, ``structures.json`` an
 ``structures.seg.nrrd``, which 3D Slicer opens as a segmentation; with ``shaft_proxy_mm``,
 ``<name>.shaft_proxy.ply``, the structure's shaft proxy with its proven bound in its record,
 which fixture sets asking for that tolerance load instead of building it), all staged and
-moved into place only when every structure succeeded. With a CT, the segmentation's patient geometry is checked against
-it first: disjoint extents, or a structure with no voxel on the CT, are refused; a structure
-partly off the CT is a warning stating how much of it is on it. The meshes are made on the
-segmentation's own grid either way, and the manifest records whether the two grids are the same.
-``structures.json`` records each mesh file's SHA-256, which fixture sets check.
+moved into place only when every structure succeeded. With a CT, the segmentation's
+patient geometry is checked against it first: disjoint extents, or a structure with no
+voxel on the CT, are refused; a structure partly off the CT is a warning stating how much
+of it is on it. The meshes are made on the segmentation's own grid either way, and the
+manifest records whether the two grids are the same. ``structures.json`` records each
+mesh file's SHA-256, which fixture sets check.
 """
 
 from __future__ import annotations
