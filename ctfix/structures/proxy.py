@@ -50,6 +50,19 @@ def _grid(m: int) -> np.ndarray:
     return np.stack([m - i - j, i, j], axis=1) / m
 
 
+def _subdivisions(surface: Mesh, cover_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each triangle's corners (T, 3, 3), longest edge (T,) and the subdivisions (T,) its
+    grid needs for every point to lie within ``cover_mm`` of a node."""
+    tri = surface.vertices[surface.faces]
+    longest = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(axis=1)
+    m = np.maximum(np.ceil(longest / (np.sqrt(3.0) * cover_mm)), 1.0).astype(np.int64)
+    return tri, longest, m
+
+
+def _node_count(m: np.ndarray) -> float:
+    return float(((m + 1) * (m + 2) / 2).sum())
+
+
 def distance_bound_mm(surface: Mesh, proxy: Mesh, cover_mm: float) -> float:
     """An upper bound on the distance from any point of ``surface`` to ``proxy``.
 
@@ -73,13 +86,9 @@ def distance_bound_mm(surface: Mesh, proxy: Mesh, cover_mm: float) -> float:
     """
     if not cover_mm > 0.0:
         raise ValueError(f"cover_mm must be > 0, not {cover_mm}")
-    tri = surface.vertices[surface.faces]
-    longest = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(axis=1)
-    m = np.maximum(np.ceil(longest / (np.sqrt(3.0) * cover_mm)), 1.0)
-    nodes = float(((m + 1) * (m + 2) / 2).sum())
-    if nodes > MAX_NODES:
-        raise ValueError(f"a grid {cover_mm:g} mm fine needs {nodes:.3g} nodes (at most {MAX_NODES:.3g})")
-    m = m.astype(np.int64)
+    tri, longest, m = _subdivisions(surface, cover_mm)
+    if _node_count(m) > MAX_NODES:
+        raise ValueError(f"a grid {cover_mm:g} mm fine needs {_node_count(m):.3g} nodes (at most {MAX_NODES:.3g})")
     field = DistanceField(proxy)
     bound = 0.0
     for mi in np.unique(m):
@@ -123,6 +132,9 @@ def shaft_proxy(surface: Mesh, tolerance_mm: float, n_samples: int = 100_000) ->
     """
     if not (np.isfinite(tolerance_mm) and tolerance_mm > 0.0):
         raise ValueError(f"a shaft proxy's tolerance must be finite and > 0 mm, not {tolerance_mm}")
+    cover_mm = COVER_FRACTION * tolerance_mm
+    if _node_count(_subdivisions(surface, cover_mm)[2]) > MAX_NODES:
+        return surface, 0.0  # slivers too long to bound at this tolerance: no decimation is worth trying
     reference = SurfaceReference(surface, n_samples)
     block = RepairParams().block_faces
     for reduction in PROXY_LEVELS:
@@ -131,8 +143,5 @@ def shaft_proxy(surface: Mesh, tolerance_mm: float, n_samples: int = 100_000) ->
             # As a PLY file stores it (ctfix structures writes proxies): the bound is the
             # stored mesh's.
             proxy = Mesh(proxy.vertices.astype(np.float32).astype(np.float64), proxy.faces)
-            try:
-                return proxy, distance_bound_mm(surface, proxy, COVER_FRACTION * tolerance_mm)
-            except ValueError:
-                break  # slivers too long to bound at this tolerance
+            return proxy, distance_bound_mm(surface, proxy, cover_mm)
     return surface, 0.0
