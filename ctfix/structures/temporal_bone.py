@@ -751,8 +751,10 @@ def temporal_bone_ct(tb: TemporalBone, labels: np.ndarray, air: np.ndarray, marg
     return Volume(hu=np.clip(np.rint(hu), -1024, 3071).astype(np.int16), affine=tb.affine, meta=meta)
 
 
-# The structures the phantom's set guards, and the tolerance of their shaft proxies.
-GUARDED = ("facial_nerve", "carotid_artery", "sigmoid_sinus")
+# The structures the phantom's set guards, each with its slow speed at the margin (mm/s),
+# and the tolerance of their shaft proxies.
+GUARDED_SLOW_MM_S = {"facial_nerve": 5.0, "carotid_artery": 10.0, "sigmoid_sinus": 10.0}
+GUARDED = tuple(GUARDED_SLOW_MM_S)
 SHAFT_PROXY_MM = 0.1
 
 FIXTURE_SET = """\
@@ -771,29 +773,15 @@ structures = "{meshes}"
 burr_radius_mm = 0.5
 shaft_radius_mm = 0.6
 shaft_length_mm = 60.0
+{fixtures}"""
 
+FIXTURE = """
 [[fixture]]
-structure = "facial_nerve"
+structure = "{name}"
 role = "keep_out"
 margin_mm = 0.5
 slow_zone_mm = 2.0
-slow_speed_mm_s = 5.0
-shaft_proxy_mm = {proxy}
-
-[[fixture]]
-structure = "carotid_artery"
-role = "keep_out"
-margin_mm = 0.5
-slow_zone_mm = 2.0
-slow_speed_mm_s = 10.0
-shaft_proxy_mm = {proxy}
-
-[[fixture]]
-structure = "sigmoid_sinus"
-role = "keep_out"
-margin_mm = 0.5
-slow_zone_mm = 2.0
-slow_speed_mm_s = 10.0
+slow_speed_mm_s = {slow}
 shaft_proxy_mm = {proxy}
 """
 
@@ -851,9 +839,10 @@ def write_temporal_bone(output: str | os.PathLike, params: TemporalBoneParams = 
     paths["fixtures"] = output.with_name(stem + "_fixtures.toml")
     meshes = output.with_name(stem + "_meshes")
     command = structures_command(paths["seg_nrrd"].name, meshes.name, output.name)
-    text = FIXTURE_SET.format(
-        ct=output.name, seed=params.seed, command=command, meshes=meshes.name, proxy=SHAFT_PROXY_MM
+    fixtures = "".join(
+        FIXTURE.format(name=name, slow=slow, proxy=SHAFT_PROXY_MM) for name, slow in GUARDED_SLOW_MM_S.items()
     )
+    text = FIXTURE_SET.format(ct=output.name, seed=params.seed, command=command, meshes=meshes.name, fixtures=fixtures)
     with atomic_file(paths["fixtures"]) as tmp:
         tmp.write_text(text)
     return {**paths, "volume": volume, "meshes": meshes}
