@@ -1,6 +1,6 @@
 """Batch runs: find the scans in a folder tree, run the pipeline on each, summarise.
 
-Each scan runs in its own process: one spawned for it on this machine (at most
+Each scan runs in its own process: one forked for it on this machine (at most
 ``workers`` at once), or a task on the workers of an existing Dask distributed cluster.
 Any failure of a scan (an error in the pipeline, its process killed, as the kernel's OOM
 killer does, or past its deadline) is that scan's ``failed`` record with a one-line
@@ -195,10 +195,15 @@ def batch_lock(outdir: str | os.PathLike) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
-def _scan_process(job: Job, record_path: str) -> None:
-    """Body of a scan's spawned process: run the scan, leave its record in ``record_path``."""
+def _scan_process(job: Job, record_path: str, environ: dict) -> None:
+    """Body of a scan's process: run the scan, leave its record in ``record_path``.
+
+    The fork server forked it with the server's environment, from when it started:
+    ``environ`` is the batch's, as a spawned process would have inherited it."""
     # Ctrl-C reaches the whole process group; the batch stops its scans itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ.clear()
+    os.environ.update(environ)
     _exit_with_parent()
     record = run_one(*job)
     with atomic_file(record_path) as tmp:
@@ -219,14 +224,22 @@ def _exit_with_parent() -> None:
     threading.Thread(target=watch, name="ctfix-exit-with-parent", daemon=True).start()
 
 
+# What a scan's process imports, once, in the fork server: each scan's process is forked
+# from it with these loaded (seconds per scan when each was a fresh interpreter).
+PRELOAD = ["ctfix.pipeline.run", "ctfix.pipeline.schema"]
+
+
 class _LocalScans:
-    """One spawned process per scan (a fresh interpreter: a crash or leak stays with its
-    scan), which writes its record as JSON to a file the batch reads once it exits."""
+    """One process per scan, forked from multiprocessing's fork server (its own address
+    space: a crash or leak stays with its scan; the server, a single-threaded process
+    that only imports :data:`PRELOAD`, saves each scan the imports), which writes its
+    record as JSON to a file the batch reads once it exits."""
 
     def __init__(self, workers: int, records: Path):
         self.workers = workers
         self.records = records
-        self.context = multiprocessing.get_context("spawn")
+        self.context = multiprocessing.get_context("forkserver")
+        self.context.set_forkserver_preload(PRELOAD)
         self.numbers = count()
         self.files: dict = {}
 
@@ -235,7 +248,8 @@ class _LocalScans:
 
     def start(self, job: Job):
         path = self.records / f"{next(self.numbers)}.json"
-        proc = self.context.Process(target=_scan_process, args=(job, str(path)), name=Path(job.outdir).name)
+        args = (job, str(path), dict(os.environ))
+        proc = self.context.Process(target=_scan_process, args=args, name=Path(job.outdir).name)
         proc.start()
         self.files[proc] = path
         return proc
