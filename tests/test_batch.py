@@ -193,6 +193,20 @@ def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny, monkeypa
     assert not (tmp_path / "never").exists()
 
 
+def test_a_scans_process_silences_library_warnings_as_the_batch_does(tmp_path, tiny):
+    # A folder of other files is a DICOM series to the batch, and pydicom warns as it reads
+    # a web page as one: the command line silences libraries, in its scans' processes too
+    # (forked from a server that started before the command line's settings).
+    pipeline, _ = tiny
+    (tmp_path / "scans" / "pages").mkdir(parents=True)
+    (tmp_path / "scans" / "pages" / "index.html").write_text("<!DOCTYPE html>")
+    proc = run_cli("batch", pipeline, tmp_path / "scans", "-o", tmp_path / "out", "-q", isolated=True)
+    assert proc.returncode == 1 and proc.stderr == ""
+    assert _statuses(tmp_path / "out" / "summary.json") == {
+        "pages": ("failed", f"{tmp_path / 'scans' / 'pages'}: no DICOM image series found")
+    }
+
+
 def test_a_killed_batch_keeps_what_finished_and_a_rerun_completes_it(tmp_path, tiny, background):
     pipeline, make = tiny
     # Two scans whose plain folder names clash: each must keep its own folder.

@@ -17,6 +17,7 @@ import fcntl
 import hashlib
 import io
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -26,6 +27,7 @@ import tempfile
 import threading
 import time
 import uuid
+import warnings
 from collections import Counter, deque
 from itertools import count
 from multiprocessing.connection import wait as wait_ready
@@ -195,15 +197,41 @@ def batch_lock(outdir: str | os.PathLike) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
-def _scan_process(job: Job, record_path: str, environ: dict) -> None:
+class Inherited(NamedTuple):
+    """What a scan's process takes over from the batch: its environment, and what it
+    reports of libraries' warnings and log records (the command line silences them)."""
+
+    environ: dict
+    warning_filters: list
+    logger_levels: dict
+
+    @classmethod
+    def from_this_process(cls) -> "Inherited":
+        loggers = logging.root.manager.loggerDict.items()
+        levels = {name: lg.level for name, lg in loggers if isinstance(lg, logging.Logger) and lg.level}
+        return cls(dict(os.environ), list(warnings.filters), levels)
+
+    def apply(self) -> None:
+        os.environ.clear()
+        os.environ.update(self.environ)
+        warnings.resetwarnings()
+        for action, message, category, module, lineno in reversed(self.warning_filters):
+            # A filter holds a compiled pattern, None (any), or (set by hand) a string.
+            text, where = (getattr(x, "pattern", x or "") for x in (message, module))
+            warnings.filterwarnings(action, text, category, where, lineno)
+        for name, level in self.logger_levels.items():
+            logging.getLogger(name).setLevel(level)
+
+
+def _scan_process(job: Job, record_path: str, inherited: Inherited) -> None:
     """Body of a scan's process: run the scan, leave its record in ``record_path``.
 
-    The fork server forked it with the server's environment, from when it started:
-    ``environ`` is the batch's, as a spawned process would have inherited it."""
+    The fork server forked it in the state the server started in: ``inherited`` is the
+    batch's, as a spawned process would have inherited its environment, and as the
+    batch itself would report warnings."""
     # Ctrl-C reaches the whole process group; the batch stops its scans itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.environ.clear()
-    os.environ.update(environ)
+    inherited.apply()
     _exit_with_parent()
     record = run_one(*job)
     with atomic_file(record_path) as tmp:
@@ -248,7 +276,7 @@ class _LocalScans:
 
     def start(self, job: Job):
         path = self.records / f"{next(self.numbers)}.json"
-        args = (job, str(path), dict(os.environ))
+        args = (job, str(path), Inherited.from_this_process())
         proc = self.context.Process(target=_scan_process, args=args, name=Path(job.outdir).name)
         proc.start()
         self.files[proc] = path
