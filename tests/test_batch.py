@@ -174,6 +174,25 @@ def test_a_worker_killed_mid_scan_fails_that_scan_alone(tmp_path, tiny, backgrou
     assert "a_victim.nii.gz" in (out / "index.html").read_text()
 
 
+def test_a_dead_fork_server_fails_its_running_scan_alone(tmp_path, tiny, background):
+    pipeline, make = tiny
+    scans, out, gates = make(tmp_path / "scans", "a.nii.gz", "b.nii.gz"), tmp_path / "out", tmp_path / "gates"
+    gates.mkdir()
+    (gates / "a.hold").touch()
+    batch = background(pipeline, scans, "-o", out, "--workers", "1", "--json", hold=f"segment.qa:{gates}")
+    scan = _held(gates, "a")
+    server = scan.parent()  # the fork server each scan's process is forked from
+    assert "forkserver" in " ".join(server.cmdline())
+    server.kill()
+    scan.wait(timeout=30)  # the held scan ends too, rather than write on unsupervised
+    stdout, stderr = batch.communicate(timeout=300)
+    assert batch.returncode == 1, stderr.decode()
+    assert _statuses(out / "summary.json") == {
+        "a.nii.gz": ("failed", "worker lost: its fork server died (or it exited with code 255)"),
+        "b.nii.gz": ("ok", ""),  # forked from a new server
+    }
+
+
 def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny, monkeypatch):
     pipeline, make = tiny
     scans, out, gates = make(tmp_path / "scans", "slow.nii.gz"), tmp_path / "out", tmp_path / "gates"

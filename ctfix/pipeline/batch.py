@@ -255,6 +255,9 @@ def _exit_with_parent() -> None:
 # What a scan's process imports, once, in the fork server: each scan's process is forked
 # from it with these loaded (seconds per scan when each was a fresh interpreter).
 PRELOAD = ["ctfix.pipeline.run", "ctfix.pipeline.schema"]
+# The exit code multiprocessing gives a process whose fork server died before it reported
+# the process's own (a next scan starts a new server).
+FORK_SERVER_LOST = 255
 
 
 class _LocalScans:
@@ -294,6 +297,9 @@ class _LocalScans:
             return json.loads(path.read_text())
         if code < 0:
             return _failed(job, f"worker died (signal {-code})", seconds)
+        if code == FORK_SERVER_LOST:
+            # Closing the process above closed its parent's pipe: it is ending, not writing on.
+            return _failed(job, "worker lost: its fork server died (or it exited with code 255)", seconds)
         return _failed(job, f"worker exited with code {code} before reporting", seconds)
 
     def stop(self, proc) -> None:
