@@ -262,9 +262,11 @@ FORK_SERVER_LOST = 255
 
 class _LocalScans:
     """One process per scan, forked from multiprocessing's fork server (its own address
-    space: a crash or leak stays with its scan; the server, a single-threaded process
-    that only imports :data:`PRELOAD`, saves each scan the imports), which writes its
-    record as JSON to a file the batch reads once it exits."""
+    space: a crash or leak stays with its scan; the server, a process that imports
+    :data:`PRELOAD` and runs nothing, saves each scan the imports; its only other threads
+    are OpenBLAS's, which it stops before a fork and starts again when needed), which writes its record as JSON
+    to a file the batch reads once it exits. Its standard streams are the server's, from
+    when this process started its first scan."""
 
     def __init__(self, workers: int, records: Path):
         self.workers = workers
