@@ -9,12 +9,14 @@ neither races a fast machine nor waits on a loaded one."""
 import json
 import math
 import os
+import pickle
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from conftest import ROOT, built_once, run_cli
 
 from ctfix.ct.phantom import PhantomParams, synthesize
 from ctfix.errors import InputError
-from ctfix.pipeline.batch import LOCK_NAME, batch_lock, run_batch, scan_folder_names
+from ctfix.pipeline.batch import LOCK_NAME, Inherited, batch_lock, run_batch, scan_folder_names
 from ctfix.volume import write_image
 
 CTFIX = Path(sys.executable).with_name("ctfix")
@@ -172,6 +174,42 @@ def test_a_worker_killed_mid_scan_fails_that_scan_alone(tmp_path, tiny, backgrou
     assert json.loads(stdout) == json.loads((out / "summary.json").read_text())
     assert (out / "b" / "segment" / "bone.stl").is_file()
     assert "a_victim.nii.gz" in (out / "index.html").read_text()
+
+
+def test_a_scan_imports_nothing_from_the_batchs_working_folder(tmp_path, tiny):
+    # The fork server starts as `python -c`, which would put the working folder first on
+    # sys.path: the csv.py here would then be the csv module of every scan.
+    pipeline, make = tiny
+    scans, out = make(tmp_path / "scans", "a.nii.gz"), tmp_path / "out"
+    (tmp_path / "cwd").mkdir()
+    (tmp_path / "cwd" / "csv.py").write_text('raise RuntimeError("the csv.py of the working folder")\n')
+    proc = subprocess.run(
+        [str(CTFIX), "batch", pipeline, scans, "-o", out, "-q"], cwd=tmp_path / "cwd", capture_output=True
+    )
+    assert proc.returncode == 0 and proc.stderr == b"", proc.stderr.decode()
+    assert _statuses(out / "summary.json") == {"a.nii.gz": ("ok", "")}
+
+
+def _normal(filters: list) -> list:
+    """Filters as (action, message, category, module, lineno), patterns as their text."""
+    return [(a, getattr(m, "pattern", m) or "", c, getattr(w, "pattern", w) or "", n) for a, m, c, w, n in filters]
+
+
+def test_the_batchs_warning_filters_reach_its_scans_by_name():
+    class Local(UserWarning):  # a function's category: a scan's process cannot import it
+        pass
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Local)
+        warnings.filterwarnings("error", "a message", RuntimeWarning, "some\\.module", 7)
+        inherited = Inherited.from_this_process()
+        expected = _normal([f for f in warnings.filters if f[2] is not Local])
+    inherited = pickle.loads(pickle.dumps(inherited))  # as it crosses to the scan's process
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        inherited.apply()
+        assert _normal(warnings.filters) == expected
+        assert expected[0] == ("error", "a message", RuntimeWarning, "some\\.module", 7)
 
 
 def test_a_dead_fork_server_fails_its_running_scan_alone(tmp_path, tiny, background):

@@ -15,6 +15,7 @@ import contextlib
 import csv
 import fcntl
 import hashlib
+import importlib
 import io
 import json
 import logging
@@ -197,28 +198,55 @@ def batch_lock(outdir: str | os.PathLike) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
+def _category_name(category: type) -> str | None:
+    """``module:qualname`` of a warning category a scan's process can import, or None."""
+    if category.__module__ == "__main__" or "<locals>" in category.__qualname__:
+        return None  # the batch's own script or a function's: not importable by name
+    return f"{category.__module__}:{category.__qualname__}"
+
+
+def _category(name: str) -> type | None:
+    module, _, qualname = name.partition(":")
+    try:
+        found = importlib.import_module(module)
+        for part in qualname.split("."):
+            found = getattr(found, part)
+    except Exception:  # whatever importing it raises: that filter cannot be set here
+        return None
+    return found if isinstance(found, type) and issubclass(found, Warning) else None
+
+
 class Inherited(NamedTuple):
     """What a scan's process takes over from the batch: its environment, and what it
-    reports of libraries' warnings and log records (the command line silences them)."""
+    reports of libraries' warnings and log records (the command line silences them).
+    Warning categories travel by name; a filter on one the scan's process cannot import
+    (defined in the batch's script or in a function) is left out."""
 
     environ: dict
-    warning_filters: list
+    warning_filters: list  # (action, message, category name, module, lineno), newest first
     logger_levels: dict
 
     @classmethod
     def from_this_process(cls) -> "Inherited":
+        filters = []
+        for action, message, category, module, lineno in warnings.filters:
+            name = _category_name(category)
+            if name is not None:
+                # A filter holds a compiled pattern, None (any), or (set by hand) a string.
+                text, where = (getattr(x, "pattern", x or "") for x in (message, module))
+                filters.append((action, text, name, where, lineno))
         loggers = logging.root.manager.loggerDict.items()
         levels = {name: lg.level for name, lg in loggers if isinstance(lg, logging.Logger) and lg.level}
-        return cls(dict(os.environ), list(warnings.filters), levels)
+        return cls(dict(os.environ), filters, levels)
 
     def apply(self) -> None:
         os.environ.clear()
         os.environ.update(self.environ)
         warnings.resetwarnings()
-        for action, message, category, module, lineno in reversed(self.warning_filters):
-            # A filter holds a compiled pattern, None (any), or (set by hand) a string.
-            text, where = (getattr(x, "pattern", x or "") for x in (message, module))
-            warnings.filterwarnings(action, text, category, where, lineno)
+        for action, text, name, where, lineno in reversed(self.warning_filters):
+            category = _category(name)
+            if category is not None:
+                warnings.filterwarnings(action, text, category, where, lineno)
         for name, level in self.logger_levels.items():
             logging.getLogger(name).setLevel(level)
 
@@ -258,15 +286,39 @@ PRELOAD = ["ctfix.pipeline.run", "ctfix.pipeline.schema"]
 # The exit code multiprocessing gives a process whose fork server died before it reported
 # the process's own (a next scan starts a new server).
 FORK_SERVER_LOST = 255
+START_TRIES, START_RETRY_S = 3, 0.1
+
+
+class ScanNotStarted(Exception):
+    """A scan's process could not be started; that scan fails, the batch goes on."""
+
+
+@contextlib.contextmanager
+def _safe_path() -> Iterator[None]:
+    """A fork server started in the block imports nothing from the working directory
+    (``python -c`` would put it first on ``sys.path``: a ``csv.py`` there, or another
+    checkout of ctfix, would be what every scan ran)."""
+    saved = os.environ.get("PYTHONSAFEPATH")
+    os.environ["PYTHONSAFEPATH"] = "1"
+    try:
+        yield
+    finally:
+        if saved is None:
+            del os.environ["PYTHONSAFEPATH"]
+        else:
+            os.environ["PYTHONSAFEPATH"] = saved
 
 
 class _LocalScans:
     """One process per scan, forked from multiprocessing's fork server (its own address
     space: a crash or leak stays with its scan; the server, a process that imports
     :data:`PRELOAD` and runs nothing, saves each scan the imports; its only other threads
-    are OpenBLAS's, which it stops before a fork and starts again when needed), which writes its record as JSON
-    to a file the batch reads once it exits. Its standard streams are the server's, from
-    when this process started its first scan."""
+    are OpenBLAS's, which it stops before a fork and starts again when needed), which
+    writes its record as JSON to a file the batch reads once it exits.
+
+    The server lives as long as this process: a scan's standard streams, and what the
+    preloaded modules read from the environment as they were imported, are the server's,
+    from when this process started its first scan (or a new server after one died)."""
 
     def __init__(self, workers: int, records: Path):
         self.workers = workers
@@ -282,8 +334,19 @@ class _LocalScans:
     def start(self, job: Job):
         path = self.records / f"{next(self.numbers)}.json"
         args = (job, str(path), Inherited.from_this_process())
-        proc = self.context.Process(target=_scan_process, args=args, name=Path(job.outdir).name)
-        proc.start()
+        for _ in range(START_TRIES):
+            proc = self.context.Process(target=_scan_process, args=args, name=Path(job.outdir).name)
+            try:
+                with _safe_path():
+                    proc.start()
+                break
+            except (OSError, EOFError) as exc:
+                # The fork server died since it was last seen alive (its exit not yet
+                # reaped): a next try finds it dead and starts a new one.
+                error = exc
+                time.sleep(START_RETRY_S)
+        else:
+            raise ScanNotStarted(f"worker not started: {type(error).__name__}: {_first_line(error)}")
         self.files[proc] = path
         return proc
 
@@ -294,13 +357,17 @@ class _LocalScans:
     def result(self, proc, job: Job, seconds: float) -> dict:
         proc.join()
         path, code = self.files.pop(proc), proc.exitcode
+        if code == FORK_SERVER_LOST and not path.exists():
+            # It may still run, orphaned (in a compiled kernel its exit-with-parent thread
+            # waits for the GIL): it must not write on unsupervised.
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, signal.SIGKILL)
         proc.close()
         if path.exists():  # the scan finished, even if its process was killed on its way out
             return json.loads(path.read_text())
         if code < 0:
             return _failed(job, f"worker died (signal {-code})", seconds)
         if code == FORK_SERVER_LOST:
-            # Closing the process above closed its parent's pipe: it is ending, not writing on.
             return _failed(job, "worker lost: its fork server died (or it exited with code 255)", seconds)
         return _failed(job, f"worker exited with code {code} before reporting", seconds)
 
@@ -360,7 +427,10 @@ def _run_all(runner, jobs: list[Job], timeout: float, finished: Callable[[dict],
         while pending or running:
             while pending and len(running) < runner.capacity():
                 job = pending.popleft()
-                running[runner.start(job)] = (job, time.monotonic())
+                try:
+                    running[runner.start(job)] = (job, time.monotonic())
+                except ScanNotStarted as exc:
+                    finished(_failed(job, str(exc), 0.0))
             deadline = min(t0 for _, t0 in running.values()) + timeout
             for handle in runner.wait(list(running), max(0.0, deadline - time.monotonic())):
                 job, t0 = running.pop(handle)
