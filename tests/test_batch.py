@@ -176,6 +176,23 @@ def test_a_worker_killed_mid_scan_fails_that_scan_alone(tmp_path, tiny, backgrou
     assert "a_victim.nii.gz" in (out / "index.html").read_text()
 
 
+def test_a_scan_whose_process_cannot_start_fails_alone(tmp_path, tiny):
+    pipeline, make = tiny
+    scans = make(tmp_path / "scans", "a.nii.gz", "b.nii.gz")
+    script = (
+        "import json, os\n"
+        "from ctfix.pipeline.batch import run_batch\n"
+        "if __name__ == '__main__':\n"
+        "    os.environ['PYTHONHOME'] = '/nonexistent'  # no fork server's interpreter can start\n"
+        f"    print(json.dumps(run_batch({str(pipeline)!r}, {str(scans)!r}, {str(tmp_path / 'out')!r})))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    records = json.loads(proc.stdout.splitlines()[-1])
+    assert [r["status"] for r in records] == ["failed", "failed"]
+    assert all(r["error"].startswith("worker not started: ") for r in records), records
+
+
 def test_a_scan_imports_nothing_from_the_batchs_working_folder(tmp_path, tiny):
     # The fork server starts as `python -c`, which would put the working folder first on
     # sys.path: the csv.py here would then be the csv module of every scan.

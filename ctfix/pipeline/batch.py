@@ -431,6 +431,8 @@ def _run_all(runner, jobs: list[Job], timeout: float, finished: Callable[[dict],
                     running[runner.start(job)] = (job, time.monotonic())
                 except ScanNotStarted as exc:
                     finished(_failed(job, str(exc), 0.0))
+            if not running:
+                continue
             deadline = min(t0 for _, t0 in running.values()) + timeout
             for handle in runner.wait(list(running), max(0.0, deadline - time.monotonic())):
                 job, t0 = running.pop(handle)
