@@ -372,8 +372,11 @@ class _LocalScans:
         return _failed(job, f"worker exited with code {code} before reporting", seconds)
 
     def stop(self, proc) -> None:
-        proc.terminate()
-        proc.join(TERMINATE_GRACE_S)
+        # The fork server reaps the process, not this one: its exit code, read first, keeps
+        # a signal from reaching a process that took its pid since.
+        if proc.exitcode is None:
+            proc.terminate()
+            proc.join(TERMINATE_GRACE_S)
         if proc.exitcode is None:
             proc.kill()
             proc.join()
