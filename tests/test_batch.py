@@ -270,7 +270,7 @@ def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny, monkeypa
 def test_a_scans_process_silences_library_warnings_as_the_batch_does(tmp_path, tiny):
     # A folder of other files is a DICOM series to the batch, and pydicom warns as it reads
     # a web page as one: the command line silences libraries, in its scans' processes too
-    # (forked from a server that started before the command line's settings).
+    # (forked from the fork server, a fresh interpreter that never ran the command line).
     pipeline, _ = tiny
     (tmp_path / "scans" / "pages").mkdir(parents=True)
     (tmp_path / "scans" / "pages" / "index.html").write_text("<!DOCTYPE html>")
