@@ -5,6 +5,7 @@ the compiled tick against the Python reference with proxies."""
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -194,6 +195,36 @@ def test_an_edited_stored_proxy_is_refused(stored, tmp_path):
     proxy = load_mesh(copy / "s" / name)
     save_mesh(Mesh(proxy.vertices * 0.9, proxy.faces), copy / "s" / name)
     with pytest.raises(InputError, match="not the shaft proxy .* records for 'sigmoid_sinus'.*SHA-256 differs"):
+        load_fixture_set(copy / "set.toml")
+
+
+def _edit_proxy_records(folder, edit) -> None:
+    index = folder / "s" / "structures.json"
+    record = json.loads(index.read_text())
+    edit({r["name"]: r for r in record["structures"]})
+    index.write_text(json.dumps(record))
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        # The nerve's record naming the sinus's proxy (its file and SHA-256 intact).
+        (
+            lambda r: r["facial_nerve"].update(shaft_proxy=dict(r["sigmoid_sinus"]["shaft_proxy"])),
+            "a vertex of the structure lies .* mm from it, beyond the recorded bound .*not this structure's proxy",
+        ),
+        (lambda r: r["sigmoid_sinus"]["shaft_proxy"].update(bound_mm=1e-6), "beyond the recorded bound 1e-06 mm"),
+        (lambda r: r["sigmoid_sinus"]["shaft_proxy"].update(bound_mm=1e9), "more than 2 x its tolerance 0.2 mm"),
+    ],
+)
+def test_a_stored_proxy_that_is_not_the_structures_is_refused(stored, tmp_path, edit, needle):
+    folder, _ = stored
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    _edit_proxy_records(copy, edit)
+    both = STORED_TOML.replace("margin_mm = 0.5\n\n[[fixture]]", "margin_mm = 0.5\nshaft_proxy_mm = 0.2\n\n[[fixture]]")
+    (copy / "set.toml").write_text(both)
+    with pytest.raises(InputError, match=needle):
         load_fixture_set(copy / "set.toml")
 
 

@@ -38,6 +38,9 @@ COVER_FRACTION = 0.25
 MAX_NODES = 30_000_000
 # Open3D measures in float32 about the mesh centre: 1e-5 mm at 100 mm, with room to spare.
 FLOAT32_SLACK_MM = 1e-4
+# A proxy whose proven bound passes this many tolerances costs the shaft more room than was
+# asked for: the next level is tried (and a stored proxy recording more is not one of these).
+MAX_BOUND_FACTOR = 2.0
 # Nodes measured per call, to bound the memory of a CT-sized structure's grid.
 CHUNK_POINTS = 1 << 20
 
@@ -120,10 +123,12 @@ def shaft_proxy(surface: Mesh, tolerance_mm: float, n_samples: int = 100_000) ->
     -------
     proxy : Mesh
         A closed 2-manifold without crossing faces (:func:`~ctfix.ct.repair.decimate_within`),
-        or ``surface`` itself when no level holds or the bound would need more than
+        or ``surface`` itself when no level holds (on samples, then within
+        :data:`MAX_BOUND_FACTOR` tolerances by its bound) or the bound would need more than
         :data:`MAX_NODES` nodes.
     bound_mm : float
-        Every point of ``surface`` lies within this of ``proxy`` (0 for ``surface`` itself).
+        Every point of ``surface`` lies within this of ``proxy``, at most
+        :data:`MAX_BOUND_FACTOR` tolerances (0 for ``surface`` itself).
 
     Raises
     ------
@@ -143,5 +148,7 @@ def shaft_proxy(surface: Mesh, tolerance_mm: float, n_samples: int = 100_000) ->
             # As a PLY file stores it (ctfix structures writes proxies): the bound is the
             # stored mesh's.
             proxy = Mesh(proxy.vertices.astype(np.float32).astype(np.float64), proxy.faces)
-            return proxy, distance_bound_mm(surface, proxy, cover_mm)
+            bound = distance_bound_mm(surface, proxy, cover_mm)
+            if bound <= MAX_BOUND_FACTOR * tolerance_mm:
+                return proxy, bound
     return surface, 0.0
