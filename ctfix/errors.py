@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 
 class CtfixError(Exception):
@@ -35,3 +36,11 @@ class InputError(CtfixError):
 
 class ProcessingError(CtfixError):
     """A stage ran but its result does not meet its contract (e.g. no bone found)."""
+
+
+def refuse_special_file(path: str | os.PathLike) -> None:
+    """Raise :class:`InputError` when ``path`` exists but is neither a regular file nor a
+    folder: reading a pipe waits for a writer, and a device or socket never ends or fails."""
+    path = Path(path)
+    if path.exists() and not (path.is_file() or path.is_dir()):
+        raise InputError(path, "not a regular file or folder (a pipe, socket or device)")

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ctfix.atomic import atomic_file
+from ctfix.errors import refuse_special_file
 
 _PACKAGES = (
     "ctfix",
@@ -34,6 +35,7 @@ _PACKAGES = (
 def sha256_path(path: str | os.PathLike) -> str:
     """SHA-256 of a file, or of a folder's files in sorted relative-path order."""
     path = Path(path)
+    refuse_special_file(path)
     h = hashlib.sha256()
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
     for f in files:

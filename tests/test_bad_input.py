@@ -1,5 +1,7 @@
 """Every bad input: one line on stderr naming the file, non-zero exit, no output left."""
 
+import os
+
 import numpy as np
 import pytest
 import SimpleITK as sitk
@@ -26,6 +28,19 @@ def _segment(inp, out, *extra):
 def test_missing_path(tmp_path):
     out = tmp_path / "out"
     _assert_clean_failure(_segment(tmp_path / "nope.nii.gz", out), out, "nope.nii.gz", "no such file")
+
+
+@pytest.mark.parametrize(
+    "command, name",
+    [("segment", "scan.nii.gz"), ("structures", "labels.seg.nrrd"), ("build", "bone.ply")],
+)
+def test_a_pipe_is_refused_not_waited_on(tmp_path, command, name):
+    # Reading a pipe (or hashing it as a stage's input) would wait for a writer forever.
+    fifo = tmp_path / name
+    os.mkfifo(fifo)
+    out = tmp_path / "out"
+    proc = run_cli(command, fifo, "-o", out, isolated=True, timeout=120)
+    _assert_clean_failure(proc, out, name, "not a regular file or folder (a pipe, socket or device)")
 
 
 def test_empty_folder(tmp_path):

@@ -13,7 +13,7 @@ import numpy as np
 from ctfix.bounds import grid_refusal
 from ctfix.ct.dicom import has_dicm_magic, read_dicom_series, scan_dicom_folder
 from ctfix.ct.image_file import IMAGE_SUFFIXES, is_image_file, read_image_file
-from ctfix.errors import InputError
+from ctfix.errors import InputError, refuse_special_file
 from ctfix.volume import Volume
 
 __all__ = ["describe", "read_volume", "scan_dicom_folder"]
@@ -48,6 +48,7 @@ def read_volume(
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file or folder")
+    refuse_special_file(path)
     if path.is_dir():
         if not any(p.is_file() for p in path.rglob("*")):
             raise InputError(path, "folder is empty")

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from ctfix.errors import InputError
+from ctfix.errors import InputError, refuse_special_file
 from ctfix.structures.model import Segmentation, check_affine, check_names, crop_labels, select_names
 from ctfix.structures.slicer import is_seg_nrrd, read_seg_nrrd
 from ctfix.volume import affine_from_itk
@@ -63,6 +63,7 @@ def read_segmentation(path: str | os.PathLike, select=None) -> Segmentation:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file or folder")
+    refuse_special_file(path)
     if path.is_dir():
         return read_mask_folder(path, select)
     if is_seg_nrrd(path):
