@@ -90,13 +90,27 @@ def check_not_input(output: str | os.PathLike, inputs=()) -> None:
     InputError
         Writing ``output`` would destroy an input.
     """
-    output = Path(output).resolve()
+    output = resolved(output)
     for given in inputs:
         if given is None:
             continue
-        path = Path(given).resolve()
+        path = resolved(given)
         if path == output or path.is_relative_to(output):
             raise InputError(output, f"is or holds the input {given}; writing it would destroy it: give another name")
+
+
+def resolved(path: str | os.PathLike) -> Path:
+    """``path`` made absolute with its symbolic links followed.
+
+    Raises
+    ------
+    InputError
+        The links loop (``Path.resolve`` raises RuntimeError, or OSError from Python 3.13).
+    """
+    try:
+        return Path(path).resolve()
+    except (RuntimeError, OSError):
+        raise InputError(path, "is a loop of symbolic links") from None
 
 
 def check_output_folder(outdir: str | os.PathLike, inputs=()) -> None:

@@ -343,9 +343,40 @@ def test_a_folder_with_no_scans_is_an_error_and_writes_nothing(tmp_path, tiny):
     assert not (tmp_path / "out").exists()
     # An earlier batch's output inside the tree holds images, but they are not scans.
     make(tmp_path / "scans", "out/a/segment/mask.nii.gz")
+    (tmp_path / "scans" / "out" / LOCK_NAME).touch()
     with pytest.raises(InputError, match="no scans found"):
         run_batch(pipeline, tmp_path / "scans", tmp_path / "scans" / "out")
-    assert sorted(p.name for p in (tmp_path / "scans" / "out").iterdir()) == ["a"]
+    assert sorted(p.name for p in (tmp_path / "scans" / "out").iterdir()) == [LOCK_NAME, "a"]
+
+
+def test_a_scan_whose_links_loop_fails_alone(tmp_path, tiny):
+    pipeline, make = tiny
+    scans, out = make(tmp_path / "scans", "a.nii.gz"), tmp_path / "out"
+    (scans / "loop.nii.gz").symlink_to("loop.nii.gz")
+    proc = run_cli("batch", pipeline, scans, "-o", out, "--json")
+    assert proc.returncode == 1, proc.stderr
+    assert _statuses(out / "summary.json") == {
+        "a.nii.gz": ("ok", ""),
+        "loop.nii.gz": ("failed", f"{scans / 'loop.nii.gz'}: no such file or folder"),
+    }
+
+
+def test_an_output_folder_that_is_not_a_batchs_is_one_line_and_untouched(tmp_path, tiny):
+    pipeline, make = tiny
+    scans = make(tmp_path / "scans", "a.nii.gz")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "summary.json").write_text("mine\n")
+    (tmp_path / "loop").symlink_to("loop")
+    for out, needle in (
+        (scans, "is the scans folder"),
+        (mine, f"holds files that are not a ctfix batch output (no {LOCK_NAME})"),
+        (tmp_path / "loop", "is a loop of symbolic links"),
+    ):
+        proc = run_cli("batch", pipeline, scans, "-o", out)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and needle in proc.stderr, proc.stderr
+    assert sorted(p.name for p in scans.iterdir()) == ["a.nii.gz"]
+    assert (mine / "summary.json").read_text() == "mine\n" and len(list(mine.iterdir())) == 1
 
 
 def test_an_unreachable_scheduler_is_one_line_and_no_folder(tmp_path, tiny):

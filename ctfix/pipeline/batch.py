@@ -35,7 +35,7 @@ from multiprocessing.connection import wait as wait_ready
 from pathlib import Path
 from typing import Callable, Iterator, NamedTuple
 
-from ctfix.atomic import atomic_file
+from ctfix.atomic import atomic_file, resolved
 from ctfix.ct.image_file import is_image_file
 from ctfix.errors import InputError
 from ctfix.manifest import read_manifest
@@ -96,6 +96,15 @@ def find_scans(root: str | os.PathLike) -> list[Path]:
             scans.append(here)
             dirs[:] = []  # a series folder is one scan
     return sorted(scans)
+
+
+def _absolute(scan: Path) -> Path:
+    """``scan`` with its links followed, or only made absolute where they loop (that scan
+    then fails alone, as missing)."""
+    try:
+        return scan.resolve()
+    except (RuntimeError, OSError):
+        return Path(os.path.abspath(scan))
 
 
 def scan_folder_names(root: str | os.PathLike, scans: list[Path]) -> list[str]:
@@ -529,16 +538,25 @@ def run_batch(
         )
     load_pipeline(pipeline_path, list(overrides))  # a bad pipeline fails once, before any scan
     root, outdir = Path(scans_root), Path(outdir)
+    root_abs, out_abs = resolved(root), resolved(outdir)
+    if out_abs == root_abs:
+        raise InputError(outdir, "is the scans folder: its scans' outputs would be scans of the next run")
+    if outdir.is_dir() and any(outdir.iterdir()) and not (outdir / LOCK_NAME).exists():
+        raise InputError(
+            outdir, f"holds files that are not a ctfix batch output (no {LOCK_NAME}): give a new or empty folder"
+        )
     scans = find_scans(root)
-    if outdir.resolve() != root.resolve() and outdir.resolve().is_relative_to(root.resolve()):
+    scans_abs = [_absolute(scan) for scan in scans]
+    if out_abs.is_relative_to(root_abs):
         # An output folder inside the scans' tree: its masks are not scans of the next run.
-        scans = [s for s in scans if not s.resolve().is_relative_to(outdir.resolve())]
+        kept = [i for i, s in enumerate(scans_abs) if not s.is_relative_to(out_abs)]
+        scans, scans_abs = [scans[i] for i in kept], [scans_abs[i] for i in kept]
     if not scans:
         raise InputError(root, "no scans found (NIfTI/NRRD/MHA files or DICOM series folders)")
-    pipeline_path = str(Path(pipeline_path).resolve())
+    pipeline_path = str(resolved(pipeline_path))
     jobs = [
-        Job(pipeline_path, list(overrides), str(scan.resolve()), str((outdir / name).resolve()))
-        for scan, name in zip(scans, scan_folder_names(root, scans))
+        Job(pipeline_path, list(overrides), str(scan), str(out_abs / name))
+        for scan, name in zip(scans_abs, scan_folder_names(root, scans))
     ]
     notify = progress or (lambda record, done, total: None)
     records: list[dict] = []
