@@ -372,6 +372,7 @@ def test_an_output_folder_that_is_not_a_batchs_is_one_line_and_untouched(tmp_pat
         (scans, "is the scans folder"),
         (mine, f"holds files that are not a ctfix batch output (no {LOCK_NAME})"),
         (tmp_path / "loop", "is a loop of symbolic links"),
+        (mine / "summary.json", "exists and is not a folder"),
     ):
         proc = run_cli("batch", pipeline, scans, "-o", out)
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and needle in proc.stderr, proc.stderr

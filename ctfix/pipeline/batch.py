@@ -541,6 +541,8 @@ def run_batch(
     root_abs, out_abs = resolved(root), resolved(outdir)
     if out_abs == root_abs:
         raise InputError(outdir, "is the scans folder: its scans' outputs would be scans of the next run")
+    if outdir.exists() and not outdir.is_dir():
+        raise InputError(outdir, "exists and is not a folder: give a new folder name")
     if outdir.is_dir() and any(outdir.iterdir()) and not (outdir / LOCK_NAME).exists():
         raise InputError(
             outdir, f"holds files that are not a ctfix batch output (no {LOCK_NAME}): give a new or empty folder"
