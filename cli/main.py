@@ -520,10 +520,7 @@ def batch(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, e.g. tcp://host:8786."),
     set_: list[str] = typer.Option([], "--set", help="Override a parameter: stage.key=value (repeatable)."),
     scan_timeout: float = typer.Option(
-        3600.0,
-        "--scan-timeout",
-        max=1e6,
-        help="Seconds a scan may run; then its worker is stopped and the scan failed.",
+        3600.0, "--scan-timeout", help="Seconds a scan may run; then its worker is stopped and the scan failed."
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
     as_json: bool = typer.Option(False, "--json", help="Print the summary records as JSON."),

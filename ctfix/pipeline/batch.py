@@ -468,6 +468,11 @@ def _dask_scans(scheduler: str) -> Iterator[_DaskScans]:
         client = Client(scheduler)
     except OSError as exc:  # refused, unreachable or timed out
         raise InputError(None, f"cannot reach the Dask scheduler ({_first_line(exc)})") from None
+    except ValueError as exc:  # distributed's parse of an address it cannot use
+        raise InputError(
+            None,
+            f"--scheduler {scheduler!r} is not a Dask scheduler address, e.g. tcp://host:8786 ({_first_line(exc)})",
+        ) from None
     with client:
         yield _DaskScans(client)
 
@@ -534,7 +539,7 @@ def run_batch(
     # Far beyond MAX_SCAN_TIMEOUT_S a deadline overflows the waits (1e300 s did, mid-batch).
     if not (math.isfinite(scan_timeout) and 0 < scan_timeout <= MAX_SCAN_TIMEOUT_S):
         raise ValueError(
-            f"scan timeout must be a finite number of seconds > 0, at most {MAX_SCAN_TIMEOUT_S:g}, not {scan_timeout}"
+            f"scan timeout must be a finite number of seconds > 0, at most {MAX_SCAN_TIMEOUT_S:g}, not {scan_timeout:g}"
         )
     load_pipeline(pipeline_path, list(overrides))  # a bad pipeline fails once, before any scan
     root, outdir = Path(scans_root), Path(outdir)
