@@ -528,9 +528,12 @@ def batch(
     """Run a pipeline over every scan in a folder tree; summary.csv and summary.json list every scan."""
     from rich.progress import Progress
 
-    from ctfix.pipeline.batch import run_batch
+    from ctfix.pipeline.batch import run_batch, scan_timeout_refusal
 
     with user_errors():
+        refusal = scan_timeout_refusal(scan_timeout)
+        if refusal:
+            raise InputError(None, f"--scan-timeout {refusal}")
         if not scans.is_dir():
             raise ValueError(f"{scans}: not a folder of scans")
         # Off when stderr is not a terminal: a transient bar would leave a blank line there.

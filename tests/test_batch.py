@@ -264,10 +264,12 @@ def test_a_scan_past_its_deadline_is_stopped_and_failed(tmp_path, tiny, monkeypa
     for bad in (0.0, -1.0, math.nan, math.inf):
         with pytest.raises(ValueError, match="scan timeout must be a finite number of seconds > 0"):
             run_batch(pipeline, scans, tmp_path / "never", scan_timeout=bad)
-    for bad in ("nan", "1e7"):  # the command line's message is the library's
+    for bad in ("nan", "1e7"):
         proc = run_cli("batch", pipeline, scans, "-o", tmp_path / "never", "--scan-timeout", bad)
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
-        assert f"scan timeout must be a finite number of seconds > 0, at most 1e+06, not {float(bad):g}" in proc.stderr
+        assert (
+            f"--scan-timeout must be a finite number of seconds > 0, at most 1e+06, not {float(bad):g}" in proc.stderr
+        )
     assert not (tmp_path / "never").exists()
 
 

@@ -147,7 +147,7 @@ REFUSALS = {
     "serve, --tool-radius 1e12": (["serve", "m.stl", "--tool-radius", "1e12"], ["--tool-radius"]),
     "batch, --scan-timeout 1e300": (
         ["batch", "pipeline.toml", ".", "-o", "out", "--scan-timeout", "1e300"],
-        ["--scan-timeout", "less than or equal to 1000000"],
+        ["--scan-timeout", "at most 1e+06, not 1e+300"],
     ),
     "run, --points 1e9 mm away, before the CT chain": (
         ["run", "pipeline.toml", "ct.nii.gz", "-o", "out", "--points", "p_far.csv"],

@@ -477,6 +477,14 @@ def _dask_scans(scheduler: str) -> Iterator[_DaskScans]:
         yield _DaskScans(client)
 
 
+def scan_timeout_refusal(seconds: float) -> str | None:
+    """Why ``seconds`` cannot be a scan's deadline, or None."""
+    # Far beyond MAX_SCAN_TIMEOUT_S a deadline overflows the waits (1e300 s did, mid-batch).
+    if math.isfinite(seconds) and 0 < seconds <= MAX_SCAN_TIMEOUT_S:
+        return None
+    return f"must be a finite number of seconds > 0, at most {MAX_SCAN_TIMEOUT_S:g}, not {seconds:g}"
+
+
 def run_batch(
     pipeline_path: str | os.PathLike,
     scans_root: str | os.PathLike,
@@ -536,11 +544,9 @@ def run_batch(
     from ctfix.pipeline.run import remove_stale_staging
     from ctfix.pipeline.schema import load_pipeline
 
-    # Far beyond MAX_SCAN_TIMEOUT_S a deadline overflows the waits (1e300 s did, mid-batch).
-    if not (math.isfinite(scan_timeout) and 0 < scan_timeout <= MAX_SCAN_TIMEOUT_S):
-        raise ValueError(
-            f"scan timeout must be a finite number of seconds > 0, at most {MAX_SCAN_TIMEOUT_S:g}, not {scan_timeout:g}"
-        )
+    refusal = scan_timeout_refusal(scan_timeout)
+    if refusal:
+        raise ValueError(f"scan timeout {refusal}")
     load_pipeline(pipeline_path, list(overrides))  # a bad pipeline fails once, before any scan
     root, outdir = Path(scans_root), Path(outdir)
     root_abs, out_abs = resolved(root), resolved(outdir)
