@@ -401,7 +401,7 @@ def test_an_unreachable_scheduler_is_one_line_and_no_folder(tmp_path, tiny):
     assert "cannot reach the Dask scheduler" in proc.stderr and address in proc.stderr
     proc = run_cli("batch", pipeline, scans, "-o", tmp_path / "out", "--scheduler", "inproc://x")
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
-    assert "--scheduler 'inproc://x' is not a Dask scheduler address" in proc.stderr
+    assert "'inproc://x' is not a Dask scheduler address, e.g. tcp://host:8786" in proc.stderr
     assert not (tmp_path / "out").exists()
 
 

@@ -471,7 +471,7 @@ def _dask_scans(scheduler: str) -> Iterator[_DaskScans]:
     except ValueError as exc:  # distributed's parse of an address it cannot use
         raise InputError(
             None,
-            f"--scheduler {scheduler!r} is not a Dask scheduler address, e.g. tcp://host:8786 ({_first_line(exc)})",
+            f"{scheduler!r} is not a Dask scheduler address, e.g. tcp://host:8786 ({_first_line(exc)})",
         ) from None
     with client:
         yield _DaskScans(client)
