@@ -102,8 +102,8 @@ def _absolute(scan: Path) -> Path:
     """``scan`` with its links followed, or only made absolute where they loop (that scan
     then fails alone, as missing)."""
     try:
-        return scan.resolve()
-    except (RuntimeError, OSError):
+        return resolved(scan)
+    except InputError:
         return Path(os.path.abspath(scan))
 
 

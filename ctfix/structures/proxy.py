@@ -90,8 +90,9 @@ def distance_bound_mm(surface: Mesh, proxy: Mesh, cover_mm: float) -> float:
     if not cover_mm > 0.0:
         raise ValueError(f"cover_mm must be > 0, not {cover_mm}")
     tri, longest, m = _subdivisions(surface, cover_mm)
-    if _node_count(m) > MAX_NODES:
-        raise ValueError(f"a grid {cover_mm:g} mm fine needs {_node_count(m):.3g} nodes (at most {MAX_NODES:.3g})")
+    nodes = _node_count(m)
+    if nodes > MAX_NODES:
+        raise ValueError(f"a grid {cover_mm:g} mm fine needs {nodes:.3g} nodes (at most {MAX_NODES:.3g})")
     field = DistanceField(proxy)
     bound = 0.0
     for mi in np.unique(m):
